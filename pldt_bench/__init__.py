@@ -1,0 +1,17 @@
+"""pldt-bench: an offline-RL benchmark suite and environment pack centred on PLDT.
+
+``import pldt_bench`` registers every task with Gymnasium as ``pldt_bench/<task-id>``
+(``gymnasium.make("pldt_bench/hopper-medium")`` gives that task's evaluation environment).
+"""
+
+from pldt_bench.catalog import TaskSpec, get_task, registry
+
+__version__ = "0.1.0"
+__all__ = ["TaskSpec", "__version__", "get_task", "registry"]
+
+try:
+    from pldt_bench.environments import register_all as _register_all
+except ImportError:  # pragma: no cover - environments package is being built
+    _register_all = None
+if _register_all is not None:
+    _register_all()
