@@ -218,7 +218,10 @@ def _wrappers(raw: Any, where: str) -> tuple[WrapperSpec, ...]:
         name = item["name"]
         if name not in WRAPPER_NAMES:
             raise UnknownIdError(
-                "wrapper", name, WRAPPER_NAMES, hint=f"(in {where}; known: {', '.join(WRAPPER_NAMES)})"
+                "wrapper",
+                name,
+                WRAPPER_NAMES,
+                hint=f"(in {where}; known: {', '.join(WRAPPER_NAMES)})",
             )
         kwargs = {k: v for k, v in item.items() if k != "name"}
         out.append(WrapperSpec(name, MappingProxyType(kwargs)))
@@ -227,7 +230,9 @@ def _wrappers(raw: Any, where: str) -> tuple[WrapperSpec, ...]:
 
 def _choice(value: str, allowed: tuple[str, ...], what: str, where: str) -> str:
     if value not in allowed:
-        raise UnknownIdError(what, value, allowed, hint=f"(in {where}; known: {', '.join(allowed)})")
+        raise UnknownIdError(
+            what, value, allowed, hint=f"(in {where}; known: {', '.join(allowed)})"
+        )
     return value
 
 
@@ -237,7 +242,9 @@ def load_family_file(path: Path) -> list[TaskSpec]:
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
-        raise CatalogError(f"{where}: malformed TOML ({exc}); fix the syntax at that line") from None
+        raise CatalogError(
+            f"{where}: malformed TOML ({exc}); fix the syntax at that line"
+        ) from None
     top = _Fields(doc, where, _FILE_FIELDS)
     family = _choice(top.str("family"), FAMILIES, "family", where)
     default_score = top.str("score", "d4rl")
@@ -256,7 +263,10 @@ def load_family_file(path: Path) -> list[TaskSpec]:
         env_name = t.str("env")
         if env_name not in envs:
             raise UnknownIdError(
-                "env table", env_name, envs, hint=f"(task {task_id!r} in {where}; add [env.{env_name}])"
+                "env table",
+                env_name,
+                envs,
+                hint=f"(task {task_id!r} in {where}; add [env.{env_name}])",
             )
         e = _Fields(envs[env_name], f"{where}: task {task_id!r} (env.{env_name})", _ENV_FIELDS)
         paper = t.table_of("paper")
@@ -269,7 +279,9 @@ def load_family_file(path: Path) -> list[TaskSpec]:
             min=e.number("ref_min", None),
             max=e.number("ref_max", None),
             source=e.str("ref_source"),
-            status=_choice(e.str("ref_status", "published"), REFERENCE_STATUSES, "reference status", where),
+            status=_choice(
+                e.str("ref_status", "published"), REFERENCE_STATUSES, "reference status", where
+            ),
         )
         if ref.status != "placeholder" and not ref.ready:
             raise CatalogError(

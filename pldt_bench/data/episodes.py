@@ -14,8 +14,12 @@ stored four times over.
 from __future__ import annotations
 
 import hashlib
+import json
+import os
+import zipfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
@@ -117,7 +121,9 @@ class EpisodeSet:
         )
 
     @classmethod
-    def concatenate(cls, parts: Sequence[EpisodeSet], metadata: Mapping[str, Any] | None = None) -> EpisodeSet:
+    def concatenate(
+        cls, parts: Sequence[EpisodeSet], metadata: Mapping[str, Any] | None = None
+    ) -> EpisodeSet:
         """Episodes of several sets, in order (medium-expert = medium then expert)."""
         if not parts:
             raise DataError("nothing to concatenate: give at least one EpisodeSet")
@@ -127,7 +133,9 @@ class EpisodeSet:
         if any(set(p.extras) != keys for p in parts):
             raise DataError("cannot concatenate datasets with different extras")
         starts = np.cumsum([0] + [p.n_steps for p in parts[:-1]])
-        offsets = np.concatenate([parts[0].offsets[:1]] + [p.offsets[1:] + s for p, s in zip(parts, starts)])
+        offsets = np.concatenate(
+            [parts[0].offsets[:1]] + [p.offsets[1:] + s for p, s in zip(parts, starts)]
+        )
         return cls(
             observations=np.concatenate([p.observations for p in parts]),
             actions=np.concatenate([p.actions for p in parts]),
@@ -137,7 +145,9 @@ class EpisodeSet:
             truncated=np.concatenate([p.truncated for p in parts]),
             final_observations=np.concatenate([p.final_observations for p in parts]),
             frame_stack=parts[0].frame_stack,
-            extras=MappingProxyType({k: np.concatenate([p.extras[k] for p in parts]) for k in keys}),
+            extras=MappingProxyType(
+                {k: np.concatenate([p.extras[k] for p in parts]) for k in keys}
+            ),
             metadata=MappingProxyType(dict(metadata or {})),
         )
 
@@ -163,10 +173,14 @@ class EpisodeSet:
         for name in ("terminated", "truncated"):
             arr = getattr(self, name)
             if arr.shape != (e,) or arr.dtype != np.bool_:
-                raise DataError(f"{name} must be a bool array of shape ({e},), got {arr.dtype}{arr.shape}")
+                raise DataError(
+                    f"{name} must be a bool array of shape ({e},), got {arr.dtype}{arr.shape}"
+                )
         if np.any(self.terminated & self.truncated):
             bad = int(np.argmax(self.terminated & self.truncated))
-            raise DataError(f"episode {bad} is both terminated and truncated; a timeout is not a terminal")
+            raise DataError(
+                f"episode {bad} is both terminated and truncated; a timeout is not a terminal"
+            )
         obs_shape = self.observations.shape[1:]
         if self.final_observations.shape != (e, *obs_shape):
             raise DataError(
@@ -180,8 +194,12 @@ class EpisodeSet:
         for name in ("observations", "actions", "rewards", "final_observations"):
             arr = getattr(self, name)
             if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
-                row = int(np.argwhere(~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1))[0, 0])
-                raise DataError(f"{name} holds NaN or inf (first at row {row}); clean the source data")
+                row = int(
+                    np.argwhere(~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1))[0, 0]
+                )
+                raise DataError(
+                    f"{name} holds NaN or inf (first at row {row}); clean the source data"
+                )
 
     def check_spaces(self, observation_space: Any, action_space: Any) -> None:
         """Check the arrays against a task's Gymnasium spaces (shapes and discrete ranges)."""
@@ -270,7 +288,9 @@ class EpisodeSet:
         """The same set with other per-step rewards (used by reward transforms)."""
         rewards = np.asarray(rewards, dtype=np.float32)
         if rewards.shape != self.rewards.shape:
-            raise DataError(f"new rewards have shape {rewards.shape}, expected {self.rewards.shape}")
+            raise DataError(
+                f"new rewards have shape {rewards.shape}, expected {self.rewards.shape}"
+            )
         return EpisodeSet(
             self.observations, self.actions, rewards, self.offsets, self.terminated,
             self.truncated, self.final_observations, self.frame_stack, self.extras,
@@ -299,6 +319,61 @@ class EpisodeSet:
             h.update(memoryview(arr).cast("B"))
         h.update(f"frame_stack:{self.frame_stack}".encode())
         return "sha256:" + h.hexdigest()
+
+    # ---------------------------------------------------------------- npz files
+    _ARRAYS = ("observations", "actions", "rewards", "offsets", "terminated", "truncated",
+               "final_observations")  # fmt: skip
+
+    def save_npz(self, path: str | Path, compress: bool = True) -> Path:
+        """Write to one .npz (no pickle), atomically: a temp file renamed when complete."""
+        path = Path(path)
+        arrays = {name: getattr(self, name) for name in self._ARRAYS}
+        arrays.update({f"extra/{k}": v for k, v in self.extras.items()})
+        header = {
+            "format": "pldt-bench-episodeset",
+            "format_version": FORMAT_VERSION,
+            "frame_stack": self.frame_stack,
+            "checksum": self.checksum(),
+            "metadata": dict(self.metadata),
+        }
+        arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        try:
+            with open(tmp, "wb") as f:
+                (np.savez_compressed if compress else np.savez)(f, **arrays)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return path
+
+    @classmethod
+    def load_npz(cls, path: str | Path) -> EpisodeSet:
+        """Read a file written by :meth:`save_npz`; verifies the stored checksum."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                header = json.loads(bytes(z["header"]).decode())
+                arrays = {name: z[name] for name in cls._ARRAYS}
+                extras = {k[6:]: z[k] for k in z.files if k.startswith("extra/")}
+        except FileNotFoundError:
+            raise DataError(f"no dataset file at {path}; build it first") from None
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+            raise DataError(
+                f"{path} is truncated or corrupt ({exc}); delete it and rebuild"
+            ) from None
+        if header.get("format") != "pldt-bench-episodeset":
+            raise DataError(f"{path} is not a pldt-bench episode file")
+        if header.get("format_version", 0) > FORMAT_VERSION:
+            raise DataError(f"{path} was written by a newer pldt-bench; upgrade the package")
+        out = cls(**arrays, frame_stack=int(header["frame_stack"]),
+                  extras=MappingProxyType(extras),
+                  metadata=MappingProxyType(header.get("metadata", {})))  # fmt: skip
+        if out.checksum() != header["checksum"]:
+            raise DataError(
+                f"{path}: checksum mismatch (file corrupt or edited); delete it and rebuild"
+            )
+        return out
 
     def __repr__(self) -> str:
         return (
