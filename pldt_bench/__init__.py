@@ -5,6 +5,7 @@
 """
 
 from pldt_bench.catalog import TaskSpec, get_task, registry
+from pldt_bench.errors import BenchError
 
 __version__ = "0.1.0"
 __all__ = ["TaskSpec", "__version__", "get_task", "registry"]
@@ -14,4 +15,9 @@ try:
 except ImportError:  # pragma: no cover - environments package is being built
     _register_all = None
 if _register_all is not None:
-    _register_all()
+    try:
+        _register_all()
+    except BenchError:
+        # A malformed catalogue must not make `import pldt_bench` crash: the same error is
+        # raised again, as one line, by the first registry() call (the CLI prints it).
+        pass

@@ -273,7 +273,8 @@ def load_family_file(path: Path) -> list[TaskSpec]:
         for agent, score in paper.items():
             if isinstance(score, bool) or not isinstance(score, int | float):
                 raise CatalogError(
-                    f"{where}: task {task_id!r}: paper score of {agent!r} must be a number, got {score!r}"
+                    f"{where}: task {task_id!r}: paper score of {agent!r} must be a number, "
+                    f"got {score!r}"
                 )
         ref = Reference(
             min=e.number("ref_min", None),
@@ -369,7 +370,9 @@ class TaskRegistry:
 def load_tasks(directory: Path | None = None) -> TaskRegistry:
     """Read every ``*.toml`` of the envs catalogue; duplicate ids across files are an error."""
     directory = catalog_dir("envs") if directory is None else Path(directory)
-    files = sorted(directory.glob("*.toml"))
+    # Families in FAMILIES order (mujoco first), then any user-added files by name.
+    rank = {f: i for i, f in enumerate(FAMILIES)}
+    files = sorted(directory.glob("*.toml"), key=lambda p: (rank.get(p.stem, len(rank)), p.name))
     if not files:
         raise CatalogError(f"no task catalogue (*.toml) found in {directory}")
     tasks: dict[str, TaskSpec] = {}

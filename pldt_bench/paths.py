@@ -14,7 +14,13 @@ _PACKAGE = Path(__file__).resolve().parent
 
 
 def catalog_dir(name: str) -> Path:
-    """The folder of catalogue `name` ('envs', 'agents', 'datasets' or 'suites')."""
+    """The folder of catalogue `name` ('envs', 'agents', 'datasets' or 'suites').
+
+    ``$PLDT_BENCH_CATALOG`` replaces the shipped catalogues with a folder of the user's own
+    (holding envs/, datasets/, ...), e.g. to add tasks without editing the package."""
+    override = os.environ.get("PLDT_BENCH_CATALOG")
+    if override:
+        return Path(override).expanduser() / name
     installed = _PACKAGE / "_catalog" / name
     if installed.is_dir():
         return installed

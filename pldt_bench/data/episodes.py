@@ -134,7 +134,7 @@ class EpisodeSet:
             raise DataError("cannot concatenate datasets with different extras")
         starts = np.cumsum([0] + [p.n_steps for p in parts[:-1]])
         offsets = np.concatenate(
-            [parts[0].offsets[:1]] + [p.offsets[1:] + s for p, s in zip(parts, starts)]
+            [parts[0].offsets[:1]] + [p.offsets[1:] + s for p, s in zip(parts, starts, strict=True)]
         )
         return cls(
             observations=np.concatenate([p.observations for p in parts]),
@@ -184,7 +184,8 @@ class EpisodeSet:
         obs_shape = self.observations.shape[1:]
         if self.final_observations.shape != (e, *obs_shape):
             raise DataError(
-                f"final_observations must have shape {(e, *obs_shape)}, got {self.final_observations.shape}"
+                f"final_observations must have shape {(e, *obs_shape)}, "
+                f"got {self.final_observations.shape}"
             )
         for k, v in self.extras.items():
             if v.shape[0] != n:
@@ -307,12 +308,8 @@ class EpisodeSet:
 
         Metadata is not part of it: two sets with the same data have the same checksum."""
         h = hashlib.sha256(f"pldt-bench-episodeset-v{FORMAT_VERSION}".encode())
-        named = [
-            ("observations", self.observations), ("actions", self.actions),
-            ("rewards", self.rewards), ("offsets", self.offsets),
-            ("terminated", self.terminated), ("truncated", self.truncated),
-            ("final_observations", self.final_observations),
-        ] + sorted(self.extras.items())  # fmt: skip
+        named = [(name, getattr(self, name)) for name in self._ARRAYS]
+        named += sorted(self.extras.items())
         for name, arr in named:
             arr = np.ascontiguousarray(arr)
             h.update(f"{name}:{arr.dtype.str}:{arr.shape}".encode())

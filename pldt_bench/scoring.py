@@ -1,0 +1,168 @@
+"""Scoring: pure functions over arrays of returns.
+
+Normalised score (D4RL; Fu et al. 2020, and the gamer-normalised Atari score DT used) is
+``100 * (R - REF_MIN) / (REF_MAX - REF_MIN)``. A standard deviation is scaled by
+``100 / (REF_MAX - REF_MIN)`` only — REF_MIN is never subtracted from a spread
+(`shared/reference/scores.md`).
+
+Aggregates over runs × tasks follow rliable (Agarwal et al., NeurIPS 2021): IQM (25 % trimmed
+mean) with 95 % stratified-bootstrap confidence intervals, probability of improvement and
+performance profiles. rliable is used for the bootstrap rather than re-implemented.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from pldt_bench.catalog import Reference, TaskSpec
+from pldt_bench.errors import BenchError
+
+
+def _reference(ref: Reference | TaskSpec) -> tuple[float, float]:
+    reference = ref.reference if isinstance(ref, TaskSpec) else ref
+    if not reference.ready:
+        raise BenchError(
+            "this task has no reference scores yet (placeholder: "
+            f"{reference.source}); report raw returns or measure the references first"
+        )
+    return float(reference.min), float(reference.max)  # type: ignore[arg-type]
+
+
+def normalized_score(returns: np.ndarray | float, ref: Reference | TaskSpec) -> np.ndarray:
+    """100 × (R − min) / (max − min), elementwise; 0 at the random reference, 100 at the expert."""
+    lo, hi = _reference(ref)
+    # Divide first: (max - min) / (max - min) is exactly 1, so the expert scores exactly 100.
+    return (np.asarray(returns, dtype=np.float64) - lo) / (hi - lo) * 100.0
+
+
+def normalized_std(std: np.ndarray | float, ref: Reference | TaskSpec) -> np.ndarray:
+    """Scale a standard deviation of raw returns: 100 × std / (max − min) (no offset)."""
+    lo, hi = _reference(ref)
+    return 100.0 * np.asarray(std, dtype=np.float64) / (hi - lo)
+
+
+@dataclass(frozen=True)
+class SeedSummary:
+    """Mean ± std of a score over seeds (population std over seeds, ddof=0, as D4RL tables)."""
+
+    mean: float
+    std: float
+    n: int
+
+
+def summarize_seeds(scores: np.ndarray, ddof: int = 0) -> SeedSummary:
+    """Mean and std over seeds of one agent on one task (``scores`` shape (n_seeds,))."""
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.ndim != 1 or scores.size == 0:
+        raise BenchError(f"need a 1-D array of per-seed scores, got shape {scores.shape}")
+    std = float(scores.std(ddof=ddof)) if scores.size > ddof else float("nan")
+    return SeedSummary(float(scores.mean()), std, int(scores.size))
+
+
+def iqm(scores: np.ndarray) -> float:
+    """Interquartile mean (25 % trimmed mean) over all runs × tasks entries."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.asarray(scores, dtype=np.float64), proportiontocut=0.25, axis=None))
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A point estimate with its confidence interval."""
+
+    estimate: float
+    low: float
+    high: float
+
+
+def _check_matrix(name: str, m: np.ndarray) -> np.ndarray:
+    m = np.asarray(m, dtype=np.float64)
+    if m.ndim != 2 or 0 in m.shape:
+        raise BenchError(f"{name}: scores must have shape (n_runs, n_tasks), got {m.shape}")
+    if not np.isfinite(m).all():
+        raise BenchError(f"{name}: scores hold NaN or inf; drop failed runs before aggregating")
+    return m
+
+
+def _bootstrap(data: Mapping[str, object], fn, reps: int, confidence: float, seed: int):  # type: ignore[no-untyped-def]
+    """rliable's stratified bootstrap (over runs, within each task), seeded explicitly."""
+    import warnings
+
+    from rliable import library as rly
+
+    # rliable 1.2's StratifiedBootstrap.update_indices draws from the *global* np.random
+    # (library.py: `np.random.choice`), ignoring `random_state`. To be reproducible without
+    # leaking state, seed the global generator for this call only and restore it afterwards.
+    saved = np.random.get_state()  # noqa: NPY002 - see above
+    np.random.seed(seed)  # noqa: NPY002
+    try:
+        with warnings.catch_warnings():
+            # rliable passes arch a RandomState, which arch 7 deprecates; harmless here.
+            warnings.simplefilter("ignore", FutureWarning)
+            return rly.get_interval_estimates(
+                data,
+                fn,
+                reps=reps,
+                confidence_interval_size=confidence,
+                random_state=np.random.RandomState(seed),
+            )
+    finally:
+        np.random.set_state(saved)  # noqa: NPY002
+
+
+def aggregate_intervals(
+    scores: Mapping[str, np.ndarray],
+    *,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict[str, dict[str, Interval]]:
+    """Mean, median and IQM with stratified-bootstrap CIs per agent (rliable).
+
+    ``scores[agent]`` has shape (n_runs, n_tasks) of normalised scores. Returns
+    ``{agent: {"mean": Interval, "median": Interval, "iqm": Interval}}``.
+    """
+    from rliable import metrics
+
+    data = {k: _check_matrix(k, v) for k, v in scores.items()}
+
+    def fn(x: np.ndarray) -> np.ndarray:
+        return np.array(
+            [metrics.aggregate_mean(x), metrics.aggregate_median(x), metrics.aggregate_iqm(x)]
+        )
+
+    point, ci = _bootstrap(data, fn, reps, confidence, seed)
+    return {
+        agent: {
+            name: Interval(float(point[agent][i]), float(ci[agent][0, i]), float(ci[agent][1, i]))
+            for i, name in enumerate(("mean", "median", "iqm"))
+        }
+        for agent in data
+    }
+
+
+def probability_of_improvement(
+    x: np.ndarray, y: np.ndarray, *, reps: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> Interval:
+    """P(X > Y) averaged over tasks with a stratified-bootstrap CI (rliable).
+
+    ``x`` and ``y`` have shape (n_runs, n_tasks) over the same tasks (runs may differ)."""
+    from rliable import metrics
+
+    x, y = _check_matrix("x", x), _check_matrix("y", y)
+    if x.shape[1] != y.shape[1]:
+        raise BenchError(f"both agents need the same tasks: {x.shape[1]} vs {y.shape[1]} columns")
+    point, ci = _bootstrap(
+        {"pair": (x, y)}, metrics.probability_of_improvement, reps, confidence, seed
+    )
+    low, high = np.ravel(ci["pair"])
+    return Interval(float(np.ravel(point["pair"])[0]), float(low), float(high))
+
+
+def performance_profile(scores: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """Fraction of runs × tasks with a score above each threshold (rliable's run-score profile)."""
+    m = _check_matrix("scores", scores)
+    return np.array([(m > t).mean() for t in np.asarray(thresholds, dtype=np.float64)])

@@ -1,0 +1,84 @@
+"""Normalised scores at their reference points, std scaling, and rliable aggregates."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pldt_bench import scoring
+from pldt_bench.catalog import Reference, registry
+from pldt_bench.errors import BenchError
+
+
+def test_reference_points_score_exactly_0_and_100_for_every_d4rl_task() -> None:
+    d4rl = [t for t in registry() if t.score_kind == "d4rl"]
+    assert len(d4rl) == 62  # 30 mujoco + 24 adroit + 8 maze2d
+    for t in d4rl:
+        s = scoring.normalized_score(np.array([t.reference.min, t.reference.max]), t)
+        assert s[0] == 0.0 and s[1] == 100.0, t.id
+
+
+def test_known_values() -> None:
+    hopper = registry()["hopper-medium"]
+    # halfway between -20.272305 and 3234.3 is 1607.0138475
+    assert scoring.normalized_score(1607.0138475, hopper) == pytest.approx(50.0, abs=1e-9)
+    pong = registry()["pong-mixed"]
+    assert scoring.normalized_score(14.6, pong) == pytest.approx(100.0)
+    assert scoring.normalized_score(-3.05, pong) == pytest.approx(50.0)
+
+
+def test_std_is_scaled_not_shifted() -> None:
+    ref = Reference(min=-20.0, max=180.0, source="t")
+    assert scoring.normalized_std(10.0, ref) == pytest.approx(5.0)
+    assert scoring.normalized_std(0.0, ref) == 0.0  # a shift would make this -(-20)/200*100 = 10
+
+
+def test_placeholder_reference_refuses_to_score() -> None:
+    task = registry()["cheetah-dir-forward-expert"]
+    with pytest.raises(BenchError, match="no reference scores yet"):
+        scoring.normalized_score(100.0, task)
+
+
+def test_seed_summary_and_iqm() -> None:
+    s = scoring.summarize_seeds(np.array([1.0, 2.0, 3.0]))
+    assert (s.mean, s.n) == (2.0, 3) and s.std == pytest.approx(np.sqrt(2 / 3))
+    # IQM of 1..8: drop 1,2 and 7,8 -> mean(3,4,5,6) = 4.5
+    assert scoring.iqm(np.arange(1, 9)) == 4.5
+
+
+def test_bootstrap_intervals_contain_the_estimate_and_are_seeded() -> None:
+    rng = np.random.default_rng(0)
+    scores = {"a": rng.normal(50, 10, (5, 6)), "b": rng.normal(60, 10, (5, 6))}
+    one = scoring.aggregate_intervals(scores, reps=300, seed=1)
+    two = scoring.aggregate_intervals(scores, reps=300, seed=1)
+    assert one == two
+    assert scoring.aggregate_intervals(scores, reps=300, seed=2) != one
+    state = np.random.get_state()[1].copy()
+    scoring.aggregate_intervals(scores, reps=10, seed=3)
+    assert (np.random.get_state()[1] == state).all()  # global state left as it was
+    for agent in scores:
+        for name, iv in one[agent].items():
+            assert iv.low <= iv.estimate <= iv.high, (agent, name)
+    assert one["a"]["iqm"].estimate == pytest.approx(scoring.iqm(scores["a"]))
+
+
+def test_probability_of_improvement_extremes() -> None:
+    low, high = np.zeros((3, 4)), np.ones((3, 4))
+    assert scoring.probability_of_improvement(high, low, reps=100).estimate == 1.0
+    assert scoring.probability_of_improvement(low, high, reps=100).estimate == 0.0
+    with pytest.raises(BenchError, match="same tasks"):
+        scoring.probability_of_improvement(np.zeros((3, 4)), np.zeros((3, 5)))
+
+
+def test_bad_score_arrays() -> None:
+    with pytest.raises(BenchError, match="NaN"):
+        scoring.aggregate_intervals({"a": np.array([[1.0, np.nan]])}, reps=10)
+    with pytest.raises(BenchError, match=r"shape \(n_runs, n_tasks\)"):
+        scoring.aggregate_intervals({"a": np.ones(3)}, reps=10)
+
+
+def test_performance_profile_is_monotone() -> None:
+    prof = scoring.performance_profile(
+        np.array([[10.0, 50.0], [90.0, 120.0]]), np.array([0, 50, 100, 200])
+    )
+    assert prof.tolist() == [1.0, 0.5, 0.25, 0.0]
