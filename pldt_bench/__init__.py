@@ -5,19 +5,15 @@
 """
 
 from pldt_bench.catalog import TaskSpec, get_task, registry
+from pldt_bench.environments import register_all as _register_all
 from pldt_bench.errors import BenchError
 
 __version__ = "0.1.0"
 __all__ = ["TaskSpec", "__version__", "get_task", "registry"]
 
 try:
-    from pldt_bench.environments import register_all as _register_all
-except ImportError:  # pragma: no cover - environments package is being built
-    _register_all = None
-if _register_all is not None:
-    try:
-        _register_all()
-    except BenchError:
-        # A malformed catalogue must not make `import pldt_bench` crash: the same error is
-        # raised again, as one line, by the first registry() call (the CLI prints it).
-        pass
+    _register_all()
+except BenchError:
+    # A malformed catalogue must not make `import pldt_bench` crash: the same error is raised
+    # again, as one line, by the first registry() call (the CLI prints it).
+    pass
