@@ -1,0 +1,141 @@
+"""Graph Decision Transformer (Hu et al. 2023, arXiv 2303.03747).
+
+The (R̂, s, a) token sequence is read as a causal graph whose edges follow the MDP:
+R̂_t → a_t, s_t → a_t (the action depends on the state and the return asked for),
+R̂_t, s_t, a_t → R̂_{t+1} (the next return-to-go follows from the reward), and
+s_t, a_t → s_{t+1} (the dynamics). Attention is relation-aware (Cai & Lam, AAAI 2020): within
+the causal mask every pair (i, j) is labelled *edge* (j is a parent of i, or i itself) or
+*no-edge*, with a learned embedding per label added on the query and key sides
+(``SelfAttention`` in transformer.py); values come from the nodes only. The action a_t is
+predicted from the concatenated outputs at its two parents, s_t and R̂_t. 3 layers on D4RL,
+6 on Atari (GDT-plus's patch-level image transformer is not included).
+
+Choice recorded here: a token's relation to itself is *edge* (it is part of its own
+representation); GDT's text leaves the self-pair unstated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from pldt_bench.algos.base import Agent, Policy, TaskInfo, seeded
+from pldt_bench.algos.sequence import SequencePolicy, adamw, gradient_step
+from pldt_bench.algos.transformer import (
+    CausalTransformer,
+    StepEmbedder,
+    action_head,
+    action_loss,
+    attention_mask,
+    interleave,
+)
+
+R, S, A = 0, 1, 2  # token offsets within a step
+# (parent offset, child offset, step delta): the causal graph's edges of one step.
+EDGES = (
+    (R, A, 0), (S, A, 0),  # R̂_t → a_t, s_t → a_t
+    (R, R, 1), (S, R, 1), (A, R, 1),  # R̂_t, s_t, a_t → R̂_{t+1}
+    (S, S, 1), (A, S, 1),  # s_t, a_t → s_{t+1}
+)  # fmt: skip
+
+
+def graph_relations(K: int) -> torch.Tensor:
+    """(3K, 3K) int64: 1 where token j is a parent of token i in the causal graph (or i == j),
+    else 0. Row = child (query), column = parent (key)."""
+    rel = torch.eye(3 * K, dtype=torch.long)
+    for parent, child, dt in EDGES:
+        for t in range(K - dt):
+            rel[3 * (t + dt) + child, 3 * t + parent] = 1
+    return rel
+
+
+@dataclass(frozen=True)
+class GDTConfig:
+    """GDT hyperparameters; defaults are DT's MuJoCo settings with GDT's 3 layers."""
+
+    context: int = 20
+    """K: steps of context."""
+    n_layer: int = 3
+    """Transformer blocks (GDT: 3 on D4RL, 6 on Atari)."""
+    n_head: int = 1
+    """Attention heads."""
+    n_embd: int = 128
+    """Embedding width."""
+    dropout: float = 0.1
+    """Dropout."""
+    activation: str = "relu"
+    """MLP activation."""
+    lr: float = 1e-4
+    """AdamW learning rate."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    warmup_steps: int = 10_000
+    """Linear learning-rate warm-up."""
+    grad_clip: float = 0.25
+    """Gradient-norm clip."""
+    batch_size: int = 64
+    """Segments per update."""
+
+
+class GDTNet(nn.Module):
+    """(R̂, s, a) × K → relation-aware transformer → action from concat(s_t, R̂_t) outputs."""
+
+    def __init__(self, task: TaskInfo, cfg: GDTConfig) -> None:
+        super().__init__()
+        self.embed = StepEmbedder(
+            task.obs_shape, task.action_dim, task.discrete, task.max_episode_steps, cfg.n_embd
+        )
+        self.embed_ln = nn.LayerNorm(cfg.n_embd)
+        self.transformer = CausalTransformer(
+            cfg.n_layer, cfg.n_head, cfg.n_embd, cfg.dropout, cfg.activation, n_relations=2
+        )
+        self.head = action_head(2 * cfg.n_embd, task.action_dim, task.discrete)
+        self.register_buffer("relations", graph_relations(cfg.context), persistent=False)
+
+    def forward(
+        self,
+        states: torch.Tensor,  # (B, K, *obs)
+        actions: torch.Tensor,  # (B, K, act) or (B, K)
+        returns_to_go: torch.Tensor,  # (B, K)
+        timesteps: torch.Tensor,  # (B, K)
+        mask: torch.Tensor,  # (B, K) bool
+    ) -> torch.Tensor:
+        K = states.shape[1]
+        r, s, a = self.embed(returns_to_go, states, actions, timesteps)
+        x = self.embed_ln(interleave(r, s, a))  # (B, 3K, C)
+        h = self.transformer(x, attention_mask(mask, 3), self.relations[: 3 * K, : 3 * K])
+        return self.head(torch.cat([h[:, S::3], h[:, R::3]], dim=-1))  # (B, K, act)
+
+
+class GDT(Agent):
+    """Graph Decision Transformer."""
+
+    name = "gdt"
+    Config = GDTConfig
+    batch_kind = "segments"
+    supports_discrete = True
+
+    def __init__(self, task: TaskInfo, config: GDTConfig, seed: int, device: str = "cpu") -> None:
+        super().__init__(task, config, seed, device)
+        with seeded(seed):
+            self.net = GDTNet(task, config).to(self.device)
+        self.opt = adamw([self.net], config.lr, config.weight_decay)
+
+    def modules(self) -> dict[str, nn.Module]:
+        return {"net": self.net}
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"opt": self.opt}
+
+    def update(self, batch: Any, step: int) -> dict[str, float]:
+        b = batch.to_torch(self.device)
+        pred = self.net(b.observations, b.actions, b.returns_to_go, b.timesteps, b.mask)
+        loss = action_loss(pred, b.actions, b.mask, self.task.discrete)
+        return gradient_step(loss, self.net, self.opt, self.config.grad_clip)
+
+    def policy(self, **context: Any) -> Policy:
+        self.net.eval()
+        return SequencePolicy(self.net, self.task, self.config.context, self.device)

@@ -1,0 +1,395 @@
+"""PLDT: Prompt Decision Transformer with an LSTM state feature extractor (the seed method).
+
+Yao et al., "Offline prompt reinforcement learning method based on feature extraction",
+PeerJ CS 11:e2490 (2025); reference code YTL7/PLDT@d5ced4a5. See shared/PLDT.md.
+
+The model is DT (dt.py) plus two things:
+
+1. **A trajectory prompt**: K′ steps (R̂′, s′, a′) of a demonstration trajectory, prepended to
+   the K-step main sequence, with their own return / action / timestep embeddings. The prompt
+   alone adapts the policy at test time (no gradient updates). Prompt trajectories are chosen
+   by return (paper Eq. 3, ``top_return``), uniformly (``random``; the paper's Fig. 15 found it
+   better) or — to reproduce the reference code's ``sorted_inds[-0]`` defect — the lowest-return
+   trajectory (``lowest_return``). Prompts come from the training set or from another dataset
+   (``prompt_dataset``, e.g. expert / medium / random prompts for the Fig. 8 study).
+2. **InnerLSTM state extraction** (ViT-style): each state is split into N fixed-size sub-blocks
+   (image frames into P×P patches), each sub-block is linearly embedded, the sequence of
+   sub-blocks runs through an LSTM, and the last step's output is the state's feature. Applied to
+   the prompt's and the main sequence's states ("global", the paper's choice, Fig. 5) or to the
+   prompt's only ("local").
+
+Switches keep the reference code's choices measurable: ``extractor_variant="reference"`` is one
+patch per state + [CLS; patch] → LayerNorm → bidirectional LSTM → Linear(2C → C), keeping the
+CLS position; ``prompt_selection="lowest_return"``; ``use_prompt=False`` and
+``extractor="none"`` are the paper's ablations (no prompt / no feature extraction).
+
+Deviation kept on purpose: the embedding LayerNorm covers prompt and main tokens alike (the
+reference code normalises main tokens only); the reference code's seed is never used — ours is.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from pldt_bench.algos.base import Agent, Policy, TaskInfo, seeded, to_tensor
+from pldt_bench.algos.sequence import SequencePolicy, adamw, gradient_step
+from pldt_bench.algos.transformer import (
+    CausalTransformer,
+    StepEmbedder,
+    action_head,
+    action_loss,
+    attention_mask,
+    interleave,
+)
+from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.data.samplers import PromptBatch, PromptSampler, SegmentBatch, SegmentSampler
+from pldt_bench.errors import BenchError
+
+SELECTIONS = ("top_return", "random", "lowest_return")
+
+
+@dataclass(frozen=True)
+class PLDTConfig:
+    """PLDT hyperparameters; defaults are the seed paper's Table 3 (MuJoCo / Adroit)."""
+
+    context: int = 20
+    """K: steps in the main sequence (Table 3: 20; Table 4: 50 Pong, 30 other games)."""
+    prompt_length: int = 5
+    """K′: steps of the trajectory prompt (Tables 3 and 4: 5)."""
+    n_layer: int = 3
+    """Transformer blocks (the reference code: 3)."""
+    n_head: int = 1
+    """Attention heads (Tables 3 and 4: 1)."""
+    n_embd: int = 128
+    """Embedding width (Table 3: 128; Table 4: 64)."""
+    dropout: float = 0.1
+    """Dropout (Tables 3 and 4: 0.1)."""
+    activation: str = "relu"
+    """MLP activation (the reference code's GPT-2 config: relu)."""
+    lr: float = 1e-4
+    """AdamW learning rate (Table 3: 1e-4; Table 4: 6e-4)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay (Tables 3 and 4: 1e-4)."""
+    warmup_steps: int = 10_000
+    """Linear learning-rate warm-up (the reference code: 10k steps)."""
+    grad_clip: float = 0.25
+    """Gradient-norm clip (the reference code: 0.25)."""
+    batch_size: int = 64
+    """Segments per update (Table 3: 64; the reference code used 16)."""
+    use_prompt: bool = True
+    """False: the paper's no-prompt ablation (Fig. 11)."""
+    extractor: str = "lstm"
+    """'lstm' (InnerLSTM) or 'none' (a linear state embedding: the no-extraction ablation, Fig. 12)."""
+    extractor_scope: str = "global"
+    """'global': prompt and main states (the paper's method); 'local': prompt states only (Fig. 5)."""
+    extractor_variant: str = "paper"
+    """'paper': N sub-blocks → LSTM → last step; 'reference': one patch, [CLS] → BiLSTM → CLS."""
+    patch_size: int = 0
+    """Sub-block size P (vector states: P numbers; frames: P×P pixels); 0 = automatic
+    (vector: ceil(obs_dim / 4), i.e. 4 sub-blocks; frames: 12 → 7×7 patches of 84×84)."""
+    lstm_layers: int = 1
+    """LSTM layers of the extractor (Tables 3 and 4: 'inner blocks 1')."""
+    prompt_selection: str = "top_return"
+    """'top_return' (Eq. 3), 'random' (Fig. 15) or 'lowest_return' (the reference code's defect)."""
+    prompt_top_k: int = 5
+    """How many highest-return trajectories 'top_return' draws training prompts from."""
+    prompt_window: str = "last"
+    """Which K′ steps of the prompt trajectory: 'last' (before its final step) or 'random'."""
+    prompt_dataset: str = ""
+    """Dataset id to draw prompts from ('' = the training set), e.g. 'hopper-expert-v0'."""
+    prompt_return: str = "rtg"
+    """What the prompt's R̂′ tokens carry: 'rtg' (Prompt-DT, the reference code) or 'reward' (r′)."""
+
+    def __post_init__(self) -> None:
+        for name, allowed in (
+            ("extractor", ("lstm", "none")), ("extractor_scope", ("global", "local")),
+            ("extractor_variant", ("paper", "reference")), ("prompt_selection", SELECTIONS),
+            ("prompt_window", ("last", "random")), ("prompt_return", ("rtg", "reward")),
+        ):  # fmt: skip
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.context < 1 or self.prompt_length < 1:
+            raise ValueError("context (K) and prompt_length (K′) must be >= 1")
+
+
+# ---------------------------------------------------------------------------- the extractor
+class InnerLSTM(nn.Module):
+    """State → feature (C) by an LSTM over the state's sub-blocks (see the module docstring)."""
+
+    def __init__(self, obs_shape: tuple[int, ...], cfg: PLDTConfig) -> None:
+        super().__init__()
+        C = cfg.n_embd
+        self.images, self.variant = len(obs_shape) == 3, cfg.extractor_variant
+        if self.variant == "reference":
+            # YTL7/PLDT: Conv1d(1, C, kernel=state_dim, stride=state_dim) == one linear patch.
+            self.patch_size = int(np.prod(obs_shape))
+            self.n_patches, patch_dim = 1, self.patch_size
+        elif self.images:
+            c, h, w = obs_shape
+            p = cfg.patch_size or 12
+            if h % p or w % p:
+                raise BenchError(f"patch_size {p} must divide the {h}×{w} frames (try 12 or 7)")
+            self.patch_size, self.n_patches, patch_dim = p, (h // p) * (w // p), c * p * p
+        else:
+            dim = obs_shape[0]
+            p = cfg.patch_size or math.ceil(dim / 4)
+            self.patch_size, self.n_patches, patch_dim = p, math.ceil(dim / p), p
+            self.pad = self.n_patches * p - dim  # zeros appended so the state splits evenly
+        self.patch = nn.Linear(patch_dim, C)
+        if self.variant == "reference":
+            self.cls = nn.Parameter(torch.zeros(1, 1, C))
+            self.norm = nn.LayerNorm(C)
+            self.lstm = nn.LSTM(C, C, cfg.lstm_layers, batch_first=True, bidirectional=True)
+            self.out = nn.Linear(2 * C, C)
+        else:
+            self.lstm = nn.LSTM(C, C, cfg.lstm_layers, batch_first=True)
+
+    def split(self, states: torch.Tensor) -> torch.Tensor:
+        """(N, *obs) → (N, n_patches, patch_dim) sub-blocks."""
+        n = states.shape[0]
+        if self.variant == "reference":
+            return states.reshape(n, 1, -1).float() / (255.0 if self.images else 1.0)
+        if self.images:
+            p = self.patch_size
+            x = states.float() / 255.0  # (N, c, H, W)
+            x = x.unfold(2, p, p).unfold(3, p, p)  # (N, c, H/p, W/p, p, p)
+            return x.permute(0, 2, 3, 1, 4, 5).reshape(n, self.n_patches, -1)
+        x = nn.functional.pad(states, (0, self.pad)) if self.pad else states
+        return x.reshape(n, self.n_patches, self.patch_size)
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        """(B, K, *obs) → (B, K, C)."""
+        B, K = states.shape[:2]
+        x = self.patch(self.split(states.reshape(B * K, *states.shape[2:])))  # (BK, N, C)
+        if self.variant == "reference":
+            x = self.norm(torch.cat([self.cls.expand(B * K, -1, -1), x], dim=1))
+            feature = self.out(self.lstm(x)[0][:, 0])  # the CLS position
+        else:
+            feature = self.lstm(x)[0][:, -1]  # the last sub-block's output
+        return feature.view(B, K, -1)
+
+
+# ---------------------------------------------------------------------------- the network
+class PLDTNet(nn.Module):
+    """[prompt (R̂′, s′, a′) × K′ ; main (R̂, s, a) × K] → transformer → action from main s_t."""
+
+    def __init__(self, task: TaskInfo, cfg: PLDTConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        lstm = cfg.extractor == "lstm"
+        self.extractor = InnerLSTM(task.obs_shape, cfg) if lstm else None
+        main_own = not lstm or cfg.extractor_scope == "local"
+        args = (task.obs_shape, task.action_dim, task.discrete, task.max_episode_steps, cfg.n_embd)
+        self.embed = StepEmbedder(*args, own_state_encoder=main_own)
+        # The prompt has its own R / a / t embeddings (reference code: prompt_embed_*).
+        self.prompt_embed = (
+            StepEmbedder(*args, own_state_encoder=not lstm) if cfg.use_prompt else None
+        )
+        self.embed_ln = nn.LayerNorm(cfg.n_embd)
+        self.transformer = CausalTransformer(
+            cfg.n_layer, cfg.n_head, cfg.n_embd, cfg.dropout, cfg.activation
+        )
+        self.head = action_head(cfg.n_embd, task.action_dim, task.discrete)
+
+    def forward(
+        self,
+        states: torch.Tensor,  # (B, K, *obs)
+        actions: torch.Tensor,  # (B, K, act) or (B, K)
+        returns_to_go: torch.Tensor,  # (B, K)
+        timesteps: torch.Tensor,  # (B, K)
+        mask: torch.Tensor,  # (B, K) bool
+        prompt: PromptBatch | None = None,  # tensors, K′ steps; required when use_prompt
+    ) -> torch.Tensor:
+        cfg = self.cfg
+        main_feat = None
+        if self.extractor is not None and cfg.extractor_scope == "global":
+            main_feat = self.extractor(states)
+        r, s, a = self.embed(returns_to_go, None if main_feat is not None else states, actions,
+                             timesteps, state_emb=main_feat)  # fmt: skip
+        tokens, full_mask = interleave(r, s, a), mask
+        if self.prompt_embed is not None:
+            if prompt is None:
+                raise BenchError("this PLDT uses prompts (use_prompt = true) but none was given")
+            p_feat = self.extractor(prompt.observations) if self.extractor is not None else None
+            p_ret = prompt.returns_to_go if cfg.prompt_return == "rtg" else prompt.rewards
+            pr, ps, pa = self.prompt_embed(
+                p_ret, None if p_feat is not None else prompt.observations, prompt.actions,
+                prompt.timesteps, state_emb=p_feat,
+            )  # fmt: skip
+            tokens = torch.cat([interleave(pr, ps, pa), tokens], dim=1)  # (B, 3K′ + 3K, C)
+            full_mask = torch.cat([prompt.mask, mask], dim=1)
+        h = self.transformer(self.embed_ln(tokens), attention_mask(full_mask, 3))
+        main = h[:, -3 * states.shape[1] :]  # the main sequence's tokens
+        return self.head(main[:, 1::3])  # outputs at the s_t tokens → (B, K, act)
+
+
+# ---------------------------------------------------------------------------- batches
+@dataclass(frozen=True)
+class PromptedBatch:
+    """A segment batch and, row for row, the prompt of its task."""
+
+    segments: SegmentBatch
+    prompts: PromptBatch | None
+
+    def to_torch(self, device: Any = "cpu") -> PromptedBatch:
+        p = None if self.prompts is None else self.prompts.to_torch(device)
+        return PromptedBatch(self.segments.to_torch(device), p)
+
+
+def _task_keys(episodes: EpisodeSet) -> np.ndarray | None:
+    """Per-step task labels of a multi-task set (Cheetah-dir's 'direction' extra), or None."""
+    for name in ("task", "direction"):
+        if name in episodes.extras:
+            return np.asarray(episodes.extras[name]).reshape(episodes.n_steps)
+    return None
+
+
+def _split_by_task(episodes: EpisodeSet) -> dict[str, EpisodeSet] | EpisodeSet:
+    keys = _task_keys(episodes)
+    if keys is None:
+        return episodes
+    first = keys[episodes.offsets[:-1]]  # one label per episode (its first step's)
+    return {str(k): episodes.select(np.flatnonzero(first == k)) for k in np.unique(first)}
+
+
+class PromptedSampler:
+    """K-step segments plus, per row, a K′-step prompt of the same task (multi-task aware)."""
+
+    def __init__(
+        self, segments: SegmentSampler, prompts: PromptSampler | None, keys: np.ndarray | None
+    ) -> None:
+        self.segments, self.prompts, self.keys = segments, prompts, keys
+
+    def sample(self, batch_size: int) -> PromptedBatch:
+        seg = self.segments.sample(batch_size)
+        if self.prompts is None:
+            return PromptedBatch(seg, None)
+        if self.keys is None or self.prompts.tasks == [None]:
+            return PromptedBatch(seg, self.prompts.sample(batch_size))
+        # Multi-task: each row's prompt comes from its own task (the segment's last real step).
+        row_task = self.keys[seg.indices[:, -1]].astype(str)  # left padding: last is real
+        parts: dict[str, Any] = {}
+        for key in np.unique(row_task):
+            rows = np.flatnonzero(row_task == key)
+            parts[key] = (rows, self.prompts.sample(rows.size, task=key))
+        out = {}
+        for f in fields(PromptBatch):
+            first = next(iter(parts.values()))[1]
+            arr = np.empty(
+                (batch_size, *getattr(first, f.name).shape[1:]), getattr(first, f.name).dtype
+            )
+            for rows, pb in parts.values():
+                arr[rows] = getattr(pb, f.name)
+            out[f.name] = arr
+        return PromptedBatch(seg, PromptBatch(**out))
+
+
+# ---------------------------------------------------------------------------- the agent
+class PLDT(Agent):
+    """Prompt Decision Transformer with InnerLSTM state extraction."""
+
+    name = "pldt"
+    Config = PLDTConfig
+    batch_kind = "segments"
+    supports_discrete = True
+
+    def __init__(self, task: TaskInfo, config: PLDTConfig, seed: int, device: str = "cpu") -> None:
+        super().__init__(task, config, seed, device)
+        with seeded(seed):
+            self.net = PLDTNet(task, config).to(self.device)
+        self.opt = adamw([self.net], config.lr, config.weight_decay)
+        # Evaluation prompts (one per task key), fixed when the sampler is built and saved with
+        # the weights, so a checkpoint evaluates the same without its dataset.
+        self.eval_prompts: dict[str, PromptBatch] = {}
+
+    def modules(self) -> dict[str, nn.Module]:
+        return {"net": self.net}
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"opt": self.opt}
+
+    def make_sampler(self, episodes: EpisodeSet, rng: np.random.Generator) -> PromptedSampler:
+        cfg, t = self.config, self.task
+        segments = SegmentSampler(
+            episodes, cfg.context, t.rtg_scale, rng, obs_mean=t.obs_mean, obs_std=t.obs_std,
+            max_ep_len=t.max_episode_steps,
+        )  # fmt: skip
+        if not cfg.use_prompt:
+            return PromptedSampler(segments, None, None)
+        source = episodes
+        if cfg.prompt_dataset:
+            from pldt_bench.data.cache import load_dataset
+
+            source = load_dataset(cfg.prompt_dataset)
+        prompts = PromptSampler(
+            _split_by_task(source), t.rtg_scale, rng, K=cfg.prompt_length,
+            selection=cfg.prompt_selection, top_k=cfg.prompt_top_k, window=cfg.prompt_window,
+            obs_mean=t.obs_mean, obs_std=t.obs_std, max_ep_len=t.max_episode_steps,
+        )  # fmt: skip
+        eval_rng = np.random.default_rng(self.seed + 1)  # a fixed draw for 'random' selection
+        self.eval_prompts = {
+            "default" if task is None else str(task): prompts.fixed(1, task=task, rng=eval_rng)
+            for task in prompts.tasks
+        }
+        return PromptedSampler(segments, prompts, _task_keys(episodes))
+
+    def update(self, batch: PromptedBatch, step: int) -> dict[str, float]:
+        b = batch.to_torch(self.device)
+        s = b.segments
+        pred = self.net(s.observations, s.actions, s.returns_to_go, s.timesteps, s.mask, b.prompts)
+        loss = action_loss(pred, s.actions, s.mask, self.task.discrete)
+        return gradient_step(loss, self.net, self.opt, self.config.grad_clip)
+
+    def policy(self, task: Any = None, **context: Any) -> Policy:
+        """Batched policy; ``task`` picks the prompt of a multi-task set (Cheetah-dir direction)."""
+        self.net.eval()
+        prompt = None
+        if self.config.use_prompt:
+            if not self.eval_prompts:
+                raise BenchError("PLDT has no evaluation prompt yet: train it or load a checkpoint")
+            key = "default" if task is None else str(float(task) if _is_number(task) else task)
+            if key not in self.eval_prompts:
+                raise BenchError(
+                    f"no prompt for task {key!r}; this agent has {sorted(self.eval_prompts)}"
+                )
+            prompt = self.eval_prompts[key].to_torch(self.device)
+        net = self.net
+
+        def forward(states, actions, rtg, timesteps, mask):  # type: ignore[no-untyped-def]
+            n = states.shape[0]
+            p = None if prompt is None else PromptBatch(
+                **{f.name: getattr(prompt, f.name).expand(n, *getattr(prompt, f.name).shape[1:])
+                   for f in fields(PromptBatch)}
+            )  # fmt: skip
+            return net(states, actions, rtg, timesteps, mask, p)
+
+        return SequencePolicy(forward, self.task, self.config.context, self.device)
+
+    # The evaluation prompts travel with the weights ("prompt.<task>.<field>" entries).
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        out = super().state_dict()
+        for key, batch in self.eval_prompts.items():
+            for f in fields(PromptBatch):
+                out[f"prompt.{key}.{f.name}"] = to_tensor(
+                    getattr(batch, f.name), torch.device("cpu")
+                )
+        return out
+
+    def load_state_dict(self, state: Any) -> None:
+        super().load_state_dict(state)
+        prompts: dict[str, dict[str, np.ndarray]] = {}
+        for k, v in state.items():
+            if k.startswith("prompt."):
+                _, key, name = k.split(".", 2)
+                prompts.setdefault(key, {})[name] = v.numpy()
+        self.eval_prompts = {key: PromptBatch(**vals) for key, vals in prompts.items()}
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float | np.floating | np.integer) and not isinstance(x, bool)

@@ -1,0 +1,267 @@
+"""The one small causal transformer that DT, PLDT and GDT share, with their token embedders.
+
+nanoGPT-style (Karpathy, ``model.py``): pre-LayerNorm GPT-2 blocks, fused QKV projection,
+``F.scaled_dot_product_attention``. The three sequence agents differ only in
+
+- the tokens they feed (``interleave`` lays out (R̂_1, s_1, a_1, …, R̂_K, s_K, a_K)),
+- the state embedder (linear / DT's Atari CNN / PLDT's InnerLSTM, in pldt.py),
+- an optional relation-aware attention bias (GDT: edge / no-edge embeddings, Cai & Lam 2020),
+- the action head.
+
+Conventions pinned by tests/test_transformer.py: token order R̂, s, a within a step; one
+timestep embedding per step added to all three of its tokens (DT, not a per-token position
+embedding); padding on the left, masked out of attention (a padded query attends to itself
+only, so no row is empty); timestep base 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU}
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention; with ``n_relations`` > 0 it is relation-aware.
+
+    Relation-aware (Cai & Lam, AAAI 2020, as GDT uses it): each ordered pair of tokens (i, j)
+    has a relation r_ij ∈ {0, …, n_relations-1} with a learned embedding e_r added to both the
+    query and the key side: score_ij = ((x_i + e_ij) W_q) · ((x_j + e_ij) W_k) / √d, while the
+    values come from the nodes alone (x_j W_v). With few relation types the extra terms are a
+    cheap additive bias (no (T, T, C) tensor): q_i·k'_r + q'_r·k_j + q'_r·k'_r gathered by r_ij.
+    """
+
+    def __init__(self, n_embd: int, n_head: int, dropout: float, n_relations: int = 0) -> None:
+        super().__init__()
+        if n_embd % n_head:
+            raise ValueError(f"n_embd ({n_embd}) must be divisible by n_head ({n_head})")
+        self.n_head, self.dropout = n_head, dropout
+        self.qkv = nn.Linear(n_embd, 3 * n_embd)
+        self.proj = nn.Linear(n_embd, n_embd)
+        self.resid_drop = nn.Dropout(dropout)
+        self.relation = nn.Embedding(n_relations, n_embd) if n_relations else None
+
+    def _relation_bias(
+        self, q: torch.Tensor, k: torch.Tensor, relations: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, H, T, T) additive score bias from relation embeddings (see class docstring)."""
+        assert self.relation is not None
+        B, H, T, D = q.shape
+        n_embd = H * D
+        w_q, w_k = self.qkv.weight[:n_embd], self.qkv.weight[n_embd : 2 * n_embd]
+        rq = (self.relation.weight @ w_q.T).view(-1, H, D).transpose(0, 1)  # (H, R, D)
+        rk = (self.relation.weight @ w_k.T).view(-1, H, D).transpose(0, 1)  # (H, R, D)
+        q_rk = q @ rk.transpose(-1, -2)  # (B, H, T, R): query i against relation keys
+        rq_k = (rq @ k.transpose(-1, -2)).transpose(-1, -2)  # (B, H, T_j, R)
+        rq_rk = (rq * rk).sum(-1)  # (H, R)
+        rel = relations.expand(T, T)  # (T_i, T_j) relation of pair (i, j)
+        idx_i = rel.unsqueeze(0).unsqueeze(0).expand(B, H, T, T)
+        bias = q_rk.gather(-1, idx_i)  # [b, h, i, j] = q_i · rk[r_ij]
+        bias = bias + rq_k.gather(-1, idx_i.transpose(-1, -2)).transpose(-1, -2)
+        bias = bias + rq_rk[:, rel]  # (H, T, T) broadcast over B
+        return bias / math.sqrt(D)
+
+    def forward(
+        self, x: torch.Tensor, allowed: torch.Tensor, relations: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """x (B, T, C); allowed (B or 1, 1, T, T) bool, True where query i may attend key j."""
+        B, T, C = x.shape
+        q, k, v = self.qkv(x).split(C, dim=2)
+        q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))
+        if self.relation is not None and relations is not None:
+            mask = self._relation_bias(q, k, relations).masked_fill(~allowed, float("-inf"))
+        else:
+            mask = allowed
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+        )  # (B, H, T, D)
+        y = y.transpose(1, 2).contiguous().view(B, T, C)
+        return self.resid_drop(self.proj(y))
+
+
+class Block(nn.Module):
+    """GPT-2 block: x + attn(ln(x)); x + mlp(ln(x))."""
+
+    def __init__(
+        self, n_embd: int, n_head: int, dropout: float, activation: str, n_relations: int
+    ) -> None:
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(n_embd)
+        self.attn = SelfAttention(n_embd, n_head, dropout, n_relations)
+        self.ln_2 = nn.LayerNorm(n_embd)
+        self.mlp = nn.Sequential(
+            nn.Linear(n_embd, 4 * n_embd),
+            ACTIVATIONS[activation](),
+            nn.Linear(4 * n_embd, n_embd),
+            nn.Dropout(dropout),
+        )
+
+    def forward(
+        self, x: torch.Tensor, allowed: torch.Tensor, relations: torch.Tensor | None
+    ) -> torch.Tensor:
+        x = x + self.attn(self.ln_1(x), allowed, relations)
+        return x + self.mlp(self.ln_2(x))
+
+
+class CausalTransformer(nn.Module):
+    """A stack of blocks over already-embedded tokens (no position embedding of its own:
+    DT-style models add timestep embeddings in their embedders)."""
+
+    def __init__(
+        self,
+        n_layer: int,
+        n_head: int,
+        n_embd: int,
+        dropout: float,
+        activation: str = "relu",
+        n_relations: int = 0,
+    ) -> None:
+        super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+        self.drop = nn.Dropout(dropout)
+        self.blocks = nn.ModuleList(
+            Block(n_embd, n_head, dropout, activation, n_relations) for _ in range(n_layer)
+        )
+        self.ln_f = nn.LayerNorm(n_embd)
+        self.apply(init_weights)
+        # GPT-2's scaled init of the residual projections (nanoGPT).
+        for name, p in self.named_parameters():
+            if name.endswith("proj.weight") or name.endswith("mlp.2.weight"):
+                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * n_layer))
+
+    def forward(
+        self, x: torch.Tensor, allowed: torch.Tensor, relations: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        x = self.drop(x)
+        for block in self.blocks:
+            x = block(x, allowed, relations)
+        return self.ln_f(x)
+
+
+def init_weights(module: nn.Module) -> None:
+    """GPT-2 initialisation (DT's code inherits it from HuggingFace's GPT2Model)."""
+    if isinstance(module, nn.Linear):
+        nn.init.normal_(module.weight, mean=0.0, std=0.02)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.Embedding):
+        nn.init.normal_(module.weight, mean=0.0, std=0.02)
+    elif isinstance(module, nn.LayerNorm):
+        nn.init.ones_(module.weight)
+        nn.init.zeros_(module.bias)
+
+
+# ------------------------------------------------------------------------ token layout
+def interleave(*streams: torch.Tensor) -> torch.Tensor:
+    """(B, K, C) × m → (B, m·K, C) ordered stream_0[0], stream_1[0], …, stream_0[1], …"""
+    B, K, C = streams[0].shape
+    return torch.stack(streams, dim=2).reshape(B, len(streams) * K, C)
+
+
+def attention_mask(mask: torch.Tensor, n_streams: int) -> torch.Tensor:
+    """(B, T) → (B, 1, T, T) bool: causal, no attention to padding, every query sees itself.
+
+    ``mask`` (B, K) marks real steps; each step contributes ``n_streams`` tokens (T = m·K)."""
+    key = mask.repeat_interleave(n_streams, dim=1) if n_streams > 1 else mask  # (B, T)
+    T = key.shape[1]
+    causal = torch.ones(T, T, dtype=torch.bool, device=mask.device).tril()
+    allowed = causal & key[:, None, :]  # (B, T, T)
+    allowed = allowed | torch.eye(T, dtype=torch.bool, device=mask.device)  # padded rows: self
+    return allowed.unsqueeze(1)
+
+
+# ------------------------------------------------------------------------ embedders
+class AtariEncoder(nn.Module):
+    """DT's Atari state encoder (Nature-DQN CNN → n_embd, tanh): (N, 4, 84, 84) uint8 → (N, C)."""
+
+    def __init__(self, in_channels: int, n_embd: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(in_channels, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Flatten(), nn.Linear(3136, n_embd), nn.Tanh(),
+        )  # fmt: skip
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.net(frames.float() / 255.0)
+
+
+def state_encoder(obs_shape: tuple[int, ...], n_embd: int) -> nn.Module:
+    """Linear for vector states (DT MuJoCo), the CNN for stacked frames (DT Atari)."""
+    if len(obs_shape) == 3:
+        return AtariEncoder(obs_shape[0], n_embd)
+    return nn.Linear(obs_shape[0], n_embd)
+
+
+class StepEmbedder(nn.Module):
+    """Embeds (R̂, s, a) of K steps into 3K tokens, each plus its step's timestep embedding.
+
+    ``states`` may be embedded by an external encoder (PLDT's InnerLSTM): pass its (B, K, C)
+    output as ``state_emb``; otherwise this module's own ``state`` encoder is used."""
+
+    def __init__(
+        self,
+        obs_shape: tuple[int, ...],
+        action_dim: int,
+        discrete: bool,
+        max_timestep: int,
+        n_embd: int,
+        own_state_encoder: bool = True,
+    ) -> None:
+        super().__init__()
+        self.discrete = discrete
+        self.state = state_encoder(obs_shape, n_embd) if own_state_encoder else None
+        self.ret = nn.Linear(1, n_embd)
+        # DT Atari: nn.Embedding + tanh for actions; MuJoCo: a linear layer.
+        self.action = (
+            nn.Sequential(nn.Embedding(action_dim, n_embd), nn.Tanh())
+            if discrete
+            else nn.Linear(action_dim, n_embd)
+        )
+        self.timestep = nn.Embedding(max_timestep, n_embd)
+
+    def embed_states(self, states: torch.Tensor) -> torch.Tensor:
+        """(B, K, *obs) → (B, K, C) with this module's own encoder."""
+        assert self.state is not None
+        B, K = states.shape[:2]
+        return self.state(states.reshape(B * K, *states.shape[2:])).view(B, K, -1)
+
+    def forward(
+        self,
+        returns_to_go: torch.Tensor,  # (B, K)
+        states: torch.Tensor | None,  # (B, K, *obs) or None when state_emb is given
+        actions: torch.Tensor,  # (B, K, act_dim) float or (B, K) int64
+        timesteps: torch.Tensor,  # (B, K) int64
+        state_emb: torch.Tensor | None = None,  # (B, K, C)
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Returns the (R̂, s, a) token embeddings, each (B, K, C), timestep added."""
+        t = self.timestep(timesteps)
+        s = state_emb if state_emb is not None else self.embed_states(states)  # type: ignore[arg-type]
+        r = self.ret(returns_to_go.unsqueeze(-1))
+        a = self.action(actions.long() if self.discrete else actions)
+        return r + t, s + t, a + t
+
+
+def action_head(n_embd_in: int, action_dim: int, discrete: bool) -> nn.Module:
+    """Linear → tanh for continuous actions in [-1, 1] (DT), plain logits for discrete."""
+    if discrete:
+        return nn.Linear(n_embd_in, action_dim)
+    return nn.Sequential(nn.Linear(n_embd_in, action_dim), nn.Tanh())
+
+
+def action_loss(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, discrete: bool
+) -> torch.Tensor:
+    """MSE on real steps (continuous) or cross-entropy (discrete, DT Atari); padding ignored.
+
+    pred (B, K, act_dim) actions or logits; target (B, K, act_dim) or (B, K); mask (B, K)."""
+    m = mask.reshape(-1)
+    if discrete:
+        return F.cross_entropy(pred.reshape(-1, pred.shape[-1])[m], target.reshape(-1).long()[m])
+    return F.mse_loss(pred.reshape(-1, pred.shape[-1])[m], target.reshape(-1, target.shape[-1])[m])
