@@ -23,7 +23,9 @@ from pldt_bench.algos.transformer import (
     action_head,
     action_loss,
     attention_mask,
+    autocast,
     interleave,
+    token_rows,
 )
 
 
@@ -53,6 +55,8 @@ class DTConfig:
     """Gradient-norm clip (DT: 0.25)."""
     batch_size: int = 64
     """Segments per update."""
+    precision: str = "fp32"
+    """'fp32', or 'bf16' to autocast matmuls to bfloat16 on the CPU (faster, slightly noisier)."""
 
 
 class DTNet(nn.Module):
@@ -79,8 +83,9 @@ class DTNet(nn.Module):
     ) -> torch.Tensor:
         r, s, a = self.embed(returns_to_go, states, actions, timesteps)
         x = self.embed_ln(interleave(r, s, a))  # (B, 3K, C)
-        h = self.transformer(x, attention_mask(mask, 3))
-        return self.head(h[:, 1::3])  # outputs at the s_t tokens → (B, K, act_dim)
+        rows = token_rows(states.shape[1], offset=1, device=x.device)  # the s_t tokens
+        h = self.transformer(x, attention_mask(mask, 3), out_rows=rows)  # (B, K, C)
+        return self.head(h)  # (B, K, act_dim)
 
 
 class DT(Agent):
@@ -105,8 +110,9 @@ class DT(Agent):
 
     def update(self, batch: Any, step: int) -> dict[str, float]:
         b = batch.to_torch(self.device)
-        pred = self.net(b.observations, b.actions, b.returns_to_go, b.timesteps, b.mask)
-        loss = action_loss(pred, b.actions, b.mask, self.task.discrete)
+        with autocast(self.config.precision):
+            pred = self.net(b.observations, b.actions, b.returns_to_go, b.timesteps, b.mask)
+        loss = action_loss(pred.float(), b.actions, b.mask, self.task.discrete)
         return gradient_step(loss, self.net, self.opt, self.config.grad_clip)
 
     def policy(self, **context: Any) -> Policy:

@@ -30,7 +30,9 @@ from pldt_bench.algos.transformer import (
     action_head,
     action_loss,
     attention_mask,
+    autocast,
     interleave,
+    token_rows,
 )
 
 R, S, A = 0, 1, 2  # token offsets within a step
@@ -78,6 +80,8 @@ class GDTConfig:
     """Gradient-norm clip."""
     batch_size: int = 64
     """Segments per update."""
+    precision: str = "fp32"
+    """'fp32', or 'bf16' to autocast matmuls to bfloat16 on the CPU."""
 
 
 class GDTNet(nn.Module):
@@ -106,8 +110,9 @@ class GDTNet(nn.Module):
         K = states.shape[1]
         r, s, a = self.embed(returns_to_go, states, actions, timesteps)
         x = self.embed_ln(interleave(r, s, a))  # (B, 3K, C)
-        h = self.transformer(x, attention_mask(mask, 3), self.relations[: 3 * K, : 3 * K])
-        return self.head(torch.cat([h[:, S::3], h[:, R::3]], dim=-1))  # (B, K, act)
+        rows = torch.cat([token_rows(K, S, device=x.device), token_rows(K, R, device=x.device)])
+        h = self.transformer(x, attention_mask(mask, 3), self.relations[: 3 * K, : 3 * K], rows)
+        return self.head(torch.cat([h[:, :K], h[:, K:]], dim=-1))  # [s_t ; R̂_t] → (B, K, act)
 
 
 class GDT(Agent):
@@ -132,8 +137,9 @@ class GDT(Agent):
 
     def update(self, batch: Any, step: int) -> dict[str, float]:
         b = batch.to_torch(self.device)
-        pred = self.net(b.observations, b.actions, b.returns_to_go, b.timesteps, b.mask)
-        loss = action_loss(pred, b.actions, b.mask, self.task.discrete)
+        with autocast(self.config.precision):
+            pred = self.net(b.observations, b.actions, b.returns_to_go, b.timesteps, b.mask)
+        loss = action_loss(pred.float(), b.actions, b.mask, self.task.discrete)
         return gradient_step(loss, self.net, self.opt, self.config.grad_clip)
 
     def policy(self, **context: Any) -> Policy:

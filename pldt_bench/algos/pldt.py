@@ -45,7 +45,9 @@ from pldt_bench.algos.transformer import (
     action_head,
     action_loss,
     attention_mask,
+    autocast,
     interleave,
+    token_rows,
 )
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.data.samplers import PromptBatch, PromptSampler, SegmentBatch, SegmentSampler
@@ -105,6 +107,8 @@ class PLDTConfig:
     """Dataset id to draw prompts from ('' = the training set), e.g. 'hopper-expert-v0'."""
     prompt_return: str = "rtg"
     """What the prompt's R̂′ tokens carry: 'rtg' (Prompt-DT, the reference code) or 'reward' (r′)."""
+    precision: str = "fp32"
+    """'fp32', or 'bf16' to autocast matmuls to bfloat16 on the CPU."""
 
     def __post_init__(self) -> None:
         for name, allowed in (
@@ -224,9 +228,10 @@ class PLDTNet(nn.Module):
             )  # fmt: skip
             tokens = torch.cat([interleave(pr, ps, pa), tokens], dim=1)  # (B, 3K′ + 3K, C)
             full_mask = torch.cat([prompt.mask, mask], dim=1)
-        h = self.transformer(self.embed_ln(tokens), attention_mask(full_mask, 3))
-        main = h[:, -3 * states.shape[1] :]  # the main sequence's tokens
-        return self.head(main[:, 1::3])  # outputs at the s_t tokens → (B, K, act)
+        K = states.shape[1]
+        rows = token_rows(K, offset=1, start=tokens.shape[1] - 3 * K, device=tokens.device)
+        h = self.transformer(self.embed_ln(tokens), attention_mask(full_mask, 3), out_rows=rows)
+        return self.head(h)  # outputs at the main s_t tokens → (B, K, act)
 
 
 # ---------------------------------------------------------------------------- batches
@@ -342,8 +347,11 @@ class PLDT(Agent):
     def update(self, batch: PromptedBatch, step: int) -> dict[str, float]:
         b = batch.to_torch(self.device)
         s = b.segments
-        pred = self.net(s.observations, s.actions, s.returns_to_go, s.timesteps, s.mask, b.prompts)
-        loss = action_loss(pred, s.actions, s.mask, self.task.discrete)
+        with autocast(self.config.precision):
+            pred = self.net(
+                s.observations, s.actions, s.returns_to_go, s.timesteps, s.mask, b.prompts
+            )
+        loss = action_loss(pred.float(), s.actions, s.mask, self.task.discrete)
         return gradient_step(loss, self.net, self.opt, self.config.grad_clip)
 
     def policy(self, task: Any = None, **context: Any) -> Policy:

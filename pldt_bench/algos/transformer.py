@@ -66,9 +66,16 @@ class SelfAttention(nn.Module):
         return bias / math.sqrt(D)
 
     def forward(
-        self, x: torch.Tensor, allowed: torch.Tensor, relations: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        allowed: torch.Tensor,
+        relations: torch.Tensor | None = None,
+        rows: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """x (B, T, C); allowed (B or 1, 1, T, T) bool, True where query i may attend key j."""
+        """x (B, T, C); allowed (B or 1, 1, T, T) bool, True where query i may attend key j.
+
+        ``rows`` (Tq,) selects the queries to compute (all T when None): the output is
+        (B, Tq, C). Keys and values always span all T tokens."""
         B, T, C = x.shape
         q, k, v = self.qkv(x).split(C, dim=2)
         q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))
@@ -76,10 +83,12 @@ class SelfAttention(nn.Module):
             mask = self._relation_bias(q, k, relations).masked_fill(~allowed, float("-inf"))
         else:
             mask = allowed
+        if rows is not None:
+            q, mask = q[:, :, rows], mask[:, :, rows]
         y = F.scaled_dot_product_attention(
             q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
-        )  # (B, H, T, D)
-        y = y.transpose(1, 2).contiguous().view(B, T, C)
+        )  # (B, H, Tq, D)
+        y = y.transpose(1, 2).reshape(B, q.shape[2], C)
         return self.resid_drop(self.proj(y))
 
 
@@ -101,9 +110,15 @@ class Block(nn.Module):
         )
 
     def forward(
-        self, x: torch.Tensor, allowed: torch.Tensor, relations: torch.Tensor | None
+        self,
+        x: torch.Tensor,
+        allowed: torch.Tensor,
+        relations: torch.Tensor | None,
+        rows: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        x = x + self.attn(self.ln_1(x), allowed, relations)
+        """(B, T, C) → (B, T, C), or (B, Tq, C) for the query ``rows`` only."""
+        h = self.attn(self.ln_1(x), allowed, relations, rows)
+        x = (x if rows is None else x[:, rows]) + h
         return x + self.mlp(self.ln_2(x))
 
 
@@ -135,11 +150,21 @@ class CausalTransformer(nn.Module):
                 nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * n_layer))
 
     def forward(
-        self, x: torch.Tensor, allowed: torch.Tensor, relations: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        allowed: torch.Tensor,
+        relations: torch.Tensor | None = None,
+        out_rows: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        """Tokens (B, T, C) → outputs (B, T, C), or (B, len(out_rows), C) at ``out_rows`` only.
+
+        Only some tokens' outputs feed a head (DT: the state tokens), so the last block computes
+        its queries, projection and MLP for those rows alone — the same numbers for those rows,
+        about a third of the last block's work."""
         x = self.drop(x)
-        for block in self.blocks:
-            x = block(x, allowed, relations)
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            x = block(x, allowed, relations, out_rows if i == last else None)
         return self.ln_f(x)
 
 
@@ -246,6 +271,22 @@ class StepEmbedder(nn.Module):
         r = self.ret(returns_to_go.unsqueeze(-1))
         a = self.action(actions.long() if self.discrete else actions)
         return r + t, s + t, a + t
+
+
+def token_rows(
+    n_steps: int, offset: int, start: int = 0, device: torch.device | None = None
+) -> torch.Tensor:
+    """Indices of one token kind (``offset`` 0 = R̂, 1 = s, 2 = a) of n_steps steps whose tokens
+    begin at ``start`` (e.g. after a prompt): start + offset, start + offset + 3, …"""
+    return torch.arange(start + offset, start + 3 * n_steps, 3, device=device)
+
+
+def autocast(precision: str) -> torch.autocast:
+    """CPU autocast: 'bf16' runs matmuls in bfloat16 (fast on CPUs with AVX-512 BF16 / AMX);
+    'fp32' changes nothing."""
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 def action_head(n_embd_in: int, action_dim: int, discrete: bool) -> nn.Module:
