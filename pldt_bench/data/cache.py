@@ -1,0 +1,517 @@
+"""The local dataset cache: build on first use, never silently rebuild, open fast.
+
+Layout, under ``$PLDT_BENCH_HOME/datasets`` (:func:`cache_root`)::
+
+    <dataset id>/
+        episodes.npz        the EpisodeSet, uncompressed (compressed for image data), with its
+                            checksum and provenance in the header: what load_dataset opens
+        data/               generated datasets only: the same data as a Minari dataset
+            metadata.json   (Minari's fields, reference scores, and our provenance under
+            main_data.hdf5   'pldt_bench'), so `MINARI_DATASETS_PATH=<cache root>` makes
+                             `minari.load_dataset("<dataset id>")` work
+
+Why two files for generated data: Minari's HDF5 layout opens every episode's datasets one by
+one (measured ~0.3-1 ms per episode here, see datasets/README.md), so a million short-episode
+steps would take tens of seconds to open; ``episodes.npz`` opens in a fraction of a second
+whatever the episode count. The Minari copy is the interchange format and the source of truth:
+a missing ``episodes.npz`` is re-derived from it (that is not a rebuild), and
+:func:`verify` checks that the two agree. Data imported from elsewhere (Minari, D4RL,
+DQN-replay) is stored as ``episodes.npz`` only: the user already holds the original.
+
+Every build writes into a hidden temporary folder next to the final one and renames it into
+place when complete, so an interrupted build leaves nothing at the final path. Nothing here
+downloads anything.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import json
+import os
+import secrets
+import shutil
+import subprocess
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+
+from pldt_bench.catalog import TaskSpec, get_task, registry
+from pldt_bench.data import minari_io, sources
+from pldt_bench.data.cards import DatasetSpec, dataset_registry
+from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.errors import DataError, UnknownIdError
+from pldt_bench.paths import home
+
+CACHE_FORMAT = 1
+EPISODES_FILE = "episodes.npz"
+MINARI_DIR = "data"
+# Recorded with every cached dataset, under the import names generate.versions() uses.
+_VERSION_PACKAGES = (
+    "numpy", "gymnasium", "gymnasium_robotics", "mujoco", "minari", "h5py", "ale_py", "torch",
+    "stable_baselines3",
+)  # fmt: skip
+
+
+# ---------------------------------------------------------------------------- ids and paths
+def cache_root() -> Path:
+    """Folder holding one sub-folder per built dataset (a Minari store for the generated ones)."""
+    return home() / "datasets"
+
+
+def dataset_dir(dataset_id: str) -> Path:
+    """Where dataset `dataset_id` lives in the cache (whether built or not)."""
+    return cache_root() / dataset_id
+
+
+def is_built(dataset_id: str) -> bool:
+    """True when the cache holds the dataset (its episodes file or its Minari copy)."""
+    d = dataset_dir(dataset_id)
+    return (d / EPISODES_FILE).is_file() or (d / MINARI_DIR / minari_io.METADATA_FILE).is_file()
+
+
+def resolve(task_or_dataset_id: str) -> tuple[DatasetSpec, TaskSpec | None]:
+    """The card of a dataset id, or of a task id's dataset (with the task)."""
+    cards = dataset_registry()
+    if task_or_dataset_id in cards:
+        return cards[task_or_dataset_id], None
+    tasks = registry()
+    if task_or_dataset_id in tasks:
+        task = tasks[task_or_dataset_id]
+        return cards[task.dataset_id], task
+    env = task_or_dataset_id.split("-")[0]
+    qualities = sorted(
+        {t.quality for t in tasks if t.variant is None and t.id.startswith(env + "-")}
+    )
+    hint = f"known qualities for {env!r}: {', '.join(qualities)}; " if qualities else ""
+    raise UnknownIdError(
+        "task or dataset",
+        task_or_dataset_id,
+        [*cards.cards, *tasks.tasks],
+        hint=f"({hint}`pldt-bench datasets list` lists them)",
+    )
+
+
+# ---------------------------------------------------------------------------- public API
+def load_dataset(
+    task_or_dataset_id: str, *, build: bool = True, progress: bool = True
+) -> EpisodeSet:
+    """The EpisodeSet of a task (its dataset, reward transform applied) or of a dataset id.
+
+    A dataset missing from the cache is built first (``build=True``) or reported with the
+    command that builds it. A dataset already in the cache is never rebuilt. Loading by task id
+    also checks the data against the task's spaces and applies the task's reward transform
+    (``delayed``: DT's delayed-reward setting)."""
+    spec, task = resolve(task_or_dataset_id)
+    ep = _open(spec, progress=progress)
+    if ep is None:
+        if not build:
+            raise DataError(
+                f"dataset {spec.id!r} is not in the cache ({dataset_dir(spec.id)}); run "
+                f"`pldt-bench datasets build {spec.id}`"
+            )
+        ep = build_dataset(spec.id, progress=progress)
+    if task is not None:
+        ep.check_spaces(*task_spaces(task))
+        if task.reward_transform is not None:
+            ep = _reward_transform(task.reward_transform)(ep)
+    return ep
+
+
+def build_dataset(
+    task_or_dataset_id: str, force: bool = False, *, progress: bool = True
+) -> EpisodeSet:
+    """Build a dataset into the cache (no-op when present, unless `force`) and return it.
+
+    Generated datasets run their recipe (``pldt_bench.data.generate``); 'minari' cards read the
+    user's Minari store or D4RL file; 'd4rl_hdf5' and 'dqn_replay' cards read the files they
+    name. Never downloads."""
+    spec, _ = resolve(task_or_dataset_id)
+    if not force:
+        ep = _open(spec, progress=progress)
+        if ep is not None:
+            return ep
+    task = get_task(spec.task)
+    if spec.source == "generated":
+        ep, origin = _generate(spec, task, progress), "card"
+    elif spec.source == "minari":
+        ep, origin = _read_user_minari(spec, task, progress), "card"
+    elif spec.source == "d4rl_hdf5":
+        ep = sources.read_d4rl_hdf5(_d4rl_path(spec), append_goal=_goal_task(task))
+        origin = "card"
+    else:  # dqn_replay
+        folder = spec.params.get("path") or os.environ.get("PLDT_BENCH_DQN_REPLAY")
+        if not folder:
+            raise DataError(
+                f"dataset {spec.id!r} reads a DQN-replay folder: set params.path in its card "
+                "or PLDT_BENCH_DQN_REPLAY to the game's folder"
+            )
+        ep = sources.read_dqn_replay(folder, n_steps=spec.n_steps, seed=spec.seed,
+                                     progress=progress)  # fmt: skip
+        origin = "card"
+    return _install(spec, task, ep, origin=origin, force=force, progress=progress)
+
+
+def import_dataset(
+    task_or_dataset_id: str,
+    *,
+    d4rl: str | Path | None = None,
+    minari: str | Path | None = None,
+    dqn_replay: str | Path | None = None,
+    n_steps: int | None = None,
+    seed: int | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> EpisodeSet:
+    """Point a task at data the user already has: convert it into the cache under the task's
+    dataset id, checked against the task's spaces, with its origin recorded.
+
+    Exactly one of `d4rl` (an hdf5 file), `minari` (a Minari id in the local store, or a
+    folder) or `dqn_replay` (a game's folder; sampled with DT's protocol, `n_steps` and `seed`
+    defaulting to the card's) is given."""
+    given = [(k, v) for k, v in (("d4rl", d4rl), ("minari", minari),
+                                 ("dqn_replay", dqn_replay)) if v is not None]  # fmt: skip
+    if len(given) != 1:
+        raise DataError(
+            "give exactly one of --from-d4rl FILE, --from-minari ID_OR_DIR, --from-dqn-replay DIR"
+        )
+    spec, _ = resolve(task_or_dataset_id)
+    task = get_task(spec.task)
+    if is_built(spec.id) and not force:
+        raise DataError(
+            f"dataset {spec.id!r} is already in the cache ({dataset_dir(spec.id)}); add --force "
+            "to replace it"
+        )
+    kind, where = given[0]
+    if kind == "d4rl":
+        ep = sources.read_d4rl_hdf5(where, append_goal=_goal_task(task))
+    elif kind == "minari":
+        ep = sources.read_minari(where, progress=progress)
+    else:
+        ep = sources.read_dqn_replay(
+            where,
+            n_steps=spec.n_steps if n_steps is None else n_steps,
+            seed=spec.seed if seed is None else seed,
+            progress=progress,
+        )
+    return _install(spec, task, ep, origin=f"import:{kind}", force=force, progress=progress)
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    """What :func:`verify` checked and found (it raises DataError on any mismatch)."""
+
+    dataset_id: str
+    """The dataset checked."""
+    checksum: str
+    """EpisodeSet checksum of the cached data."""
+    pinned: str | None
+    """Checksum the card pins (None: not yet pinned)."""
+    origin: str
+    """'card' (made from the card) or 'import:<kind>' (converted from the user's files)."""
+    minari_checked: bool
+    """True when the Minari copy was read back and matched episodes.npz."""
+    n_steps: int
+    """Transitions in the dataset."""
+    n_episodes: int
+    """Episodes in the dataset."""
+
+
+def verify(task_or_dataset_id: str, *, progress: bool = False) -> VerifyReport:
+    """Re-read a cached dataset and check it against itself, its Minari copy and its card."""
+    spec, _ = resolve(task_or_dataset_id)
+    d = dataset_dir(spec.id)
+    if not is_built(spec.id):
+        raise DataError(
+            f"dataset {spec.id!r} is not in the cache ({d}); run `pldt-bench datasets build "
+            f"{spec.id}`"
+        )
+    npz, minari_data = d / EPISODES_FILE, d / MINARI_DIR
+    ep = EpisodeSet.load_npz(npz) if npz.is_file() else None  # checks the stored checksum
+    minari_ok = False
+    if (minari_data / minari_io.METADATA_FILE).is_file():
+        m = minari_io.read_minari_data(minari_data, progress=progress)
+        stored = minari_io.read_metadata(minari_data).get(minari_io.METADATA_KEY, {})
+        if m.checksum() != stored.get("checksum"):
+            raise DataError(
+                f"{minari_data}: the Minari data does not match the checksum it was written with "
+                f"(file corrupt or edited); rebuild with `pldt-bench datasets build {spec.id} "
+                "--force`"
+            )
+        if ep is not None and m.checksum() != ep.checksum():
+            raise DataError(
+                f"{d}: the Minari copy and {EPISODES_FILE} hold different data; rebuild with "
+                f"`pldt-bench datasets build {spec.id} --force`"
+            )
+        ep, minari_ok = ep or m, True
+    assert ep is not None
+    checksum = ep.checksum()
+    origin = str(ep.metadata.get("origin", "card"))
+    _check_pinned(spec, checksum, origin)
+    return VerifyReport(spec.id, checksum, spec.checksum, origin, minari_ok, ep.n_steps,
+                        ep.n_episodes)  # fmt: skip
+
+
+def entry_info(dataset_id: str) -> dict[str, Any] | None:
+    """Header of a cached dataset (checksum, metadata, sizes on disk) without reading arrays."""
+    d = dataset_dir(dataset_id)
+    npz = d / EPISODES_FILE
+    info: dict[str, Any] | None = None
+    if npz.is_file():
+        try:
+            with np.load(npz, allow_pickle=False) as z:
+                header = json.loads(bytes(z["header"]).decode())
+        except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
+            raise DataError(
+                f"{npz} is truncated or corrupt ({exc}); delete it and rebuild"
+            ) from None
+        info = {"checksum": header.get("checksum"), "metadata": header.get("metadata", {})}
+    elif (d / MINARI_DIR / minari_io.METADATA_FILE).is_file():
+        ours = minari_io.read_metadata(d / MINARI_DIR).get(minari_io.METADATA_KEY, {})
+        info = {"checksum": ours.get("checksum"), "metadata": ours.get("metadata", {})}
+    if info is not None:
+        info["bytes"] = sum(p.stat().st_size for p in d.rglob("*") if p.is_file())
+        info["has_minari"] = (d / MINARI_DIR).is_dir()
+        info["path"] = str(d)
+    return info
+
+
+# ---------------------------------------------------------------------------- internals
+def _open(spec: DatasetSpec, *, progress: bool) -> EpisodeSet | None:
+    """The cached dataset, or None when absent; re-derives episodes.npz from the Minari copy."""
+    d = dataset_dir(spec.id)
+    npz = d / EPISODES_FILE
+    if npz.is_file():
+        ep = EpisodeSet.load_npz(npz)
+    elif (d / MINARI_DIR / minari_io.METADATA_FILE).is_file():
+        ep = minari_io.read_minari_data(d / MINARI_DIR, progress=progress)
+        ep.save_npz(npz, compress=_compress(ep))  # atomic (temp file + rename)
+    else:
+        return None
+    # load_npz has verified the data against the checksum stored beside it.
+    checksum = ep.metadata.get("checksum") or ep.checksum()
+    _check_pinned(spec, str(checksum), str(ep.metadata.get("origin", "card")))
+    return ep
+
+
+def _check_pinned(spec: DatasetSpec, checksum: str, origin: str) -> None:
+    if spec.checksum and origin == "card" and checksum != spec.checksum:
+        raise DataError(
+            f"cached dataset {spec.id!r} has checksum {checksum} but its card "
+            f"({spec.card_file}) pins {spec.checksum}; rebuild with `pldt-bench datasets build "
+            f"{spec.id} --force`, or update the card if the recipe changed on purpose"
+        )
+
+
+def _compress(ep: EpisodeSet) -> bool:
+    # Frames compress ~10x and are read rarely; vectors barely compress and are read often.
+    return ep.observations.dtype == np.uint8
+
+
+def _goal_task(task: TaskSpec) -> bool:
+    """Goal-reaching tasks whose observation carries the goal (Maze2D's flatten_goal)."""
+    return any(w.name == "flatten_goal" for w in task.wrappers)
+
+
+def _generate(spec: DatasetSpec, task: TaskSpec, progress: bool) -> EpisodeSet:
+    from pldt_bench.data.generate import generate
+
+    return generate(spec, task, progress=progress)
+
+
+def _reward_transform(name: str) -> Callable[[EpisodeSet], EpisodeSet]:
+    if name == "delayed":
+        from pldt_bench.data.transforms import delayed_rewards
+
+        return delayed_rewards
+    raise DataError(f"unknown reward transform {name!r}; the data layer knows 'delayed'")
+
+
+@cache
+def _spaces_of(task_id: str) -> tuple[Any, Any]:
+    from pldt_bench.environments import make_task_env
+
+    try:
+        env = make_task_env(task_id)
+    except Exception as exc:  # any failure to build the env is reported the same way
+        raise DataError(
+            f"cannot make the environment of task {task_id!r} to check its data ({exc})"
+        ) from None
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+def task_spaces(task: TaskSpec) -> tuple[Any, Any]:
+    """(observation space, action space) of a task's evaluation environment (made once)."""
+    return _spaces_of(task.id)
+
+
+def _d4rl_path(spec: DatasetSpec) -> Path:
+    assert spec.d4rl_file is not None
+    path = Path(spec.d4rl_file).expanduser()
+    return path if path.is_absolute() else sources.d4rl_dir() / path
+
+
+def _read_user_minari(spec: DatasetSpec, task: TaskSpec, progress: bool) -> EpisodeSet:
+    """A 'minari' card: the Minari store first, then D4RL's file; never a download."""
+    assert spec.minari_id is not None
+    if sources.find_minari(spec.minari_id) is not None:
+        return sources.read_minari(spec.minari_id, progress=progress)
+    if spec.d4rl_file is not None and _d4rl_path(spec).is_file():
+        return sources.read_d4rl_hdf5(_d4rl_path(spec), append_goal=_goal_task(task))
+    alt = f" or D4RL's {spec.d4rl_file} to {_d4rl_path(spec)}" if spec.d4rl_file else ""
+    raise DataError(
+        f"dataset {spec.id!r} holds human data that cannot be generated here: put the Minari "
+        f"dataset {spec.minari_id!r} at {sources.minari_root() / spec.minari_id}{alt} "
+        "(`minari download` / D4RL on a machine with internet); pldt-bench never downloads"
+    )
+
+
+def _normalise(ep: EpisodeSet) -> EpisodeSet:
+    """The stored form every reader gives back, so that a Minari copy reads back with the same
+    checksum: float data as float32 (EpisodeSet's dtype for vectors), and an episode with
+    neither flag marked truncated (it ended because collection stopped)."""
+    changes: dict[str, Any] = {}
+    for name in ("observations", "final_observations", "actions", "rewards"):
+        arr = getattr(ep, name)
+        if arr.dtype == np.float64:
+            changes[name] = arr.astype(np.float32)
+    neither = ~(ep.terminated | ep.truncated)
+    if neither.any():
+        changes["truncated"] = ep.truncated | neither
+    return dataclasses.replace(ep, **changes) if changes else ep
+
+
+def _git_revision() -> str | None:
+    """HEAD of the checkout the package runs from, "-dirty" if modified (None when installed)."""
+    repo = Path(__file__).resolve().parents[2]
+    if not (repo / ".git").exists():
+        return None
+    try:
+        rev = subprocess.run(
+            ["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
+            timeout=10, check=True,
+        ).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(
+            ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=10, check=True,
+        ).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev + ("-dirty" if dirty else "")
+
+
+def _versions() -> dict[str, str]:
+    from pldt_bench import __version__
+
+    out = {"pldt_bench": __version__}
+    for name in _VERSION_PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def _provenance(spec: DatasetSpec, task: TaskSpec, ep: EpisodeSet, origin: str) -> dict[str, Any]:
+    card = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)}
+    return minari_io._json_safe(
+        {
+            **dict(ep.metadata),
+            "dataset_id": spec.id,
+            "task": task.id,
+            "origin": origin,
+            "checksum": ep.checksum(),
+            "n_steps": ep.n_steps,
+            "n_episodes": ep.n_episodes,
+            "card": card,
+            "versions": {**_versions(), **dict(ep.metadata.get("versions", {}))},
+            "git_revision": _git_revision(),
+            "cache_format": CACHE_FORMAT,
+        }
+    )
+
+
+def _sweep_stale(root: Path, dataset_id: str) -> None:
+    """Remove temporary build folders of `dataset_id` left by processes that died."""
+    for tmp in root.glob(f".tmp-{dataset_id}-*"):
+        try:
+            pid = int(tmp.name[len(f".tmp-{dataset_id}-") :].split("-")[0])
+            os.kill(pid, 0)  # raises when no such process
+        except ProcessLookupError:
+            shutil.rmtree(tmp, ignore_errors=True)
+        except (ValueError, PermissionError):
+            continue
+
+
+def _install(
+    spec: DatasetSpec,
+    task: TaskSpec,
+    ep: EpisodeSet,
+    *,
+    origin: str,
+    force: bool,
+    progress: bool,
+) -> EpisodeSet:
+    """Check `ep`, write it (and for generated data its Minari copy) into a temporary folder,
+    and rename that into place."""
+    ep = _normalise(ep)
+    obs_space, act_space = task_spaces(task)
+    try:
+        ep.check_spaces(obs_space, act_space)
+    except DataError as exc:
+        raise DataError(f"dataset {spec.id!r} does not fit task {task.id!r}: {exc}") from None
+    if origin == "card":
+        _check_pinned(spec, ep.checksum(), origin)
+    ep = dataclasses.replace(ep, metadata=MappingProxyType(_provenance(spec, task, ep, origin)))
+    root = cache_root()
+    root.mkdir(parents=True, exist_ok=True)
+    _sweep_stale(root, spec.id)
+    tmp = root / f".tmp-{spec.id}-{os.getpid()}-{secrets.token_hex(4)}"
+    tmp.mkdir()
+    final = dataset_dir(spec.id)
+    try:
+        staged = tmp / spec.id
+        if origin == "card" and spec.generated:
+            ref = task.reference
+            minari_io.write_minari(
+                ep, spec.id, tmp, observation_space=obs_space, action_space=act_space,
+                ref_min_score=ref.min if ref.ready else None,
+                ref_max_score=ref.max if ref.ready else None,
+                description=spec.description,
+                algorithm_name=f"pldt-bench {spec.recipe}: {', '.join(spec.policies) or '-'}",
+                code_permalink=ep.metadata.get("git_revision") or "",
+            )  # fmt: skip
+        staged.mkdir(exist_ok=True)
+        ep.save_npz(staged / EPISODES_FILE, compress=_compress(ep))
+        if final.exists():
+            if not force:  # another process finished the same build first: keep theirs
+                return _open(spec, progress=progress) or ep
+            os.replace(final, tmp / "replaced")
+        os.replace(staged, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return ep
+
+
+__all__ = [
+    "CACHE_FORMAT",
+    "VerifyReport",
+    "build_dataset",
+    "cache_root",
+    "dataset_dir",
+    "entry_info",
+    "import_dataset",
+    "is_built",
+    "load_dataset",
+    "resolve",
+    "task_spaces",
+    "verify",
+]

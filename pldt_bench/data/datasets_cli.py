@@ -1,0 +1,198 @@
+"""`pldt-bench datasets …`: list, show, build, verify and import datasets.
+
+Thin on purpose: every command parses its arguments and calls :mod:`pldt_bench.data.cache`.
+:func:`register` adds the ``datasets`` command to the top-level parser; each sub-command sets
+``func`` (``func(args) -> int`` exit code). Errors are :class:`~pldt_bench.errors.BenchError`
+s, printed as one line by the top-level CLI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from pldt_bench.data import cache, sources
+from pldt_bench.data.cards import DatasetSpec, dataset_registry
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``datasets`` with ``list``, ``show ID``, ``build ID``, ``verify ID``, ``import ID``."""
+    p = subparsers.add_parser(
+        "datasets",
+        help="list, show, build, verify and import offline datasets",
+        description="Offline datasets: the cards in datasets/*.toml and the local cache "
+        "($PLDT_BENCH_HOME/datasets). Nothing is ever downloaded.",
+    )
+    sub = p.add_subparsers(dest="datasets_command", metavar="COMMAND", required=True)
+
+    q = sub.add_parser("list", help="every dataset card and whether it is in the cache")
+    q.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    q.set_defaults(func=_list)
+
+    q = sub.add_parser("show", help="one card, and the cached data's provenance if built")
+    q.add_argument("id", metavar="ID", help="dataset id (hopper-medium-v0) or task id")
+    q.add_argument("--json", action="store_true", help="print JSON instead of text")
+    q.set_defaults(func=_show)
+
+    q = sub.add_parser(
+        "build",
+        help="build a dataset into the cache (no-op when present)",
+        description="Generate a dataset from its card (or read the user's files a card names) "
+        "into the cache. A dataset already in the cache is left alone unless --force.",
+    )
+    q.add_argument("id", metavar="ID", help="dataset id or task id")
+    q.add_argument("--force", action="store_true", help="rebuild even when it is in the cache")
+    q.add_argument("--quiet", action="store_true", help="no progress bars")
+    q.set_defaults(func=_build)
+
+    q = sub.add_parser(
+        "verify",
+        help="re-read a cached dataset and check its checksums",
+        description="Check the cached data against the checksum stored with it, its Minari "
+        "copy and the checksum its card pins.",
+    )
+    q.add_argument("id", metavar="ID", help="dataset id or task id")
+    q.add_argument("--json", action="store_true", help="print JSON instead of text")
+    q.set_defaults(func=_verify)
+
+    q = sub.add_parser(
+        "import",
+        help="point a task at data you already have (D4RL, Minari, DQN-replay)",
+        description="Convert a D4RL hdf5 file, a Minari dataset or a DQN-replay folder into the "
+        "cache under a task's dataset id, checked against the task's spaces. The origin is "
+        "recorded and shown by `datasets show`.",
+    )
+    q.add_argument("id", metavar="ID", help="dataset id or task id (hopper-medium)")
+    src = q.add_mutually_exclusive_group(required=True)
+    src.add_argument("--from-d4rl", metavar="FILE", help="a D4RL hdf5 file")
+    src.add_argument(
+        "--from-minari", metavar="ID_OR_DIR",
+        help="a Minari id in $MINARI_DATASETS_PATH (mujoco/hopper/medium-v0) or a dataset folder",
+    )  # fmt: skip
+    src.add_argument(
+        "--from-dqn-replay", metavar="DIR",
+        help="a DQN-replay game folder (<Game>/1/replay_logs), sampled with DT's 1%% protocol",
+    )  # fmt: skip
+    q.add_argument("--n-steps", type=int, help="DQN-replay: transitions to sample (card's)")
+    q.add_argument("--seed", type=int, help="DQN-replay: sampling seed (card's)")
+    q.add_argument("--force", action="store_true", help="replace a dataset already in the cache")
+    q.add_argument("--quiet", action="store_true", help="no progress bars")
+    q.set_defaults(func=_import)
+
+
+# ---------------------------------------------------------------------------- commands
+def _status(spec: DatasetSpec) -> tuple[str, dict[str, Any] | None]:
+    info = cache.entry_info(spec.id)
+    if info is None:
+        if spec.generated:
+            return "not built", None
+        if spec.minari_id and sources.find_minari(spec.minari_id) is not None:
+            return "not built (found in the Minari store)", None
+        return "needs files (see `datasets show`)", None
+    origin = str(info["metadata"].get("origin", "card"))
+    return ("built" if origin == "card" else f"imported ({origin.split(':', 1)[-1]})"), info
+
+
+def _card_dict(spec: DatasetSpec) -> dict[str, Any]:
+    return {
+        "id": spec.id, "task": spec.task, "source": spec.source, "recipe": spec.recipe,
+        "policies": list(spec.policies), "components": list(spec.components),
+        "n_steps": spec.n_steps, "seed": spec.seed, "params": dict(spec.params),
+        "minari_id": spec.minari_id, "d4rl_file": spec.d4rl_file, "checksum": spec.checksum,
+        "description": spec.description, "differences": spec.differences,
+        "card_file": spec.card_file,
+    }  # fmt: skip
+
+
+def _list(args: argparse.Namespace) -> int:
+    rows = []
+    for spec in dataset_registry():
+        status, info = _status(spec)
+        rows.append({**_card_dict(spec), "status": status,
+                     "bytes": info["bytes"] if info else None})  # fmt: skip
+    if args.json:
+        json.dump(rows, sys.stdout, indent=1)
+        print()
+        return 0
+    width = max(len(r["id"]) for r in rows)
+    print(f"{'dataset':<{width}}  {'source':<22} {'steps':>9}  status")
+    for r in rows:
+        how = r["source"] if r["source"] != "generated" else f"generated/{r['recipe']}"
+        steps = f"{r['n_steps']:,}" if r["n_steps"] else "all"
+        size = f", {r['bytes'] / 2**20:.0f} MiB" if r["bytes"] else ""
+        print(f"{r['id']:<{width}}  {how:<22} {steps:>9}  {r['status']}{size}")
+    print(f"cache: {cache.cache_root()}")
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    spec, task = cache.resolve(args.id)
+    status, info = _status(spec)
+    out = {**_card_dict(spec), "status": status, "path": str(cache.dataset_dir(spec.id))}
+    if info is not None:
+        meta = info["metadata"]
+        out.update(
+            built_checksum=info["checksum"], bytes=info["bytes"], has_minari=info["has_minari"],
+            origin=meta.get("origin"), n_steps_built=meta.get("n_steps"),
+            n_episodes=meta.get("n_episodes"), provenance=meta,
+        )  # fmt: skip
+    if args.json:
+        json.dump(out, sys.stdout, indent=1, default=str)
+        print()
+        return 0
+    if task is not None and task.dataset_id == spec.id:
+        print(f"task {task.id} trains on:")
+    for key in ("id", "task", "source", "recipe", "policies", "components", "n_steps", "seed",
+                "params", "minari_id", "d4rl_file", "checksum", "description", "differences",
+                "card_file", "status", "path"):  # fmt: skip
+        value = out[key]
+        if key == "n_steps" and not value:
+            value = "all the source holds"
+        if value in (None, [], {}, "") or (key == "seed" and not spec.generated and not value):
+            continue
+        print(f"  {key:<12} {value}")
+    if info is not None:
+        print(f"  {'built':<12} {out['n_steps_built']:,} steps in {out['n_episodes']:,} episodes,"
+              f" {info['bytes'] / 2**20:.1f} MiB, origin {out['origin']}")  # fmt: skip
+        print(f"  {'checksum':<12} {info['checksum']}")
+        prov = out["provenance"]
+        for key in ("git_revision", "versions", "policies", "path"):
+            if prov.get(key):
+                print(f"  {key:<12} {prov[key]}")
+    return 0
+
+
+def _build(args: argparse.Namespace) -> int:
+    spec, _ = cache.resolve(args.id)
+    present = cache.is_built(spec.id)
+    ep = cache.build_dataset(spec.id, force=args.force, progress=not args.quiet)
+    verb = "already in the cache" if present and not args.force else "built"
+    print(f"{spec.id}: {verb}: {ep.n_steps:,} steps, {ep.n_episodes:,} episodes, "
+          f"{ep.metadata.get('checksum') or ep.checksum()}")  # fmt: skip
+    return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    report = cache.verify(args.id)
+    if args.json:
+        json.dump({**report.__dict__, "ok": True}, sys.stdout, indent=1)
+        print()
+        return 0
+    pinned = "matches the card" if report.pinned else "not pinned in the card yet"
+    minari = ", Minari copy matches" if report.minari_checked else ""
+    print(f"{report.dataset_id}: ok ({report.n_steps:,} steps, {report.n_episodes:,} episodes, "
+          f"{report.checksum}, {pinned}{minari})")  # fmt: skip
+    return 0
+
+
+def _import(args: argparse.Namespace) -> int:
+    ep = cache.import_dataset(
+        args.id, d4rl=args.from_d4rl, minari=args.from_minari, dqn_replay=args.from_dqn_replay,
+        n_steps=args.n_steps, seed=args.seed, force=args.force, progress=not args.quiet,
+    )  # fmt: skip
+    spec, _ = cache.resolve(args.id)
+    print(f"{spec.id}: imported {ep.n_steps:,} steps, {ep.n_episodes:,} episodes into "
+          f"{cache.dataset_dir(spec.id)} ({ep.metadata.get('checksum')})")  # fmt: skip
+    return 0

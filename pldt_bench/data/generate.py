@@ -1,0 +1,367 @@
+"""Generate a dataset from its card: the D4RL recipes, offline and seeded.
+
+:func:`generate` reads a :class:`~pldt_bench.data.cards.DatasetSpec` and dispatches on its
+``recipe``:
+
+- ``random``: uniform random actions, as D4RL's ``*-random`` (collect_data.py ``--random``).
+  Params: ``n_envs``, ``env_kwargs``.
+- ``policy``: one behaviour policy; by default sampling its Gaussian like D4RL's SAC data
+  (collect_data.py: ``distr.sample()``). Params: ``deterministic`` (False), ``noise_std``,
+  ``epsilon``, ``n_envs``, ``env_kwargs``.
+- ``replay``: the recorded replay buffer of the medium policy's training run, an EpisodeSet npz
+  at ``params["file"]`` (relative to the ``datasets/`` catalogue; default
+  ``replay/<dataset id>.npz``), taken as is — D4RL's medium-replay is that run's buffer.
+  ``n_steps`` is an upper bound. Params: ``file``.
+- ``mixture``: the ``components`` datasets concatenated in order (medium-expert = medium,
+  expert); their sizes must add up to ``n_steps``.
+- ``waypoint``: the Maze2D waypoint controller (:mod:`pldt_bench.data.maze`). Params:
+  ``noise_std`` (0.5), ``goal_radius`` (0.1), ``resample_goals`` (True), ``n_envs``.
+- ``dqn_mixture``: DQN-replay in miniature: each DQN snapshot in ``policies`` (training stages,
+  earliest first) collects an equal share ε-greedily; frames stored singly. Params: ``epsilon``
+  (0.01), ``n_envs``, ``env_kwargs``.
+
+A card file's ``[defaults]`` params reach all its cards, so a parameter that only another
+recipe uses is ignored; a name no recipe uses is refused (a typo).
+
+Every set gets the same provenance in ``metadata``: dataset and task ids, recipe, seed, params,
+policy names with the sha256 of their JSON file and of their weights, ``n_envs`` and package
+versions. Data of a delayed-reward task is generated on its dense parent's environment (the
+reward transform is the data layer's job, applied when the dataset is loaded).
+
+Atari frames: the ``atari_dt`` env returns stacks (4, 84, 84), oldest first, and pads the first
+stack of an episode with copies of the reset frame (``FrameStackObservation(padding_type="reset")``
+semantics). We store only the newest frame per step, ``(N, 84, 84)`` uint8 with
+``frame_stack = 4``; the samplers rebuild the stack by repeating the episode's first frame, which
+gives back exactly the env's observation (``tests/test_generate.py`` checks it). An env that
+pads otherwise is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from pldt_bench.data import collect as _collect
+from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.errors import DataError, UnknownIdError
+from pldt_bench.paths import catalog_dir
+
+if TYPE_CHECKING:
+    from pldt_bench.catalog import TaskSpec
+    from pldt_bench.data.cards import DatasetSpec
+
+# DQN-replay (Agarwal et al. 2020) was logged by Dopamine's DQN while it trained, acting
+# ε-greedily with DQNAgent.epsilon_train = 0.01 after the decay (google/dopamine
+# dopamine/agents/dqn/configs/dqn.gin). Our stages are snapshots, so the logging ε is that one.
+DQN_EPSILON = 0.01
+
+_PARAMS: Mapping[str, frozenset[str]] = MappingProxyType({
+    "random": frozenset({"n_envs", "env_kwargs"}),
+    "policy": frozenset({"deterministic", "noise_std", "epsilon", "n_envs", "env_kwargs"}),
+    "replay": frozenset({"file"}),
+    "mixture": frozenset(),
+    "waypoint": frozenset({"noise_std", "goal_radius", "resample_goals", "n_envs"}),
+    "dqn_mixture": frozenset({"epsilon", "n_envs", "env_kwargs"}),
+})  # fmt: skip
+# A card file's [defaults] params reach every card of the file, so a parameter another recipe
+# uses is ignored rather than refused; only names no recipe knows are (typos). dqn_replay_game
+# names the game for users who point a card at the real DQN-replay files.
+_KNOWN_PARAMS = frozenset().union(*_PARAMS.values(), {"dqn_replay_game"})
+RECIPES = tuple(_PARAMS)
+
+
+def generate(spec: DatasetSpec, task: TaskSpec, *, progress: bool = True) -> EpisodeSet:
+    """Build the dataset `spec` describes for `task` (see module docstring); same card, same
+    bytes."""
+    recipe = spec.recipe
+    if recipe is None:
+        raise DataError(
+            f"dataset {spec.id!r} comes from {spec.source!r} files, not a recipe; load it "
+            "through pldt_bench.data.cache instead of generating it"
+        )
+    if recipe not in _PARAMS:
+        raise UnknownIdError("recipe", recipe, RECIPES, hint=f"(dataset {spec.id!r}; fix its card)")
+    params = dict(spec.params or {})
+    unknown = sorted(set(params) - _KNOWN_PARAMS)
+    if unknown:
+        allowed = ", ".join(sorted(_PARAMS[recipe])) or "none"
+        raise DataError(
+            f"dataset {spec.id!r}: unknown parameter {unknown[0]!r} (recipe {recipe!r} uses: "
+            f"{allowed}); fix the card"
+        )
+    env_task = task
+    if task.parent is not None:  # a delayed variant: generate on the dense parent's env
+        from pldt_bench.catalog import get_task
+
+        env_task = get_task(task.parent)
+    ds, extra = _RECIPE_FNS[recipe](spec, env_task, params, progress)
+    # A replay file's own metadata goes under "source_metadata", not over ours.
+    collected = {} if recipe == "replay" else dict(ds.metadata)
+    meta = {
+        **collected,
+        "generator": "pldt_bench.data.generate",
+        "dataset_id": spec.id,
+        "task": task.id,
+        "env_id": env_task.env_id,
+        "recipe": recipe,
+        "seed": int(spec.seed),
+        "n_steps": ds.n_steps,
+        "params": _jsonable(params),
+        "params_used": sorted(set(params) & _PARAMS[recipe]),
+        "policies": [_policy_record(name) for name in spec.policies],
+        "n_envs": extra.pop("n_envs", ds.metadata.get("n_envs")),
+        "versions": versions(),
+        **extra,
+    }
+    return dataclasses.replace(ds, metadata=MappingProxyType(meta))
+
+
+# ---------------------------------------------------------------------------- recipes
+Recipe = Callable[[Any, Any, dict[str, Any], bool], tuple[EpisodeSet, dict[str, Any]]]
+
+
+def _random(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any:
+    _no_policies(spec)
+    fns = _collect.task_env_fns(task, _n_envs(params), **params.get("env_kwargs", {}))
+    ds = _collect.collect(fns, None, _n_steps(spec), spec.seed, progress=progress, desc=spec.id)
+    return ds, {}
+
+
+def _policy(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any:
+    from pldt_bench.data.policy import load_policy
+
+    if len(spec.policies) != 1:
+        raise DataError(
+            f"dataset {spec.id!r}: recipe 'policy' needs exactly one policy, got "
+            f"{len(spec.policies)}; list several datasets and a 'mixture' instead"
+        )
+    policy = load_policy(spec.policies[0])
+    # D4RL's medium/expert data sampled the SAC policy's action distribution.
+    deterministic = bool(params.get("deterministic", False))
+    noise_std = float(params.get("noise_std", 0.0))
+    epsilon = float(params.get("epsilon", 0.0))
+
+    def act(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return policy.act(
+            obs, rng, deterministic=deterministic, noise_std=noise_std, epsilon=epsilon
+        )
+
+    fns = _collect.task_env_fns(task, _n_envs(params), **params.get("env_kwargs", {}))
+    ds = _collect.collect(fns, act, _n_steps(spec), spec.seed, progress=progress, desc=spec.id)
+    acting = {"deterministic": deterministic, "noise_std": noise_std, "epsilon": epsilon}
+    return ds, {"acting": acting}
+
+
+def _replay(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any:
+    # The card names the policy whose training run recorded the buffer (provenance only).
+    file = str(params.get("file", f"replay/{spec.id}.npz"))
+    path = Path(catalog_dir("datasets")) / file  # an absolute `file` stays absolute
+    if not path.exists():
+        raise DataError(
+            f"dataset {spec.id!r}: replay buffer {path} is missing; export the zoo run's buffer "
+            "there (`pldt-bench zoo replay RUN --out PATH`) or point params.file at the file"
+        )
+    ds = EpisodeSet.load_npz(path)
+    n = spec.n_steps  # an upper bound: the run stopped when it reached medium return
+    if isinstance(n, int) and not isinstance(n, bool) and 0 < n < ds.n_steps:
+        raise DataError(
+            f"dataset {spec.id!r}: {path.name} holds {ds.n_steps} steps, more than the card's "
+            f"n_steps = {n}; raise n_steps in the card or check the file"
+        )
+    return ds, {
+        "file": file,
+        "file_sha256": _sha256(path),
+        "source_metadata": _jsonable(dict(ds.metadata)),
+        "n_envs": None,
+    }
+
+
+def _mixture(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any:
+    from pldt_bench.data.cache import load_dataset
+
+    if not spec.components:
+        raise DataError(f"dataset {spec.id!r}: recipe 'mixture' needs components; list them")
+    if spec.id in spec.components:
+        raise DataError(f"dataset {spec.id!r} lists itself as a component; fix the card")
+    parts = [load_dataset(cid) for cid in spec.components]
+    ds = EpisodeSet.concatenate(parts)
+    _check_size(spec, ds)
+    return ds, {
+        "components": [
+            {"id": cid, "checksum": p.checksum(), "n_steps": p.n_steps, "n_episodes": p.n_episodes}
+            for cid, p in zip(spec.components, parts, strict=True)
+        ],
+        "n_envs": None,
+    }
+
+
+def _waypoint(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any:
+    from pldt_bench.data import maze
+
+    _no_policies(spec)
+    ds = maze.collect_maze(
+        task,
+        _n_steps(spec),
+        spec.seed,
+        n_envs=_n_envs(params),
+        noise_std=float(params.get("noise_std", maze.ACTION_NOISE_STD)),
+        goal_radius=float(params.get("goal_radius", maze.GOAL_RADIUS)),
+        resample_goals=bool(params.get("resample_goals", True)),
+        progress=progress,
+        desc=spec.id,
+    )
+    return ds, {}
+
+
+def _dqn_mixture(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any:
+    from pldt_bench.data.policy import load_policy
+
+    if not spec.policies:
+        raise DataError(
+            f"dataset {spec.id!r}: recipe 'dqn_mixture' needs the DQN stage snapshots in "
+            "`policies`, earliest first"
+        )
+    epsilon = float(params.get("epsilon", DQN_EPSILON))
+    n_envs = _n_envs(params)
+    env_kwargs = params.get("env_kwargs", {})
+    stack = _check_frame_stack(task, env_kwargs)
+    n_steps = _n_steps(spec)
+    if n_steps < len(spec.policies):
+        raise DataError(f"dataset {spec.id!r}: n_steps must be at least one per policy")
+    shares = [n_steps // len(spec.policies)] * len(spec.policies)
+    for k in range(n_steps % len(spec.policies)):
+        shares[k] += 1
+    parts, stages = [], []
+    for k, (name, share) in enumerate(zip(spec.policies, shares, strict=True)):
+        policy = load_policy(name)
+
+        def act(obs: np.ndarray, rng: np.random.Generator, policy: Any = policy) -> np.ndarray:
+            return policy.act(obs, rng, epsilon=epsilon)
+
+        seed = int(spec.seed) + k * n_envs  # every env of every stage has its own reset seed
+        fns = _collect.task_env_fns(task, n_envs, **env_kwargs)
+        part = _collect.collect(
+            fns, act, share, seed, progress=progress, store_obs=_newest_frame,
+            frame_stack=stack, desc=f"{spec.id} [{name}]",
+        )  # fmt: skip
+        parts.append(part)
+        stages.append({"policy": name, "seed": seed, "n_steps": share,
+                       "n_episodes": part.n_episodes,
+                       "return_mean": float(part.returns.mean())})  # fmt: skip
+    ds = EpisodeSet.concatenate(parts)
+    return ds, {"epsilon": epsilon, "frame_stack": stack, "stages": stages, "n_envs": n_envs}
+
+
+_RECIPE_FNS: Mapping[str, Recipe] = MappingProxyType({
+    "random": _random, "policy": _policy, "replay": _replay, "mixture": _mixture,
+    "waypoint": _waypoint, "dqn_mixture": _dqn_mixture,
+})  # fmt: skip
+
+
+# ---------------------------------------------------------------------------- helpers
+def _newest_frame(obs: np.ndarray) -> np.ndarray:
+    # (n, stack, H, W) -> (n, H, W): the last frame is the newest (atari_dt, FrameStack).
+    return obs[:, -1]
+
+
+def _check_frame_stack(task: Any, env_kwargs: Mapping[str, Any]) -> int:
+    """The env's stack size, after checking its first stack repeats the reset frame (what the
+    samplers assume when they rebuild stacks from single frames)."""
+    env = _collect.make_env(task, **env_kwargs)
+    try:
+        shape = env.observation_space.shape
+        if shape is None or len(shape) != 3:
+            raise DataError(
+                f"task {task.id!r}: 'dqn_mixture' needs stacked frames (stack, H, W), got "
+                f"observations of shape {shape}"
+            )
+        obs, _ = env.reset(seed=0)
+        obs = np.asarray(obs)
+        if not all(np.array_equal(obs[j], obs[-1]) for j in range(len(obs))):
+            raise DataError(
+                f"task {task.id!r}: the env's first frame stack is not the reset frame repeated "
+                "(zero padding?); use FrameStackObservation(padding_type='reset') semantics"
+            )
+        return int(shape[0])
+    finally:
+        env.close()
+
+
+def _n_envs(params: Mapping[str, Any]) -> int:
+    n = params.get("n_envs", _collect.DEFAULT_N_ENVS)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise DataError(f"params.n_envs must be a positive integer, got {n!r}")
+    return n
+
+
+def _n_steps(spec: Any) -> int:
+    n = spec.n_steps
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise DataError(f"dataset {spec.id!r}: n_steps must be a positive integer, got {n!r}")
+    return n
+
+
+def _check_size(spec: Any, ds: EpisodeSet) -> None:
+    n = spec.n_steps
+    if isinstance(n, int) and not isinstance(n, bool) and n > 0 and n != ds.n_steps:
+        raise DataError(
+            f"dataset {spec.id!r}: the card says n_steps = {n} but its sources hold "
+            f"{ds.n_steps} steps; set n_steps = {ds.n_steps} in the card or fix the sources"
+        )
+
+
+def _no_policies(spec: Any) -> None:
+    if spec.policies:
+        raise DataError(
+            f"dataset {spec.id!r}: recipe {spec.recipe!r} uses no policy but the card lists "
+            f"{list(spec.policies)}; remove them or use recipe 'policy'"
+        )
+
+
+def _policy_record(name: str) -> dict[str, Any]:
+    """A policy's name, the sha256 of its JSON file and the weights' sha256 it records."""
+    from pldt_bench.data.policy import read_metadata, resolve_policy
+
+    path = resolve_policy(name)
+    return {
+        "name": name,
+        "json_sha256": _sha256(path),
+        "weights_sha256": read_metadata(path).get("weights", {}).get("sha256", ""),
+    }
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return "sha256:" + h.hexdigest()
+
+
+def versions() -> dict[str, str]:
+    """Package versions recorded with every generated dataset."""
+    from pldt_bench import __version__
+    from pldt_bench.data.policy import package_versions
+
+    return {"pldt_bench": __version__, **package_versions()}
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return x
+
+
+__all__ = ["DQN_EPSILON", "RECIPES", "generate", "versions"]

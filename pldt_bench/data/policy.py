@@ -1,0 +1,602 @@
+"""Behaviour policies: the small actor networks that generate every dataset offline.
+
+A behaviour policy is stored as two files side by side:
+
+- ``<name>.safetensors``: the weights (float32, or float16 to keep the repository small), and
+  the observation-normalisation statistics when the policy uses them. No pickle anywhere.
+- ``<name>.json``: everything needed to rebuild and trust the network — format version, kind,
+  spaces, architecture, how it was trained (algorithm, env, steps, seed, wall time, package
+  versions), how well it plays (return mean ± std over seeded episodes, normalised score) and
+  the sha256 of the weights file, checked on every load.
+
+Four kinds cover the zoo (``KINDS``):
+
+- ``squashed_gaussian``: SAC's actor (stable-baselines3 ``sac/policies.py``): MLP trunk, a mean
+  head and a log-std head (clamped to [-20, 2] as SB3 does), action = tanh(mean [+ std·ε]).
+  Deterministic acting gives SB3's ``predict(deterministic=True)``; sampling gives D4RL-style
+  stochastic SAC data.
+- ``deterministic``: TD3's actor: MLP, action = tanh(head); optional Gaussian noise.
+- ``q_mlp`` / ``q_cnn``: DQN Q-networks (MLP, or the Nature-DQN CNN on (4, 84, 84) uint8 frames,
+  divided by 255 inside), acting greedily or ε-greedily.
+
+Continuous actions live in [-1, 1] inside the network and are mapped to the action space's
+[low, high] as SB3's ``unscale_action`` does; ``noise_std`` is measured in that [-1, 1] space
+(as SB3's TD3 action noise is). All randomness comes from the ``np.random.Generator`` passed to
+:meth:`BehaviourPolicy.act` and is drawn with numpy, so a seed gives identical actions on any
+machine and any torch build.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from pldt_bench.errors import DataError, UnknownIdError
+from pldt_bench.paths import catalog_dir
+
+FORMAT = "pldt-bench-policy"
+FORMAT_VERSION = 1
+KINDS = ("squashed_gaussian", "deterministic", "q_mlp", "q_cnn")
+ACTIVATIONS: Mapping[str, type[nn.Module]] = MappingProxyType(
+    {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
+)
+# stable-baselines3 sac/policies.py: LOG_STD_MIN = -20, LOG_STD_MAX = 2.
+SB3_LOG_STD_BOUNDS = (-20.0, 2.0)
+_LIST_HINT = "`pldt-bench policies list` shows the shipped ones, or pass a path to a .json file"
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """The architecture and spaces of a behaviour policy (enough to rebuild the network)."""
+
+    kind: str
+    """One of KINDS."""
+    obs_shape: tuple[int, ...]
+    """Shape of one observation: (obs_dim,) for vectors, (4, 84, 84) for stacked Atari frames."""
+    n_actions: int
+    """Continuous: the action dimension. Discrete: the number of actions."""
+    hidden: tuple[int, ...] = (256, 256)
+    """MLP hidden sizes (for q_cnn: the fully connected layers after the CNN, SB3: (512,))."""
+    activation: str = "relu"
+    """Activation between layers, a key of ACTIVATIONS."""
+    action_low: tuple[float, ...] = ()
+    """Continuous only: the action space's lower bounds (per dimension)."""
+    action_high: tuple[float, ...] = ()
+    """Continuous only: the action space's upper bounds (per dimension)."""
+    obs_normalised: bool = False
+    """True when observations are standardised with stored mean/std before the network."""
+    obs_clip: float | None = None
+    """Clip standardised observations to [-clip, clip] (VecNormalize: 10); None = no clip."""
+    log_std_bounds: tuple[float, float] = SB3_LOG_STD_BOUNDS
+    """squashed_gaussian only: log-std clamp (SB3's values)."""
+
+    @property
+    def discrete(self) -> bool:
+        """True for the Q-network kinds (integer actions)."""
+        return self.kind in ("q_mlp", "q_cnn")
+
+    def validate(self) -> None:
+        """Raise DataError when the spec cannot describe a network."""
+        if self.kind not in KINDS:
+            raise DataError(
+                f"unknown policy kind {self.kind!r}; expected one of {', '.join(KINDS)}"
+            )
+        if self.activation not in ACTIVATIONS:
+            raise DataError(
+                f"unknown activation {self.activation!r}; expected one of {', '.join(ACTIVATIONS)}"
+            )
+        if self.n_actions <= 0 or not self.obs_shape or any(d <= 0 for d in self.obs_shape):
+            raise DataError(f"bad policy spaces: obs {self.obs_shape}, {self.n_actions} actions")
+        if self.kind == "q_cnn" and len(self.obs_shape) != 3:
+            raise DataError(f"q_cnn needs (C, H, W) observations, got {self.obs_shape}")
+        if self.kind != "q_cnn" and len(self.obs_shape) != 1:
+            raise DataError(f"{self.kind} needs flat (obs_dim,) observations, got {self.obs_shape}")
+        if not self.discrete and not (
+            len(self.action_low) == len(self.action_high) == self.n_actions
+        ):
+            raise DataError(
+                f"continuous policy needs {self.n_actions} action bounds, got "
+                f"{len(self.action_low)} low / {len(self.action_high)} high"
+            )
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """How a behaviour policy was trained (written into its JSON metadata)."""
+
+    algorithm: str
+    """Training algorithm ('SAC', 'TD3', 'DQN', or 'scripted')."""
+    env_id: str
+    """Gymnasium id the policy was trained on ('Hopper-v5')."""
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    """Keyword arguments of the training environment (e.g. Cheetah-dir's direction)."""
+    total_steps: int = 0
+    """Environment steps of training when this actor was exported."""
+    seed: int = 0
+    """Seed of the training run."""
+    wall_time_s: float = 0.0
+    """Training wall-clock seconds up to this export (all resumed segments together)."""
+    hyperparameters: Mapping[str, Any] = field(default_factory=dict)
+    """Algorithm settings that differ from, or define, the run (net_arch, lr, ...)."""
+    versions: Mapping[str, str] = field(default_factory=dict)
+    """Package versions of the training run (python, torch, sb3, gymnasium, mujoco, ...)."""
+    run: str = ""
+    """Name of the zoo run folder the actor came from ('' when unknown)."""
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """How well a behaviour policy plays, measured by our code over seeded episodes."""
+
+    return_mean: float
+    """Mean undiscounted episode return."""
+    return_std: float
+    """Standard deviation of the episode returns (population, ddof=0)."""
+    episodes: int
+    """Number of episodes (seeds first_seed .. first_seed + episodes - 1)."""
+    first_seed: int
+    """reset(seed=...) of the first episode; episode i used first_seed + i."""
+    env_id: str
+    """Gymnasium id of the evaluation environment."""
+    deterministic: bool = True
+    """True when the policy acted deterministically (mean action / greedy)."""
+    epsilon: float = 0.0
+    """ε of ε-greedy acting during the evaluation (discrete policies)."""
+    length_mean: float = 0.0
+    """Mean episode length in steps."""
+    normalised_score: float | None = None
+    """100·(R − ref_min)/(ref_max − ref_min) with the task's references; None without them."""
+    normalised_std: float | None = None
+    """100·std/(ref_max − ref_min) (a std is scaled, never shifted)."""
+    reference: str = ""
+    """Which references normalised the score ('hopper: D4RL d4rl/infos.py')."""
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages that shape a trained policy (recorded in provenance)."""
+    out = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
+    for mod in ("stable_baselines3", "gymnasium", "mujoco", "gymnasium_robotics", "ale_py"):
+        try:
+            out[mod] = __import__(mod).__version__
+        except Exception:  # optional packages: absence is recorded by omission
+            continue
+    return out
+
+
+def _mlp(in_dim: int, hidden: tuple[int, ...], activation: str) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [nn.Linear(in_dim, h), ACTIVATIONS[activation]()]
+        in_dim = h
+    return nn.Sequential(*layers)
+
+
+class NatureCNN(nn.Module):
+    """Mnih et al. 2015's encoder, layer for layer as SB3's ``NatureCNN`` (torso only)."""
+
+    def __init__(self, in_channels: int) -> None:
+        super().__init__()
+        self.cnn = nn.Sequential(
+            nn.Conv2d(in_channels, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Flatten(),
+        )  # fmt: skip
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.cnn(x)
+
+
+class BehaviourPolicy(nn.Module):
+    """A behaviour policy: network + spec + provenance + evaluation (see module docstring)."""
+
+    def __init__(
+        self,
+        spec: PolicySpec,
+        *,
+        name: str = "",
+        provenance: Provenance | None = None,
+        evaluation: Evaluation | None = None,
+        notes: str = "",
+    ) -> None:
+        super().__init__()
+        spec.validate()
+        self.spec, self.name, self.notes = spec, name, notes
+        self.provenance, self.evaluation = provenance, evaluation
+        if spec.kind == "q_cnn":
+            self.cnn = NatureCNN(spec.obs_shape[0])
+            with torch.no_grad():
+                in_dim = int(self.cnn(torch.zeros(1, *spec.obs_shape)).shape[1])
+        else:
+            in_dim = spec.obs_shape[0]
+        self.trunk = _mlp(in_dim, spec.hidden, spec.activation)
+        last = spec.hidden[-1] if spec.hidden else in_dim
+        self.head = nn.Linear(last, spec.n_actions)  # mean (SAC), action (TD3) or Q-values
+        if spec.kind == "squashed_gaussian":
+            self.log_std = nn.Linear(last, spec.n_actions)
+        if spec.obs_normalised:
+            self.register_buffer("obs_mean", torch.zeros(spec.obs_shape))
+            self.register_buffer("obs_std", torch.ones(spec.obs_shape))
+        if not spec.discrete:
+            self._low = np.asarray(spec.action_low, dtype=np.float32)
+            self._high = np.asarray(spec.action_high, dtype=np.float32)
+        self.eval()
+
+    # ---------------------------------------------------------------- network
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(n, *obs_shape) → (head output (n, n_actions), log_std (n, n_actions) or None).
+
+        The head output is the pre-tanh mean (SAC), the pre-tanh action (TD3) or Q-values."""
+        x = obs.float()
+        if self.spec.kind == "q_cnn":
+            x = self.cnn(x / 255.0)  # SB3 preprocess_obs divides image observations by 255
+        elif self.spec.obs_normalised:
+            x = (x - self.get_buffer("obs_mean")) / self.get_buffer("obs_std")
+            if self.spec.obs_clip is not None:
+                x = x.clamp(-self.spec.obs_clip, self.spec.obs_clip)
+        z = self.trunk(x)
+        if self.spec.kind == "squashed_gaussian":
+            return self.head(z), self.log_std(z).clamp(*self.spec.log_std_bounds)
+        return self.head(z), None
+
+    def act(
+        self,
+        obs: np.ndarray,
+        rng: np.random.Generator,
+        *,
+        deterministic: bool = True,
+        noise_std: float = 0.0,
+        epsilon: float = 0.0,
+    ) -> np.ndarray:
+        """Actions for a batch of observations (n, *obs_shape) → (n, act_dim) float32 clipped
+        to the action space, or (n,) int64 for discrete policies.
+
+        deterministic=False samples SAC's Gaussian (before tanh); noise_std adds N(0, σ²) in the
+        [-1, 1] action scale (TD3 exploration noise); epsilon picks a uniform random action with
+        that probability (discrete). Every random number is drawn from `rng`, and how many are
+        drawn depends only on the batch size and options, never on the values."""
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+        if noise_std < 0.0:
+            raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+        obs = np.asarray(obs)
+        if obs.shape[1:] != self.spec.obs_shape:
+            raise DataError(
+                f"observations of shape {obs.shape} do not match this policy's "
+                f"(n, {', '.join(map(str, self.spec.obs_shape))}); is it another task's policy?"
+            )
+        n = obs.shape[0]
+        with torch.no_grad():
+            out, log_std = self(torch.as_tensor(obs))
+        if self.spec.discrete:
+            greedy = out.argmax(dim=1).numpy().astype(np.int64)
+            if epsilon > 0.0:
+                explore = rng.random(n) < epsilon
+                random_actions = rng.integers(self.spec.n_actions, size=n)
+                greedy = np.where(explore, random_actions, greedy).astype(np.int64)
+            return greedy
+        pre = out.numpy().astype(np.float64)
+        if log_std is not None and not deterministic:
+            pre = pre + np.exp(log_std.numpy().astype(np.float64)) * rng.standard_normal(pre.shape)
+        scaled = np.tanh(pre)
+        if noise_std > 0.0:
+            scaled = np.clip(scaled + noise_std * rng.standard_normal(scaled.shape), -1.0, 1.0)
+        # SB3 policies.py unscale_action: low + 0.5 * (scaled + 1) * (high - low)
+        action = self._low + 0.5 * (scaled + 1.0) * (self._high - self._low)
+        return np.clip(action, self._low, self._high).astype(np.float32)
+
+    # ---------------------------------------------------------------- files
+    def metadata(self, weights_dtype: str = "float32", sha256: str = "") -> dict[str, Any]:
+        """The JSON document written next to the weights."""
+        spec = asdict(self.spec)
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "name": self.name,
+            "kind": self.spec.kind,
+            "spec": spec,
+            "provenance": _jsonable(asdict(self.provenance)) if self.provenance else None,
+            "evaluation": _jsonable(asdict(self.evaluation)) if self.evaluation else None,
+            "notes": self.notes,
+            "weights": {"file": "", "dtype": weights_dtype, "sha256": sha256},
+        }
+
+    def save(self, path: str | Path, *, half: bool = False) -> Path:
+        """Write ``<path>.safetensors`` and ``<path>.json`` atomically; return the json path.
+
+        half=True stores float16 weights (halves the size; loaded back as float32). Only do
+        that after checking the returns do not change measurably (the zoo checks it)."""
+        from safetensors.torch import save_file
+
+        stem = _stem(Path(path))
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        dtype = torch.float16 if half else torch.float32
+        tensors = {k: v.detach().to(dtype).contiguous() for k, v in self.state_dict().items()}
+        weights, meta_path = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+        tmp_w = weights.with_name(f".{weights.name}.tmp-{os.getpid()}")
+        tmp_m = meta_path.with_name(f".{meta_path.name}.tmp-{os.getpid()}")
+        try:
+            save_file(tensors, str(tmp_w), metadata={"format": FORMAT})
+            digest = _sha256(tmp_w)
+            meta = self.metadata("float16" if half else "float32", digest)
+            meta["name"] = stem.name  # a policy is called by its file name
+            meta["weights"]["file"] = weights.name
+            tmp_m.write_text(json.dumps(meta, indent=2, sort_keys=False) + "\n")
+            os.replace(tmp_w, weights)
+            os.replace(tmp_m, meta_path)
+        finally:
+            tmp_w.unlink(missing_ok=True)
+            tmp_m.unlink(missing_ok=True)
+        return meta_path
+
+    def with_info(
+        self,
+        *,
+        name: str | None = None,
+        provenance: Provenance | None = None,
+        evaluation: Evaluation | None = None,
+        notes: str | None = None,
+    ) -> BehaviourPolicy:
+        """Set metadata in place (returns self, for chaining)."""
+        if name is not None:
+            self.name = name
+        if provenance is not None:
+            self.provenance = provenance
+        if evaluation is not None:
+            self.evaluation = evaluation
+        if notes is not None:
+            self.notes = notes
+        return self
+
+    def __repr__(self) -> str:
+        s = self.spec
+        return (
+            f"BehaviourPolicy({self.name or '?'}: {s.kind}, obs {s.obs_shape}, "
+            f"{s.n_actions} actions, hidden {s.hidden})"
+        )
+
+
+# -------------------------------------------------------------------- loading
+def policies_dir() -> Path:
+    """Where shipped policies live: ``datasets/policies/`` of the catalogue."""
+    return catalog_dir("datasets") / "policies"
+
+
+def list_policies(directory: str | Path | None = None) -> list[str]:
+    """Names of the policies in `directory` (default: the shipped ones), sorted."""
+    d = Path(directory) if directory is not None else policies_dir()
+    if not d.is_dir():
+        return []
+    return sorted(p.stem for p in d.glob("*.json") if p.with_suffix(".safetensors").exists())
+
+
+def resolve_policy(path_or_name: str | Path) -> Path:
+    """The .json path of a policy given by path (with or without suffix) or shipped name."""
+    p = Path(path_or_name)
+    if p.suffix in (".json", ".safetensors") or len(p.parts) > 1 or p.with_suffix(".json").exists():
+        meta = _stem(p).with_suffix(".json")
+        if not meta.exists():
+            raise DataError(
+                f"no policy metadata at {meta}; export the policy again (`pldt-bench policies "
+                "train ...` writes both files) or check the path"
+            )
+        return meta
+    meta = policies_dir() / f"{p.name}.json"
+    if not meta.exists():
+        raise UnknownIdError("policy", str(path_or_name), list_policies(), hint=_LIST_HINT)
+    return meta
+
+
+def read_metadata(path_or_name: str | Path) -> dict[str, Any]:
+    """The JSON metadata of a policy, without loading its weights (for list/show)."""
+    meta_path = resolve_policy(path_or_name)
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(
+            f"{meta_path} is not valid JSON ({exc}); restore it from git or re-export the policy"
+        ) from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise DataError(f"{meta_path} is not a pldt-bench policy file (format != {FORMAT!r})")
+    if int(meta.get("format_version", 0)) > FORMAT_VERSION:
+        raise DataError(f"{meta_path} was written by a newer pldt-bench; upgrade the package")
+    return meta
+
+
+def load_policy(path_or_name: str | Path) -> BehaviourPolicy:
+    """Load a policy by path or shipped name; verifies the weights' sha256 (no pickle)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    meta_path = resolve_policy(path_or_name)
+    meta = read_metadata(meta_path)
+    weights = meta_path.with_suffix(".safetensors")
+    fix = "re-export it or restore both files from git"
+    if not weights.exists():
+        raise DataError(f"policy weights {weights} are missing; {fix}")
+    want = meta.get("weights", {}).get("sha256", "")
+    got = _sha256(weights)
+    if want != got:
+        raise DataError(
+            f"{weights}: sha256 mismatch with {meta_path.name} (file corrupt, edited or from "
+            f"another export); {fix}"
+        )
+    try:
+        spec = _spec_from_json(meta["spec"])
+        policy = BehaviourPolicy(
+            spec,
+            name=meta.get("name") or meta_path.stem,
+            provenance=_from_json(Provenance, meta.get("provenance")),
+            evaluation=_from_json(Evaluation, meta.get("evaluation")),
+            notes=meta.get("notes", ""),
+        )
+        tensors = load_file(str(weights))
+        state = {k: v.float() for k, v in tensors.items()}
+        policy.load_state_dict(state, strict=True)
+    except (SafetensorError, RuntimeError, KeyError, TypeError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise DataError(f"{weights} does not match {meta_path.name} ({first}); {fix}") from None
+    return policy.eval()
+
+
+# -------------------------------------------------------------------- SB3 conversion
+def from_sb3(
+    model: Any, *, name: str = "", provenance: Provenance | None = None
+) -> BehaviourPolicy:
+    """Copy the actor of a stable-baselines3 SAC / TD3 / DQN model into a BehaviourPolicy.
+
+    Only the part that acts is kept (SAC: latent_pi + mu + log_std; TD3: the actor MLP; DQN: the
+    online Q-network). A VecNormalize wrapper's observation statistics are copied when present."""
+    from gymnasium import spaces
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+    from stable_baselines3.common.torch_layers import NatureCNN as SB3NatureCNN
+    from stable_baselines3.dqn.policies import DQNPolicy
+    from stable_baselines3.sac.policies import SACPolicy
+    from stable_baselines3.td3.policies import TD3Policy
+
+    policy = model.policy
+    obs_space, act_space = policy.observation_space, policy.action_space
+    state: dict[str, torch.Tensor] = {}
+    heads: dict[str, Any]
+    if isinstance(policy, SACPolicy | TD3Policy):
+        actor: Any = policy.actor
+        if not isinstance(actor.features_extractor, FlattenExtractor):
+            raise DataError("from_sb3 supports MlpPolicy actors only (flat observations)")
+        if getattr(actor, "use_sde", False):
+            raise DataError("from_sb3 does not support gSDE actors; train with use_sde=False")
+        if isinstance(policy, SACPolicy):
+            kind, body = "squashed_gaussian", list(actor.latent_pi)
+            heads = {"head": actor.mu, "log_std": actor.log_std}
+        else:
+            kind, mods = "deterministic", list(actor.mu)
+            if not isinstance(mods[-1], nn.Tanh):
+                raise DataError("TD3 actor without a final Tanh is not supported")
+            body, heads = mods[:-2], {"head": mods[-2]}
+        if not isinstance(act_space, spaces.Box):
+            raise DataError(f"{type(model).__name__} with a non-Box action space is not supported")
+        low, high = act_space.low.astype(float).tolist(), act_space.high.astype(float).tolist()
+        n_actions = int(np.prod(act_space.shape))
+    elif isinstance(policy, DQNPolicy):
+        qnet = policy.q_net
+        mods = list(qnet.q_net)
+        body, heads, low, high = mods[:-1], {"head": mods[-1]}, [], []
+        n_actions = int(act_space.n)
+        if isinstance(qnet.features_extractor, SB3NatureCNN):
+            kind = "q_cnn"
+            cnn_lin = list(qnet.features_extractor.linear)
+            body = cnn_lin + body  # the CNN's Linear(3136, 512) + ReLU starts our trunk
+            state.update(
+                {f"cnn.cnn.{k}": v for k, v in qnet.features_extractor.cnn.state_dict().items()}
+            )
+        elif isinstance(qnet.features_extractor, FlattenExtractor):
+            kind = "q_mlp"
+        else:
+            raise DataError("from_sb3 supports DQN MlpPolicy and CnnPolicy (NatureCNN) only")
+    else:
+        raise DataError(
+            f"from_sb3 supports SAC, TD3 and DQN models, got {type(model).__name__}; convert "
+            "other actors by building a BehaviourPolicy by hand"
+        )
+    linears = [m for m in body if isinstance(m, nn.Linear)]
+    acts = {type(m) for m in body if not isinstance(m, nn.Linear)}
+    act_name = "relu"
+    for key, cls in ACTIVATIONS.items():
+        if acts == {cls}:
+            act_name = key
+    if acts and acts != {ACTIVATIONS[act_name]}:
+        raise DataError(f"unsupported activation(s) {sorted(a.__name__ for a in acts)}")
+    vec_norm: Any = (
+        model.get_vec_normalize_env() if hasattr(model, "get_vec_normalize_env") else None
+    )
+    norm = vec_norm is not None and getattr(vec_norm, "norm_obs", False)
+    spec = PolicySpec(
+        kind=kind,
+        obs_shape=tuple(int(d) for d in obs_space.shape),
+        n_actions=n_actions,
+        hidden=tuple(m.out_features for m in linears),
+        activation=act_name,
+        action_low=tuple(low),
+        action_high=tuple(high),
+        obs_normalised=bool(norm),
+        obs_clip=float(vec_norm.clip_obs) if norm else None,
+    )
+    for i, lin in enumerate(linears):
+        state[f"trunk.{2 * i}.weight"] = lin.weight
+        state[f"trunk.{2 * i}.bias"] = lin.bias
+    for prefix, lin in heads.items():
+        state[f"{prefix}.weight"], state[f"{prefix}.bias"] = lin.weight, lin.bias
+    if norm:
+        rms = vec_norm.obs_rms
+        state["obs_mean"] = torch.as_tensor(rms.mean, dtype=torch.float32)
+        state["obs_std"] = torch.as_tensor(np.sqrt(rms.var + vec_norm.epsilon), dtype=torch.float32)
+    out = BehaviourPolicy(spec, name=name, provenance=provenance)
+    out.load_state_dict({k: v.detach().cpu().float().clone() for k, v in state.items()})
+    return out.eval()
+
+
+# -------------------------------------------------------------------- helpers
+def _stem(path: Path) -> Path:
+    return path.with_suffix("") if path.suffix in (".json", ".safetensors") else path
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return "sha256:" + h.hexdigest()
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def _spec_from_json(d: Mapping[str, Any]) -> PolicySpec:
+    d = dict(d)
+    for key in ("obs_shape", "hidden", "action_low", "action_high", "log_std_bounds"):
+        if key in d:
+            d[key] = tuple(d[key])
+    spec = PolicySpec(**d)
+    spec.validate()
+    return spec
+
+
+def _from_json(cls: Any, d: Mapping[str, Any] | None) -> Any:
+    if d is None:
+        return None
+    known = set(cls.__dataclass_fields__)
+    return cls(**{k: v for k, v in d.items() if k in known})
+
+
+__all__ = [
+    "FORMAT_VERSION",
+    "KINDS",
+    "BehaviourPolicy",
+    "Evaluation",
+    "PolicySpec",
+    "Provenance",
+    "from_sb3",
+    "list_policies",
+    "load_policy",
+    "package_versions",
+    "policies_dir",
+    "read_metadata",
+    "resolve_policy",
+]
