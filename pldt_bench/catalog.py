@@ -120,7 +120,8 @@ class TaskSpec:
         return self.variant == "delayed"
 
 
-def _where(path: Path) -> str:
+def display_path(path: Path) -> str:
+    """A catalogue path as error messages name it (relative to the catalogue root)."""
     try:
         return str(path.relative_to(catalog_dir("envs").parent))
     except ValueError:
@@ -130,8 +131,9 @@ def _where(path: Path) -> str:
 _REQUIRED: Any = object()
 
 
-class _Fields:
-    """Typed access to one TOML table, raising errors that name file, entry and field."""
+class Fields:
+    """Typed access to one TOML table, raising errors that name file, entry and field
+    (shared by the task and dataset catalogues)."""
 
     def __init__(self, table: Mapping[str, Any], where: str, allowed: set[str]) -> None:
         self.table, self.where = table, where
@@ -152,13 +154,13 @@ class _Fields:
     def _bad(self, name: str, want: str, got: Any) -> CatalogError:
         return CatalogError(f"{self.where}: field {name!r} must be {want}, got {got!r}")
 
-    def str(self, name: str, default: Any = _REQUIRED) -> Any:
+    def text(self, name: str, default: Any = _REQUIRED) -> Any:
         value = self._get(name, default)
         if not isinstance(value, str):
             raise self._bad(name, "a string", value)
         return value
 
-    def opt_str(self, name: str) -> str | None:
+    def opt_text(self, name: str) -> str | None:
         value = self._get(name, None)
         if value is not None and not isinstance(value, str):
             raise self._bad(name, "a string", value)
@@ -238,16 +240,16 @@ def _choice(value: str, allowed: tuple[str, ...], what: str, where: str) -> str:
 
 def load_family_file(path: Path) -> list[TaskSpec]:
     """Read one ``envs/<family>.toml`` file into its tasks (variants expanded)."""
-    where = _where(path)
+    where = display_path(path)
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise CatalogError(
             f"{where}: malformed TOML ({exc}); fix the syntax at that line"
         ) from None
-    top = _Fields(doc, where, _FILE_FIELDS)
-    family = _choice(top.str("family"), FAMILIES, "family", where)
-    default_score = top.str("score", "d4rl")
+    top = Fields(doc, where, _FILE_FIELDS)
+    family = _choice(top.text("family"), FAMILIES, "family", where)
+    default_score = top.text("score", "d4rl")
     envs = top.table_of("env")
     tasks_raw = doc.get("task", [])
     if not isinstance(tasks_raw, list) or not tasks_raw:
@@ -258,9 +260,9 @@ def load_family_file(path: Path) -> list[TaskSpec]:
         if not isinstance(raw, dict):
             raise CatalogError(f"{where}: each [[task]] must be a table")
         task_id = raw.get("id", "?")
-        t = _Fields(raw, f"{where}: task {task_id!r}", _TASK_FIELDS)
-        task_id = t.str("id")
-        env_name = t.str("env")
+        t = Fields(raw, f"{where}: task {task_id!r}", _TASK_FIELDS)
+        task_id = t.text("id")
+        env_name = t.text("env")
         if env_name not in envs:
             raise UnknownIdError(
                 "env table",
@@ -268,7 +270,7 @@ def load_family_file(path: Path) -> list[TaskSpec]:
                 envs,
                 hint=f"(task {task_id!r} in {where}; add [env.{env_name}])",
             )
-        e = _Fields(envs[env_name], f"{where}: task {task_id!r} (env.{env_name})", _ENV_FIELDS)
+        e = Fields(envs[env_name], f"{where}: task {task_id!r} (env.{env_name})", _ENV_FIELDS)
         paper = t.table_of("paper")
         for agent, score in paper.items():
             if isinstance(score, bool) or not isinstance(score, int | float):
@@ -279,9 +281,9 @@ def load_family_file(path: Path) -> list[TaskSpec]:
         ref = Reference(
             min=e.number("ref_min", None),
             max=e.number("ref_max", None),
-            source=e.str("ref_source"),
+            source=e.text("ref_source"),
             status=_choice(
-                e.str("ref_status", "published"), REFERENCE_STATUSES, "reference status", where
+                e.text("ref_status", "published"), REFERENCE_STATUSES, "reference status", where
             ),
         )
         if ref.status != "placeholder" and not ref.ready:
@@ -298,19 +300,19 @@ def load_family_file(path: Path) -> list[TaskSpec]:
             id=task_id,
             family=family,
             env_name=env_name,
-            env_id=e.str("env_id"),
+            env_id=e.text("env_id"),
             env_kwargs=MappingProxyType(dict(e.table_of("env_kwargs"))),
             wrappers=_wrappers(envs[env_name].get("wrappers", []), f"{where}: env.{env_name}"),
             max_episode_steps=e.positive_int("max_episode_steps"),
-            dataset_id=t.str("dataset"),
-            quality=t.str("quality"),
+            dataset_id=t.text("dataset"),
+            quality=t.text("quality"),
             rtg_targets=e.numbers("rtg_targets"),
             rtg_scale=rtg_scale,
             reference=ref,
-            score_kind=_choice(e.str("score", default_score), SCORE_KINDS, "score kind", where),
+            score_kind=_choice(e.text("score", default_score), SCORE_KINDS, "score kind", where),
             paper_scores=MappingProxyType({k: float(v) for k, v in paper.items()}),
-            paper_source=t.str("paper_source", "") if paper else "",
-            description=t.str("description", "") or e.str("description", ""),
+            paper_source=t.text("paper_source", "") if paper else "",
+            description=t.text("description", "") or e.text("description", ""),
             directions=e.numbers("directions", []),
         )
         if not spec.rtg_targets:
@@ -381,11 +383,11 @@ def load_tasks(directory: Path | None = None) -> TaskRegistry:
         for spec in load_family_file(path):
             if spec.id in tasks:
                 raise CatalogError(
-                    f"{_where(path)}: duplicate task id {spec.id!r} (first defined in "
+                    f"{display_path(path)}: duplicate task id {spec.id!r} (first defined in "
                     f"{origin[spec.id]}); rename one of them"
                 )
             tasks[spec.id] = spec
-            origin[spec.id] = _where(path)
+            origin[spec.id] = display_path(path)
     return TaskRegistry(MappingProxyType(tasks))
 
 

@@ -19,7 +19,7 @@ from pldt_bench import __version__
 from pldt_bench.errors import BenchError
 
 # Command groups registered from other modules, in the order `--help` shows them.
-_GROUPS = ("pldt_bench.data.datasets_cli", "pldt_bench.zoo.cli")
+_GROUPS = ("pldt_bench.data.datasets_cli", "pldt_bench.zoo.cli", "pldt_bench.algos.cli")
 
 
 def _short_source(source: str) -> str:

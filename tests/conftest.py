@@ -5,8 +5,13 @@ from __future__ import annotations
 import os
 
 import pytest
+import torch
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# One torch thread for the whole suite: on this project's 2-core machines the default thread
+# pool oversubscribes (the trainer tests took 73 s with it, 16 s without).
+torch.set_num_threads(1)
 
 
 @pytest.fixture(autouse=True)

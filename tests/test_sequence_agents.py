@@ -42,7 +42,9 @@ def make(agent_cls, cfg_cls, seed=0, task=TASK, **kw):  # type: ignore[no-untype
 
 # ------------------------------------------------------------------ token layout and masks
 def test_interleave_orders_return_state_action_per_step() -> None:
-    r, s, a = (torch.full((1, 3, 1), float(v)) + torch.arange(3.0).view(1, 3, 1) * 10 for v in (0, 1, 2))
+    r, s, a = (
+        torch.full((1, 3, 1), float(v)) + torch.arange(3.0).view(1, 3, 1) * 10 for v in (0, 1, 2)
+    )
     assert interleave(r, s, a)[0, :, 0].tolist() == [0, 1, 2, 10, 11, 12, 20, 21, 22]
 
 
@@ -96,7 +98,11 @@ def test_causal_a_future_step_does_not_change_earlier_predictions(agent: str) ->
     cls, cfg = {"dt": (DT, DTConfig), "gdt": (GDT, GDTConfig)}[agent]
     net = make(cls, cfg).net.eval()
     g = torch.Generator().manual_seed(1)
-    states, actions, rtg = torch.randn(2, 4, 5, generator=g), torch.randn(2, 4, 2, generator=g), torch.randn(2, 4, generator=g)
+    states, actions, rtg = (
+        torch.randn(2, 4, 5, generator=g),
+        torch.randn(2, 4, 2, generator=g),
+        torch.randn(2, 4, generator=g),
+    )
     t, mask = torch.arange(4).repeat(2, 1), torch.ones(2, 4, dtype=torch.bool)
     out = net(states, actions, rtg, t, mask)
     states[:, 3] += 5.0
@@ -179,7 +185,9 @@ def test_prompt_changes_the_output_and_the_no_prompt_switch_removes_it() -> None
     plain = make(PLDT, PLDTConfig, use_prompt=False)
     assert plain.net.prompt_embed is None
     assert plain.make_sampler(ep, np.random.default_rng(0)).sample(4).prompts is None
-    o1 = plain.net.eval()(s.observations, s.actions, s.returns_to_go, s.timesteps, s.mask, batch.prompts)
+    o1 = plain.net.eval()(
+        s.observations, s.actions, s.returns_to_go, s.timesteps, s.mask, batch.prompts
+    )
     o2 = plain.net(s.observations, s.actions, s.returns_to_go, s.timesteps, s.mask, other)
     assert torch.equal(o1, o2)
 
@@ -278,3 +286,31 @@ def test_discrete_frames(agent: str) -> None:
     pol.reset(2, 20.0)
     a = pol.act(rng.integers(0, 255, (2, 4, 84, 84), dtype=np.uint8), None)
     assert a.dtype == np.int64 and a.shape == (2,) and ((a >= 0) & (a < 4)).all()
+
+
+def test_multi_task_prompts_with_dotted_keys_survive_save_and_load(tmp_path: Path) -> None:
+    # Cheetah-dir: the prompt's task key is the direction, e.g. "-1.0" (a dot inside the key).
+    ep = toy_episodes()
+    per_episode = np.where(np.arange(ep.n_episodes) % 2 == 0, 1.0, -1.0)
+    direction = np.repeat(per_episode, ep.lengths)
+    obs = ep.observations.copy()
+    obs[:, 0] = 10 * direction  # the state itself tells which task a step belongs to
+    ep = EpisodeSet(obs, ep.actions, ep.rewards, ep.offsets, ep.terminated, ep.truncated,
+                    ep.final_observations, extras={"direction": direction})  # fmt: skip
+    agent = make(PLDT, PLDTConfig)
+    sampler = agent.make_sampler(ep, np.random.default_rng(0))
+    assert sorted(agent.eval_prompts) == ["-1.0", "1.0"]
+    batch = sampler.sample(8)
+    row_dir = direction[batch.segments.indices[:, -1]]
+    assert set(row_dir) == {1.0, -1.0}
+    assert (batch.prompts.observations[:, :, 0] == 10 * row_dir[:, None]).all()  # own task's prompt
+    agent.save(tmp_path / "ckpt")
+    fresh = make(PLDT, PLDTConfig)
+    fresh.load(tmp_path / "ckpt")
+    assert sorted(fresh.eval_prompts) == ["-1.0", "1.0"]
+    for d in (1.0, -1.0):
+        np.testing.assert_array_equal(
+            fresh.eval_prompts[str(d)].observations, agent.eval_prompts[str(d)].observations
+        )
+        assert (fresh.eval_prompts[str(d)].observations[..., 0] == 10 * d).all()
+        fresh.policy(task=d)

@@ -394,7 +394,8 @@ class PLDT(Agent):
         prompts: dict[str, dict[str, np.ndarray]] = {}
         for k, v in state.items():
             if k.startswith("prompt."):
-                _, key, name = k.split(".", 2)
+                # keys are "prompt.<task>.<field>" and a task key may hold dots ("-1.0")
+                key, name = k[len("prompt.") :].rsplit(".", 1)
                 prompts.setdefault(key, {})[name] = v.numpy()
         self.eval_prompts = {key: PromptBatch(**vals) for key, vals in prompts.items()}
 

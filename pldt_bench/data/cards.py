@@ -24,7 +24,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from pldt_bench.catalog import TaskRegistry, _Fields, _where, registry
+from pldt_bench.catalog import Fields, TaskRegistry, display_path, registry
 from pldt_bench.errors import CatalogError, UnknownIdError
 from pldt_bench.paths import catalog_dir
 
@@ -99,7 +99,7 @@ _CARD_FIELDS = {
 _FILE_FIELDS = {"family", "description", "defaults", "dataset"}
 
 
-def _nonneg_int(f: _Fields, name: str, default: int) -> int:
+def _nonneg_int(f: Fields, name: str, default: int) -> int:
     value = f.table.get(name, default)
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise f._bad(name, "a non-negative integer", value)
@@ -117,18 +117,18 @@ def _merge(defaults: Mapping[str, Any], raw: Mapping[str, Any]) -> dict[str, Any
 def _card(raw: Mapping[str, Any], where_file: str) -> DatasetSpec:
     card_id = raw.get("id", "?")
     where = f"{where_file}: dataset {card_id!r}"
-    f = _Fields(raw, where, _CARD_FIELDS)
-    card_id = f.str("id")
+    f = Fields(raw, where, _CARD_FIELDS)
+    card_id = f.text("id")
     if not _ID_RE.match(card_id):
         raise CatalogError(
             f"{where}: field 'id' must be lower-case and versioned like 'hopper-medium-v0'"
         )
-    source = f.str("source")
+    source = f.text("source")
     if source not in SOURCES:
         raise UnknownIdError(
             "dataset source", source, SOURCES, hint=f"(in {where}; known: {', '.join(SOURCES)})"
         )
-    recipe = f.opt_str("recipe")
+    recipe = f.opt_text("recipe")
     if source == "generated":
         if recipe is None:
             raise CatalogError(
@@ -166,7 +166,7 @@ def _card(raw: Mapping[str, Any], where_file: str) -> DatasetSpec:
         seed = _nonneg_int(f, "seed", 0)
     else:
         n_steps, seed = _nonneg_int(f, "n_steps", 0), _nonneg_int(f, "seed", 0)
-    minari_id, d4rl_file = f.opt_str("minari_id"), f.opt_str("d4rl_file")
+    minari_id, d4rl_file = f.opt_text("minari_id"), f.opt_text("d4rl_file")
     if source == "minari" and minari_id is None:
         raise CatalogError(f"{where}: source 'minari' needs field 'minari_id'")
     if minari_id is not None and not _MINARI_ID_RE.match(minari_id):
@@ -175,18 +175,18 @@ def _card(raw: Mapping[str, Any], where_file: str) -> DatasetSpec:
         )
     if source == "d4rl_hdf5" and d4rl_file is None:
         raise CatalogError(f"{where}: source 'd4rl_hdf5' needs field 'd4rl_file'")
-    checksum = f.opt_str("checksum") or None
+    checksum = f.opt_text("checksum") or None
     if checksum is not None and not _CHECKSUM_RE.match(checksum):
         raise CatalogError(
             f"{where}: field 'checksum' must be 'sha256:' and 64 hex digits (what "
             "`pldt-bench datasets show` prints), got {checksum!r}"
         )
-    description, differences = f.str("description"), f.str("differences")
+    description, differences = f.text("description"), f.text("differences")
     if not description.strip() or not differences.strip():
         raise CatalogError(f"{where}: fields 'description' and 'differences' must not be empty")
     return DatasetSpec(
         id=card_id,
-        task=f.str("task"),
+        task=f.text("task"),
         source=source,
         recipe=recipe,
         policies=policies,
@@ -205,14 +205,14 @@ def _card(raw: Mapping[str, Any], where_file: str) -> DatasetSpec:
 
 def load_card_file(path: Path) -> list[DatasetSpec]:
     """Read one ``datasets/<family>.toml`` into its cards (not yet checked against tasks)."""
-    where = _where(path)
+    where = display_path(path)
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise CatalogError(
             f"{where}: malformed TOML ({exc}); fix the syntax at that line"
         ) from None
-    top = _Fields(doc, where, _FILE_FIELDS)
+    top = Fields(doc, where, _FILE_FIELDS)
     defaults = top.table_of("defaults")
     unknown = sorted(set(defaults) - _CARD_FIELDS)
     if unknown:

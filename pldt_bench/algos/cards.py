@@ -1,0 +1,523 @@
+"""Agent cards: one TOML per agent (``agents/<name>.toml``) naming its implementation, its
+hyperparameters per task family, where it comes from and what its authors report.
+
+A card is data, read into a frozen :class:`AgentCard`; the implementation is any importable
+``module:Class`` subclassing :class:`~pldt_bench.algos.base.Agent`. A user's card may sit
+anywhere and carry ``path = "dir"`` (relative to the card file), which is put on ``sys.path``
+when the class is resolved, so the user's module needs no install and nothing in the package
+is edited. Fields (``docs/agents.md`` walks through them)::
+
+    name = "dt"
+    class = "pldt_bench.algos.dt:DT"
+    path = "."                          # optional, user cards: import root relative to the card
+    citation = "Chen et al., Decision Transformer, NeurIPS 2021"
+    description = "one line"
+    families = ["mujoco", "atari"]      # task families the card has settings for
+    paper_scores_key = "DT"             # column of the task registry's paper scores, if any
+    notes = ["how this differs from the authors' code", ...]
+
+    [hyperparameters.default]           # Config field names
+    context = 20
+    [hyperparameters.atari]             # merged over default for atari tasks
+    context = 30
+    [hyperparameters.task.pong-mixed]   # merged last for one task (and its -delayed variant)
+    context = 50
+
+    [training.default]                  # the authors' budget; `pldt-bench train` defaults
+    steps = 100000
+
+    [[paper_scores]]                    # numbers the task registry does not hold
+    source = "Chen et al. 2021, Table 5"
+    scores = { "hopper-medium-delayed" = 60.7 }
+
+The seed paper's per-task scores for every agent already live in the task registry
+(``TaskSpec.paper_scores``, from ``envs/*.toml``); a card points into them with
+``paper_scores_key`` instead of copying them, and lists only other sources under
+``[[paper_scores]]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import sys
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any
+
+from pldt_bench.catalog import FAMILIES, TaskSpec, registry
+from pldt_bench.errors import BenchError, CatalogError, UnknownIdError
+from pldt_bench.paths import catalog_dir
+
+if TYPE_CHECKING:
+    from pldt_bench.algos.base import Agent
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+_FIELDS = {
+    "name", "class", "path", "citation", "description", "families", "paper_scores_key",
+    "paper_scores", "hyperparameters", "training", "notes",
+}  # fmt: skip
+TRAINING_FIELDS = ("steps", "eval_every", "eval_episodes")
+"""Keys a card's ``[training.*]`` tables may set (defaults of ``pldt-bench train``)."""
+
+
+@dataclass(frozen=True)
+class ReportedScores:
+    """Scores an agent's authors (or a reproduction) report, with their source."""
+
+    source: str
+    """Citation: paper and table, or repository and commit."""
+    scores: Mapping[str, float]
+    """Task id → reported normalised score."""
+
+
+@dataclass(frozen=True)
+class AgentCard:
+    """One agent card (see the module docstring for the TOML it is read from)."""
+
+    name: str
+    """Card name ('dt'); a shipped card's name is its file name."""
+    class_path: str
+    """Implementation as 'module:Class'."""
+    citation: str
+    """Where the method comes from."""
+    description: str
+    """One line for `pldt-bench agents`."""
+    families: tuple[str, ...]
+    """Task families the card has settings for (others are refused)."""
+    hyperparameters: Mapping[str, Mapping[str, Any]]
+    """'default' and per-family tables of Config values."""
+    task_hyperparameters: Mapping[str, Mapping[str, Any]] = field(
+        default_factory=lambda: MappingProxyType({})
+    )
+    """Per-task tables, merged after the family's (a -delayed task uses its parent's too)."""
+    training: Mapping[str, Mapping[str, Any]] = field(default_factory=lambda: MappingProxyType({}))
+    """'default' and per-family budgets (steps, eval_every, eval_episodes)."""
+    paper_scores_key: str | None = None
+    """Agent column of ``TaskSpec.paper_scores`` (the seed paper's tables), if it has one."""
+    reported: tuple[ReportedScores, ...] = ()
+    """Further reported scores, each with its source."""
+    notes: tuple[str, ...] = ()
+    """Deviations from the authors' code and other things a user should know."""
+    import_dir: Path | None = None
+    """Folder put on sys.path before importing the class (a user card's ``path``)."""
+    file: Path | None = None
+    """The TOML file the card was read from."""
+
+    # ------------------------------------------------------------------ task settings
+    def check_family(self, task: TaskSpec) -> None:
+        """Refuse a task of a family the card has no settings for."""
+        if task.family not in self.families:
+            raise BenchError(
+                f"agent card {self.name!r} does not support the {task.family} family (task "
+                f"{task.id!r}; it lists {', '.join(self.families)}); add {task.family!r} to "
+                f"`families` and a [hyperparameters.{task.family}] table in {self._where}"
+            )
+
+    def hyperparameter_layers(self, task: TaskSpec) -> list[tuple[str, Mapping[str, Any]]]:
+        """The tables that apply to ``task``, in merge order, each with its TOML name."""
+        self.check_family(task)
+        out = []
+        for key in ("default", task.family):
+            if self.hyperparameters.get(key):
+                out.append((f"[hyperparameters.{key}]", self.hyperparameters[key]))
+        for tid in (task.parent, task.id):
+            if tid and self.task_hyperparameters.get(tid):
+                out.append((f"[hyperparameters.task.{tid}]", self.task_hyperparameters[tid]))
+        return out
+
+    def hyperparameters_for(self, task: TaskSpec) -> dict[str, Any]:
+        """default, then the family's table, then the task's (parent's first), merged."""
+        merged: dict[str, Any] = {}
+        for _, table in self.hyperparameter_layers(task):
+            merged.update(table)
+        return merged
+
+    def training_for(self, task: TaskSpec) -> dict[str, Any]:
+        """The card's training budget for ``task`` (default merged with the family's)."""
+        self.check_family(task)
+        return {**self.training.get("default", {}), **self.training.get(task.family, {})}
+
+    # ------------------------------------------------------------------ implementation
+    def agent_class(self) -> type[Agent]:
+        """Import and return the Agent subclass the card names (errors name the fix)."""
+        return resolve_class(self.class_path, self.import_dir, self._where)
+
+    def config_for(self, task: TaskSpec, overrides: Mapping[str, Any] | None = None) -> Any:
+        """The agent's frozen Config for ``task``: card tables merged, then ``overrides``."""
+        from pldt_bench.algos.base import config_from_mapping
+
+        cls = self.agent_class()
+        known = {f.name for f in dataclasses.fields(cls.Config)}
+        layers = self.hyperparameter_layers(task)
+        if overrides:
+            layers.append(("--set", overrides))
+        merged: dict[str, Any] = {}
+        for where, table in layers:
+            unknown = sorted(set(table) - known)
+            if unknown:
+                raise BenchError(
+                    f"{self._where} {where}: unknown hyperparameter(s) "
+                    f"{', '.join(map(repr, unknown))} for {cls.__name__}; known: "
+                    f"{', '.join(sorted(known))}"
+                )
+            merged.update(table)
+        return config_from_mapping(cls.Config, merged, f"{self._where} for task {task.id!r}")
+
+    # ------------------------------------------------------------------ reported scores
+    def paper_scores(self, task: TaskSpec) -> list[tuple[float, str]]:
+        """Every reported score of this agent on ``task``: (score, source), the task
+        registry's seed-paper column first."""
+        out = []
+        if self.paper_scores_key and self.paper_scores_key in task.paper_scores:
+            out.append((float(task.paper_scores[self.paper_scores_key]), task.paper_source))
+        for rep in self.reported:
+            if task.id in rep.scores:
+                out.append((float(rep.scores[task.id]), rep.source))
+        return out
+
+    @property
+    def _where(self) -> str:
+        return (
+            f"agent card {self.name!r} ({self.file})" if self.file else f"agent card {self.name!r}"
+        )
+
+
+# ---------------------------------------------------------------------------- loading
+def _bad(where: str, name: str, want: str, got: Any) -> CatalogError:
+    return CatalogError(f"{where}: field {name!r} must be {want}, got {got!r}")
+
+
+def _str(doc: Mapping[str, Any], name: str, where: str, required: bool = True) -> str:
+    if name not in doc:
+        if required:
+            raise CatalogError(f"{where}: missing required field {name!r}")
+        return ""
+    if not isinstance(doc[name], str):
+        raise _bad(where, name, "a string", doc[name])
+    return doc[name]
+
+
+def _strings(doc: Mapping[str, Any], name: str, where: str) -> tuple[str, ...]:
+    value = doc.get(name, [])
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise _bad(where, name, "a list of strings", value)
+    return tuple(value)
+
+
+def _table(value: Any, where: str, name: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise _bad(where, name, "a table", value)
+    return value
+
+
+def _values_table(value: Any, where: str, name: str) -> Mapping[str, Any]:
+    """A table of hyperparameter values: scalars or lists, no nested tables."""
+    table = _table(value, where, name)
+    for k, v in table.items():
+        if isinstance(v, dict):
+            raise CatalogError(
+                f"{where}: [{name}] holds a nested table {k!r}; only values go there"
+            )
+    return MappingProxyType(dict(table))
+
+
+def parse_card(doc: Mapping[str, Any], where: str, file: Path | None = None) -> AgentCard:
+    """Validate a card's parsed TOML (``where`` names it in errors)."""
+    unknown = sorted(set(doc) - _FIELDS)
+    if unknown:
+        raise CatalogError(
+            f"{where}: unknown field {unknown[0]!r}; allowed fields are {', '.join(sorted(_FIELDS))}"
+        )
+    name = _str(doc, "name", where)
+    class_path = _str(doc, "class", where)
+    if class_path.count(":") != 1 or not all(class_path.split(":")):
+        raise CatalogError(
+            f"{where}: field 'class' must be 'module:Class' (e.g. 'pldt_bench.algos.dt:DT'), "
+            f"got {class_path!r}"
+        )
+    families = _strings(doc, "families", where)
+    if not families:
+        raise CatalogError(
+            f"{where}: field 'families' must list at least one of {', '.join(FAMILIES)}"
+        )
+    for fam in families:
+        if fam not in FAMILIES:
+            raise UnknownIdError(
+                "family", fam, FAMILIES, hint=f"(in {where}; known: {', '.join(FAMILIES)})"
+            )
+
+    hp = _table(doc.get("hyperparameters", {}), where, "hyperparameters")
+    tables: dict[str, Mapping[str, Any]] = {}
+    task_tables: dict[str, Mapping[str, Any]] = {}
+    for key, value in hp.items():
+        if key == "task":
+            known_tasks = registry().tasks
+            for tid, t in _table(value, where, "hyperparameters.task").items():
+                if tid not in known_tasks:
+                    raise UnknownIdError(
+                        "task", tid, known_tasks, hint=f"(in {where} [hyperparameters.task.{tid}])"
+                    )
+                task_tables[tid] = _values_table(t, where, f"hyperparameters.task.{tid}")
+        elif key == "default" or key in FAMILIES:
+            tables[key] = _values_table(value, where, f"hyperparameters.{key}")
+        else:
+            raise CatalogError(
+                f"{where}: unknown table [hyperparameters.{key}]; use default, task.<id> or a "
+                f"family ({', '.join(FAMILIES)})"
+            )
+
+    training: dict[str, Mapping[str, Any]] = {}
+    for key, value in _table(doc.get("training", {}), where, "training").items():
+        if key != "default" and key not in FAMILIES:
+            raise CatalogError(f"{where}: unknown table [training.{key}]; use default or a family")
+        t = _values_table(value, where, f"training.{key}")
+        for k, v in t.items():
+            if k not in TRAINING_FIELDS:
+                raise CatalogError(
+                    f"{where}: [training.{key}] field {k!r} unknown; allowed: {', '.join(TRAINING_FIELDS)}"
+                )
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise _bad(where, f"training.{key}.{k}", "a non-negative integer", v)
+        training[key] = t
+
+    reported = []
+    raw_scores = doc.get("paper_scores", [])
+    if not isinstance(raw_scores, list):
+        raise _bad(where, "paper_scores", "an array of tables ([[paper_scores]])", raw_scores)
+    for entry in raw_scores:
+        e = _table(entry, where, "paper_scores")
+        if set(e) != {"source", "scores"}:
+            raise CatalogError(
+                f"{where}: each [[paper_scores]] needs exactly 'source' and 'scores'"
+            )
+        src = _str(e, "source", where)
+        scores = _table(e["scores"], where, "paper_scores.scores")
+        for tid, v in scores.items():
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise _bad(where, f"paper_scores.scores.{tid}", "a number", v)
+            if tid not in registry().tasks:
+                raise UnknownIdError(
+                    "task", tid, registry().tasks, hint=f"(in {where} [[paper_scores]])"
+                )
+        reported.append(
+            ReportedScores(src, MappingProxyType({k: float(v) for k, v in scores.items()}))
+        )
+
+    import_dir = None
+    if "path" in doc:
+        rel = _str(doc, "path", where)
+        base = file.parent if file is not None else Path.cwd()
+        import_dir = (base / rel).resolve()
+        if not import_dir.is_dir():
+            raise CatalogError(
+                f"{where}: field 'path' = {rel!r} is not a folder (relative to the card)"
+            )
+    scores_key = doc.get("paper_scores_key")
+    if scores_key is not None and not isinstance(scores_key, str):
+        raise _bad(where, "paper_scores_key", "a string", scores_key)
+    return AgentCard(
+        name=name,
+        class_path=class_path,
+        citation=_str(doc, "citation", where, required=False),
+        description=_str(doc, "description", where, required=False),
+        families=families,
+        hyperparameters=MappingProxyType(tables),
+        task_hyperparameters=MappingProxyType(task_tables),
+        training=MappingProxyType(training),
+        paper_scores_key=scores_key,
+        reported=tuple(reported),
+        notes=_strings(doc, "notes", where),
+        import_dir=import_dir,
+        file=file,
+    )
+
+
+def _where(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(catalog_dir("agents").parent.resolve()))
+    except ValueError:
+        return str(path)
+
+
+def read_card(path: str | Path) -> AgentCard:
+    """Read one card file (a shipped one or a user's)."""
+    path = Path(path)
+    where = _where(path)
+    if not path.is_file():
+        raise CatalogError(
+            f"no agent card at {path}; check the path (`pldt-bench agents` lists the shipped ones)"
+        )
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise CatalogError(
+            f"{where}: malformed TOML ({exc}); fix the syntax at that line"
+        ) from None
+    return parse_card(doc, where, path.resolve())
+
+
+def list_cards() -> list[str]:
+    """Names of the shipped cards (``agents/*.toml``)."""
+    return sorted(p.stem for p in catalog_dir("agents").glob("*.toml"))
+
+
+def load_card(name_or_path: str | Path) -> AgentCard:
+    """A shipped card by name ('dt') or any card by path ('examples/my_agent/my_agent.toml')."""
+    text = str(name_or_path)
+    if text.endswith(".toml") or "/" in text or "\\" in text or Path(text).is_file():
+        return read_card(text)
+    path = catalog_dir("agents") / f"{text}.toml"
+    if not path.is_file():
+        raise UnknownIdError(
+            "agent",
+            text,
+            list_cards(),
+            hint="`pldt-bench agents` lists them; or give the path of a card .toml.",
+        )
+    card = read_card(path)
+    if card.name != text:
+        raise CatalogError(
+            f"{_where(path)}: name = {card.name!r} must match the file name {text!r}"
+        )
+    return card
+
+
+# ---------------------------------------------------------------------------- classes
+def resolve_class(
+    class_path: str, import_dir: Path | None = None, where: str = "agent card"
+) -> type[Agent]:
+    """Import ``module:Class`` (with ``import_dir`` on sys.path) and check it is an Agent."""
+    from pldt_bench.algos.base import Agent
+
+    module_name, _, cls_name = class_path.partition(":")
+    if import_dir is not None and str(import_dir) not in sys.path:
+        sys.path.insert(0, str(import_dir))
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name and (module_name == exc.name or module_name.startswith(exc.name + ".")):
+            hint = (
+                f"it is looked up under {import_dir} and sys.path"
+                if import_dir
+                else 'set `path = "dir"` in the card (relative to it) or install the module'
+            )
+            raise BenchError(
+                f"{where}: cannot import module {module_name!r} (class = {class_path!r}); "
+                f"check its name — {hint}"
+            ) from None
+        raise BenchError(
+            f"{where}: importing {module_name!r} failed: module {exc.name!r} is missing; install it"
+        ) from None
+    except Exception as exc:  # a broken user module: one line, naming it
+        raise BenchError(
+            f"{where}: importing {module_name!r} failed ({type(exc).__name__}: "
+            f"{str(exc).splitlines()[0] if str(exc) else ''}); fix that module"
+        ) from None
+    cls = getattr(module, cls_name, None)
+    if cls is None:
+        raise BenchError(
+            f"{where}: module {module_name!r} has no {cls_name!r}; check `class` in the card"
+        )
+    if not isinstance(cls, type) or not issubclass(cls, Agent):
+        raise BenchError(
+            f"{where}: {class_path!r} is not a subclass of pldt_bench.algos.base.Agent; "
+            "subclass Agent (see docs/agents.md)"
+        )
+    if not dataclasses.is_dataclass(getattr(cls, "Config", None)):
+        raise BenchError(f"{where}: {class_path!r} needs a `Config` dataclass class attribute")
+    return cls
+
+
+def make_agent(
+    card: AgentCard | str | Path,
+    task: TaskSpec | str,
+    episodes: Any,
+    seed: int,
+    overrides: Mapping[str, Any] | None = None,
+    device: str = "cpu",
+) -> Any:
+    """Build the card's agent for ``task`` from its training set (observation statistics come
+    from ``episodes``), with the card's hyperparameters merged and ``overrides`` on top."""
+    from pldt_bench.algos.base import TaskInfo
+    from pldt_bench.catalog import get_task
+
+    card = card if isinstance(card, AgentCard) else load_card(card)
+    spec = get_task(task) if isinstance(task, str) else task
+    cls = card.agent_class()
+    config = card.config_for(spec, overrides)
+    return cls(TaskInfo.from_task(spec, episodes), config, seed, device)
+
+
+# ---------------------------------------------------------------------------- --set
+_TRUE, _FALSE = {"true", "1", "yes", "on"}, {"false", "0", "no", "off"}
+
+
+def _convert(text: str, kind: Any, name: str) -> Any:
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and text.strip().lower() in {"none", "null"}:
+            return None
+        last: BenchError | None = None
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return _convert(text, arg, name)
+            except BenchError as exc:
+                last = exc
+        raise last or BenchError(f"--set {name}: cannot read {text!r}")
+    if origin is typing.Literal:
+        if text not in [str(a) for a in args]:
+            raise BenchError(f"--set {name}={text}: must be one of {', '.join(map(str, args))}")
+        return next(a for a in args if str(a) == text)
+    if origin is tuple:
+        parts = [p.strip() for p in text.strip("()[] ").split(",") if p.strip()]
+        elem = args[0] if args else str
+        return tuple(_convert(p, elem, name) for p in parts)
+    if kind is bool:
+        low = text.strip().lower()
+        if low in _TRUE | _FALSE:
+            return low in _TRUE
+        raise BenchError(f"--set {name}={text}: must be true or false")
+    if kind is int:
+        try:
+            value = float(text)
+        except ValueError:
+            raise BenchError(f"--set {name}={text}: must be an integer") from None
+        if not value.is_integer():
+            raise BenchError(f"--set {name}={text}: must be an integer")
+        return int(value)
+    if kind is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise BenchError(f"--set {name}={text}: must be a number") from None
+    return text
+
+
+def parse_overrides(config_cls: type, items: Sequence[str]) -> dict[str, Any]:
+    """``["lr=3e-4", "n_layer=2"]`` → typed values, by the Config's field types."""
+    hints = typing.get_type_hints(config_cls)
+    known = {f.name for f in dataclasses.fields(config_cls)}
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise BenchError(f"--set {item!r}: write key=value, e.g. --set lr=3e-4")
+        if name not in known:
+            raise UnknownIdError(
+                "hyperparameter",
+                name,
+                known,
+                hint=f"({config_cls.__qualname__} has {', '.join(sorted(known))})",
+            )
+        out[name] = _convert(text.strip(), hints.get(name, str), name)
+    return out

@@ -1,0 +1,391 @@
+"""`pldt-bench train | evaluate | agents`: train an agent card on a task, evaluate a checkpoint,
+list and show the agent cards.
+
+The package CLI calls :func:`register` with its subparsers; every command sets
+``func(args) -> int``. ``python -m pldt_bench.algos.cli ...`` runs these commands alone.
+
+    pldt-bench train --agent dt --task hopper-medium --seed 0 --steps 100000
+    pldt-bench train --agent examples/my_agent/my_agent.toml --task hopper-medium --steps 50 \\
+        --dataset-file my_data.npz --set lr=3e-4
+    pldt-bench evaluate RUN_DIR --task hopper-medium --episodes 10 --json
+    pldt-bench agents show pldt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from pldt_bench.errors import BenchError
+
+if TYPE_CHECKING:
+    from pldt_bench.algos.base import Agent
+
+
+_THREADS_HELP = "torch CPU threads (default: torch's choice; 1 is often fastest for small models)"
+
+
+def _set_threads(n: int | None) -> None:
+    if n is None:
+        return
+    if n < 1:
+        raise BenchError(f"--threads must be a positive integer, got {n}")
+    import torch
+
+    torch.set_num_threads(n)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the `train`, `evaluate` and `agents` commands to the main CLI's subparsers."""
+    t = subparsers.add_parser(
+        "train",
+        help="train an agent (card name or path) on a task, with checkpoints and resume",
+        description="Train one agent on one task. Runs live in --run-dir (default "
+        "$PLDT_BENCH_HOME/runs/AGENT/TASK/seedSEED) and resume from their last checkpoint. "
+        "Example: pldt-bench train --agent dt --task hopper-medium --seed 0 --steps 100000",
+    )
+    t.add_argument(
+        "--agent", required=True, help="card name (`pldt-bench agents`) or path to a card .toml"
+    )
+    t.add_argument("--task", required=True, help="task id (`pldt-bench tasks`)")
+    t.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    t.add_argument("--steps", type=int, help="gradient updates (default: the card's [training])")
+    t.add_argument("--eval-every", type=int, help="evaluate every N updates (0: only at the end)")
+    t.add_argument("--eval-episodes", type=int, help="episodes per evaluation")
+    t.add_argument(
+        "--eval-max-steps", type=int, help="cap evaluation episodes at N steps (smoke runs)"
+    )
+    t.add_argument(
+        "--target-return", type=float, help="return to condition on (default: the task's)"
+    )
+    t.add_argument(
+        "--checkpoint-every", type=int, default=10_000, help="checkpoint every N updates"
+    )
+    t.add_argument("--log-every", type=int, default=100, help="metrics.csv row every N updates")
+    t.add_argument("--run-dir", help="where the run lives")
+    t.add_argument(
+        "--resume", action=argparse.BooleanOptionalAction, default=True,
+        help="continue from the run's last checkpoint (default) or start over",
+    )  # fmt: skip
+    t.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="override a hyperparameter of the card (repeatable), e.g. --set lr=3e-4",
+    )  # fmt: skip
+    t.add_argument(
+        "--dataset-file",
+        help="train on this EpisodeSet .npz (EpisodeSet.save_npz) instead of the task's dataset",
+    )
+    t.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
+    t.add_argument("--threads", type=int, help=_THREADS_HELP)
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--json", action="store_true", help="print the result as JSON")
+    t.set_defaults(func=_train)
+
+    e = subparsers.add_parser(
+        "evaluate",
+        help="evaluate a checkpoint (run dir or weights path) on its task",
+        description="Rebuild the agent a checkpoint was trained as, load its weights and run "
+        "seeded episodes. Example: pldt-bench evaluate RUN_DIR --task hopper-medium --episodes 10",
+    )
+    e.add_argument("checkpoint", help="run dir, checkpoint folder, or <stem>[.json|.safetensors]")
+    e.add_argument("--task", required=True, help="task id the checkpoint was trained on")
+    e.add_argument("--episodes", type=int, default=10, help="episodes (default 10)")
+    e.add_argument("--seed", type=int, default=0, help="episode i is reset with SEED + i")
+    e.add_argument(
+        "--target-return", type=float, help="return to condition on (default: the task's)"
+    )
+    e.add_argument("--max-episode-steps", type=int, help="cap episodes at N steps")
+    e.add_argument("--n-envs", type=int, help="environments at once (default: all episodes)")
+    e.add_argument("--agent", help="card (name or path) of a user agent the checkpoint came from")
+    e.add_argument("--device", default="cpu", help="torch device")
+    e.add_argument("--threads", type=int, help=_THREADS_HELP)
+    e.add_argument("--json", action="store_true", help="print JSON")
+    e.set_defaults(func=_evaluate)
+
+    a = subparsers.add_parser("agents", help="list the agent cards, or show one")
+    a.add_argument("--json", action="store_true", help="print JSON")
+    a.set_defaults(func=_agents, action="list")
+    a_sub = a.add_subparsers(dest="action", metavar="ACTION")
+    show = a_sub.add_parser("show", help="show one card in full (name or path)")
+    show.add_argument("name", help="card name or path to a card .toml")
+    show.add_argument("--json", action="store_true", help="print JSON")
+    show.set_defaults(func=_agents, action="show")
+
+
+# ---------------------------------------------------------------------------- train
+def _load_episodes(task: Any, dataset_file: str | None, progress: bool = True) -> Any:
+    """The task's training set: a user's .npz, or the dataset cache (built on first use)."""
+    from pldt_bench.data.episodes import EpisodeSet
+
+    if dataset_file:
+        episodes = EpisodeSet.load_npz(dataset_file)
+        from pldt_bench.environments import make_task_env
+
+        env = make_task_env(task)
+        try:
+            episodes.check_spaces(env.observation_space, env.action_space)
+        finally:
+            env.close()
+        # A delayed task trains on delayed rewards; a user's dense file is transformed like the
+        # cache transforms the task's own dataset.
+        if (
+            task.reward_transform == "delayed"
+            and episodes.metadata.get("reward_transform") != "delayed"
+        ):
+            from pldt_bench.data.transforms import delayed_rewards
+
+            episodes = delayed_rewards(episodes)
+        return episodes
+    try:
+        from pldt_bench.data.cache import load_dataset
+    except ModuleNotFoundError as exc:
+        if exc.name != "pldt_bench.data.cache":
+            raise
+        raise BenchError(
+            f"the dataset cache is not available in this installation; pass --dataset-file "
+            f"with an EpisodeSet .npz for {task.id!r}"
+        ) from None
+    return load_dataset(task.id, progress=progress)
+
+
+def _default_run_dir(card_name: str, task_id: str, seed: int) -> Path:
+    from pldt_bench.paths import home
+
+    return home() / "runs" / card_name / task_id / f"seed{seed}"
+
+
+def _train(args: argparse.Namespace) -> int:
+    from pldt_bench.algos.cards import load_card, make_agent, parse_overrides
+    from pldt_bench.catalog import get_task
+    from pldt_bench.training import TrainConfig, train
+
+    _set_threads(args.threads)
+    card = load_card(args.agent)
+    task = get_task(args.task)
+    card.check_family(task)
+    overrides = parse_overrides(card.agent_class().Config, args.set)
+    budget = card.training_for(task)
+    steps = args.steps if args.steps is not None else budget.get("steps")
+    if steps is None:
+        raise BenchError(f"agent card {card.name!r} sets no training budget; pass --steps N")
+    eval_every = args.eval_every if args.eval_every is not None else budget.get("eval_every", 0)
+    eval_episodes = (
+        args.eval_episodes if args.eval_episodes is not None else budget.get("eval_episodes", 10)
+    )
+    cfg = TrainConfig(
+        steps=steps, eval_every=eval_every, eval_episodes=eval_episodes,
+        checkpoint_every=args.checkpoint_every, log_every=args.log_every, seed=args.seed,
+        device=args.device, target_return=args.target_return,
+        eval_max_episode_steps=args.eval_max_steps,
+    )  # fmt: skip
+    cfg.check()  # before the (possibly long) dataset build
+    episodes = _load_episodes(task, args.dataset_file, progress=not args.no_progress)
+    agent = make_agent(card, task, episodes, args.seed, overrides, device=args.device)
+    run_dir = (
+        Path(args.run_dir) if args.run_dir else _default_run_dir(card.name, task.id, args.seed)
+    )
+    info = {
+        "card": str(card.file) if card.file else card.name,
+        "overrides": overrides,
+        "dataset_file": str(Path(args.dataset_file).resolve()) if args.dataset_file else None,
+    }
+    result = train(
+        agent, episodes, task, cfg, run_dir, resume=args.resume, progress=not args.no_progress,
+        run_info=info,
+    )  # fmt: skip
+    if args.json:
+        print(json.dumps(result.to_json(), indent=2))
+        return 0
+    resumed = "" if result.resumed_from is None else f" (resumed from step {result.resumed_from})"
+    print(f"trained {card.name} on {task.id}, seed {args.seed}: {result.steps} steps{resumed}")
+    print(f"  run dir     {result.run_dir}")
+    print(f"  checkpoint  {result.checkpoint}")
+    if result.final_eval is not None:
+        print(f"  final eval  {result.final_eval.summary()}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- evaluate
+def _checkpoint_stem(path: str) -> Path:
+    """A run dir (→ its latest checkpoint), a checkpoint folder, or a weights stem/file."""
+    from pldt_bench.training import latest_checkpoint
+
+    p = Path(path)
+    if p.is_dir():
+        if (p / "checkpoints").is_dir() or (p / "run.json").exists():
+            stem = latest_checkpoint(p)
+            if stem is None:
+                raise BenchError(f"run dir {p} has no checkpoint yet; train it first")
+            return stem
+        if (p / "agent.json").exists():
+            return p / "agent"
+        raise BenchError(f"{p} holds no checkpoint (no checkpoints/ or agent.json)")
+    if p.suffix in (".json", ".safetensors"):
+        p = p.with_suffix("")
+    if not p.with_suffix(".json").exists():
+        raise BenchError(
+            f"no checkpoint at {path} (expected {p.with_suffix('.json')}); check the path"
+        )
+    return p
+
+
+def _run_card(stem: Path) -> str | None:
+    """The card a run was trained with, from the run.json above a checkpoint."""
+    for parent in list(stem.parents)[:4]:
+        run = parent / "run.json"
+        if run.exists():
+            try:
+                return json.loads(run.read_text()).get("card")
+            except ValueError:
+                return None
+    return None
+
+
+def _resolve_checkpoint_class(
+    meta: dict[str, Any], stem: Path, agent_arg: str | None
+) -> type[Agent]:
+    """The Agent class a checkpoint needs: --agent's card, the run's card, a shipped card of the
+    checkpoint's agent name, or its recorded import path."""
+    from pldt_bench.algos.cards import list_cards, load_card, resolve_class
+
+    if agent_arg:
+        return load_card(agent_arg).agent_class()
+    card_ref = _run_card(stem)
+    if card_ref:
+        try:
+            return load_card(card_ref).agent_class()
+        except BenchError:
+            pass  # the card moved; fall back on the names the checkpoint records
+    name = meta.get("agent")
+    if name in list_cards():
+        card = load_card(name)
+        if card.class_path == meta.get("class"):
+            return card.agent_class()
+    return resolve_class(str(meta.get("class")), None, f"checkpoint {stem}")
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from pldt_bench.algos.base import TaskInfo, check_checkpoint_identity, config_from_mapping
+    from pldt_bench.catalog import get_task
+    from pldt_bench.evaluation import evaluate
+
+    _set_threads(args.threads)
+    task = get_task(args.task)
+    stem = _checkpoint_stem(args.checkpoint)
+    try:
+        meta = json.loads(stem.with_suffix(".json").read_text())
+    except ValueError as exc:
+        raise BenchError(
+            f"{stem.with_suffix('.json')} is not valid JSON ({exc}); retrain or restore it"
+        ) from None
+    if meta.get("format") != "pldt-bench-agent":
+        raise BenchError(f"{stem.with_suffix('.json')} is not a pldt-bench agent checkpoint")
+    cls = _resolve_checkpoint_class(meta, stem, args.agent)
+    check_checkpoint_identity(meta, cls.name, task.id)
+    config = config_from_mapping(cls.Config, meta["config"], f"checkpoint {stem}")
+    agent = cls(TaskInfo.from_json(meta["task"]), config, int(meta.get("seed", 0)), args.device)
+    agent.load(stem)
+    result = evaluate(
+        agent, task, args.episodes, args.seed, args.target_return, args.n_envs,
+        max_episode_steps=args.max_episode_steps,
+    )  # fmt: skip
+    if args.json:
+        print(
+            json.dumps({"checkpoint": str(stem), "agent": cls.name, **result.to_json()}, indent=2)
+        )
+        return 0
+    print(f"{cls.name} on {task.id} ({stem}), seeds {args.seed}..{args.seed + args.episodes - 1}")
+    rows = [(f"direction {d:+g}", r) for d, r in result.per_direction.items()] or [("", result)]
+    for label, r in rows:
+        prefix = f"  {label}: " if label else "  "
+        print(f"{prefix}returns " + " ".join(f"{x:.2f}" for x in r.returns))
+        print(f"{prefix}{r.summary()}")
+    if result.per_direction:
+        print(f"  overall: {result.summary()}")
+    if result.normalized is None:
+        print(f"  (no normalised score: the task's reference is {task.reference.status})")
+    return 0
+
+
+# ---------------------------------------------------------------------------- agents
+def _card_record(card: Any) -> dict[str, Any]:
+    return {
+        "name": card.name,
+        "class": card.class_path,
+        "file": str(card.file) if card.file else None,
+        "citation": card.citation,
+        "description": card.description,
+        "families": list(card.families),
+        "hyperparameters": {k: dict(v) for k, v in card.hyperparameters.items()},
+        "task_hyperparameters": {k: dict(v) for k, v in card.task_hyperparameters.items()},
+        "training": {k: dict(v) for k, v in card.training.items()},
+        "paper_scores_key": card.paper_scores_key,
+        "paper_scores": [{"source": r.source, "scores": dict(r.scores)} for r in card.reported],
+        "notes": list(card.notes),
+    }
+
+
+def _agents(args: argparse.Namespace) -> int:
+    from pldt_bench.algos.cards import list_cards, load_card
+    from pldt_bench.cli import render_table
+
+    if args.action == "show":
+        card = load_card(args.name)
+        if args.json:
+            print(json.dumps(_card_record(card), indent=2))
+            return 0
+        print(f"{card.name}  ({card.class_path})")
+        print(f"  {card.description}")
+        print(f"  citation   {card.citation}")
+        print(f"  families   {', '.join(card.families)}")
+        print(f"  file       {card.file}")
+        for key, table in [*card.hyperparameters.items(), *(
+            (f"task.{k}", v) for k, v in card.task_hyperparameters.items()
+        )]:  # fmt: skip
+            values = ", ".join(f"{k}={v}" for k, v in table.items())
+            print(f"  [{key}] {values}")
+        for key, table in card.training.items():
+            print(f"  training [{key}] " + ", ".join(f"{k}={v}" for k, v in table.items()))
+        if card.paper_scores_key:
+            print(f"  paper scores: column {card.paper_scores_key!r} of the task registry")
+        for rep in card.reported:
+            print(
+                f"  reported ({rep.source}): "
+                + ", ".join(f"{k} {v:g}" for k, v in rep.scores.items())
+            )
+        for note in card.notes:
+            print(f"  note: {note}")
+        return 0
+    cards = [load_card(n) for n in list_cards()]
+    if args.json:
+        print(json.dumps([_card_record(c) for c in cards], indent=2))
+        return 0
+    rows = [[c.name, c.class_path, ", ".join(c.families), c.description] for c in cards]
+    print(render_table(["agent", "class", "families", "description"], rows))
+    print(f"\n{len(cards)} agents. `pldt-bench agents show NAME` gives one in full.")
+    return 0
+
+
+# ---------------------------------------------------------------------------- standalone
+def main(argv: Sequence[str] | None = None) -> int:
+    """These commands alone (``python -m pldt_bench.algos.cli``), errors as the main CLI."""
+    parser = argparse.ArgumentParser(prog="pldt-bench")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    register(sub)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except BenchError as exc:
+        print(f"pldt-bench: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("pldt-bench: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

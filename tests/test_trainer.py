@@ -1,0 +1,258 @@
+"""The trainer: same seed → same weights and scores; 10 + resume 10 == 20 straight; DT's warm-up;
+a NaN loss stops with one line and keeps the last good checkpoint; impossible budgets refused."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from pldt_bench.algos.cards import make_agent
+from pldt_bench.algos.dt import DT
+from pldt_bench.catalog import get_task
+from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.errors import BenchError
+from pldt_bench.training import TrainConfig, latest_checkpoint, train
+
+TASK = get_task("hopper-medium")
+TINY = {"n_layer": 1, "n_embd": 32, "context": 5, "batch_size": 8, "warmup_steps": 4}
+
+
+def hopper_episodes(n: int = 4, steps: int = 30, seed: int = 0) -> EpisodeSet:
+    """A few random-action Hopper-v5 episodes (terminated when the hopper falls)."""
+    env, rng, eps = gym.make("Hopper-v5"), np.random.default_rng(seed), []
+    for i in range(n):
+        obs, _ = env.reset(seed=seed + i)
+        o, a, r, terminated = [obs], [], [], False
+        for _ in range(steps):
+            act = rng.uniform(-1, 1, 3).astype(np.float32)
+            obs, rew, terminated, _, _ = env.step(act)
+            o.append(obs), a.append(act), r.append(rew)
+            if terminated:
+                break
+        eps.append(dict(observations=np.array(o, np.float32), actions=np.array(a), rewards=np.array(r),
+                        terminated=terminated, truncated=not terminated))  # fmt: skip
+    env.close()
+    return EpisodeSet.from_episodes(eps)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> object:
+    """Tiny models on a shared machine: more threads only contend (and slow tests 10x)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def episodes() -> EpisodeSet:
+    return hopper_episodes()
+
+
+def cfg(**kw: object) -> TrainConfig:
+    base = dict(steps=20, eval_every=10, eval_episodes=2, log_every=5, eval_max_episode_steps=40)
+    return TrainConfig(**{**base, **kw})  # type: ignore[arg-type]
+
+
+def agent(episodes: EpisodeSet, seed: int = 0) -> DT:
+    return make_agent("dt", TASK, episodes, seed, TINY)
+
+
+def same_weights(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_same_seed_same_weights_and_scores(episodes: EpisodeSet, tmp_path: Path) -> None:
+    a, b, c = agent(episodes), agent(episodes), agent(episodes, seed=1)
+    ra = train(a, episodes, TASK, cfg(), tmp_path / "a", progress=False)
+    rb = train(b, episodes, TASK, cfg(), tmp_path / "b", progress=False)
+    rc = train(c, episodes, TASK, cfg(seed=1), tmp_path / "c", progress=False)
+    assert same_weights(a.state_dict(), b.state_dict())
+    assert ra.final_eval is not None and rb.final_eval is not None and rc.final_eval is not None
+    np.testing.assert_array_equal(ra.final_eval.returns, rb.final_eval.returns)
+    assert [s for s, _ in ra.evals] == [10, 20]
+    assert not same_weights(a.state_dict(), c.state_dict())
+    assert not np.array_equal(ra.final_eval.returns, rc.final_eval.returns)
+    # The training loop leaves torch's global generator as it found it.
+    before = torch.get_rng_state()
+    train(agent(episodes), episodes, TASK, cfg(steps=2), tmp_path / "d", progress=False)
+    assert torch.equal(before, torch.get_rng_state())
+
+
+def test_resume_gives_the_uninterrupted_weights(episodes: EpisodeSet, tmp_path: Path) -> None:
+    straight = agent(episodes)
+    train(straight, episodes, TASK, cfg(eval_every=0), tmp_path / "straight", progress=False)
+
+    first = agent(episodes)
+    train(first, episodes, TASK, cfg(steps=10, eval_every=0), tmp_path / "split", progress=False)
+    state = torch.load(tmp_path / "split/checkpoints/step_00000010/trainer.pt", weights_only=True)
+    assert state["step"] == 10 and set(state["optimizers"]) == {"opt"}
+    assert json.loads(state["numpy_generators"])  # the sampler's generator, as JSON
+    resumed = agent(episodes)  # a fresh process would build the agent anew
+    result = train(resumed, episodes, TASK, cfg(eval_every=0), tmp_path / "split", progress=False)
+    assert result.resumed_from == 10 and result.steps == 20
+    assert same_weights(straight.state_dict(), resumed.state_dict())
+    assert same_weights(
+        {k: v for k, v in straight.opt.state_dict()["state"][0].items()},
+        {k: v for k, v in resumed.opt.state_dict()["state"][0].items()},
+    )
+    assert [int(r["step"]) for r in rows(tmp_path / "split/metrics.csv")] == [5, 10, 15, 20]
+    assert [int(r["step"]) for r in rows(tmp_path / "split/evals.csv")] == [10, 20]
+    assert (
+        latest_checkpoint(tmp_path / "split") == tmp_path / "split/checkpoints/step_00000020/agent"
+    )
+    assert not (tmp_path / "split/checkpoints/step_00000010").exists()  # keep_checkpoints = 1
+    # Resuming a finished run trains nothing and returns the stored result.
+    again = train(
+        agent(episodes), episodes, TASK, cfg(eval_every=0), tmp_path / "split", progress=False
+    )
+    assert again.steps == 20 and again.final_eval is not None
+    np.testing.assert_array_equal(again.final_eval.returns, result.final_eval.returns)  # type: ignore[union-attr]
+
+
+def test_resume_refuses_another_run_and_no_resume_starts_over(
+    episodes: EpisodeSet, tmp_path: Path
+) -> None:
+    train(agent(episodes), episodes, TASK, cfg(steps=10, eval_every=0), tmp_path, progress=False)
+    with pytest.raises(BenchError, match=r"holds a run with another seed .*--no-resume") as e:
+        train(agent(episodes, seed=1), episodes, TASK, cfg(seed=1), tmp_path, progress=False)
+    assert "\n" not in str(e.value)
+    with pytest.raises(BenchError, match="already holds 10 steps, more than the 5"):
+        train(agent(episodes), episodes, TASK, cfg(steps=5), tmp_path, progress=False)
+    fresh = train(
+        agent(episodes, seed=1),
+        episodes,
+        TASK,
+        cfg(seed=1, steps=5),
+        tmp_path,
+        resume=False,
+        progress=False,
+    )
+    assert fresh.resumed_from is None
+    assert [int(r["step"]) for r in rows(tmp_path / "metrics.csv")] == [5]
+
+
+def test_warmup_is_dts_linear_schedule(
+    episodes: EpisodeSet, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen: list[float] = []
+    original = DT.update
+
+    def recording(self: DT, batch: object, step: int) -> dict[str, float]:
+        seen.append(self.opt.param_groups[0]["lr"])
+        return original(self, batch, step)
+
+    monkeypatch.setattr(DT, "update", recording)
+    a = make_agent("dt", TASK, episodes, 0, {**TINY, "lr": 1e-3, "warmup_steps": 4})
+    train(a, episodes, TASK, cfg(steps=6, eval_every=0), tmp_path, progress=False)
+    # kzl/decision-transformer: LambdaLR(lambda steps: min((steps + 1) / warmup_steps, 1)).
+    np.testing.assert_allclose(seen, [2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3, 1e-3])
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(
+    episodes: EpisodeSet, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    original = DT.update
+
+    def going_nan(self: DT, batch: object, step: int) -> dict[str, float]:
+        out = original(self, batch, step)
+        if step + 1 >= 7:  # the 7th update blows up the weights
+            with torch.no_grad():
+                for p in self.net.parameters():
+                    p.fill_(float("nan"))
+            out["loss"] = float("nan")
+        return out
+
+    monkeypatch.setattr(DT, "update", going_nan)
+    with pytest.raises(BenchError) as e:
+        train(agent(episodes), episodes, TASK, cfg(checkpoint_every=5), tmp_path, progress=False)
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert msg.startswith("loss became NaN at step 7; lower the learning rate")
+    assert msg.endswith(
+        f"last good checkpoint kept at {tmp_path / 'checkpoints' / 'step_00000005'}"
+    )
+    monkeypatch.setattr(DT, "update", original)
+    assert latest_checkpoint(tmp_path) == tmp_path / "checkpoints/step_00000005/agent"
+    restored = agent(episodes, seed=0)
+    restored.load(tmp_path / "checkpoints/step_00000005/agent")
+    assert all(torch.isfinite(v).all() for v in restored.state_dict().values())
+    # ... and the run resumes from it.
+    assert (
+        train(
+            agent(episodes), episodes, TASK, cfg(steps=8, eval_every=0), tmp_path, progress=False
+        ).resumed_from
+        == 5
+    )
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"steps": 0}, "steps must be an integer >= 1, got 0"),
+        ({"eval_episodes": 0}, "eval_episodes must be an integer >= 1"),
+        ({"eval_every": -1}, "eval_every must be an integer >= 0"),
+        ({"log_every": 0}, "log_every must be an integer >= 1"),
+    ],
+)
+def test_impossible_budgets_are_one_line(
+    episodes: EpisodeSet, tmp_path: Path, kw: dict, match: str
+) -> None:
+    with pytest.raises(BenchError, match=match) as e:
+        train(agent(episodes), episodes, TASK, cfg(**kw), tmp_path, progress=False)
+    assert "\n" not in str(e.value)
+
+
+def test_eval_every_beyond_steps_evaluates_once_at_the_end(
+    episodes: EpisodeSet, tmp_path: Path
+) -> None:
+    result = train(
+        agent(episodes), episodes, TASK, cfg(steps=3, eval_every=100), tmp_path, progress=False
+    )
+    assert [s for s, _ in result.evals] == [3]
+    (row,) = rows(tmp_path / "evals.csv")
+    returns = [float(x) for x in row["returns"].split()]
+    np.testing.assert_allclose(returns, result.final_eval.returns)  # type: ignore[union-attr]
+    ref = TASK.reference  # D4RL hopper: 100 * (R - min) / (max - min)
+    expected = 100 * (np.mean(returns) - ref.min) / (ref.max - ref.min)  # type: ignore[operator]
+    assert float(row["score_mean"]) == pytest.approx(expected)
+    assert json.loads((tmp_path / "result.json").read_text())["steps"] == 3
+
+
+def test_time_based_checkpoints_and_pruning(episodes: EpisodeSet, tmp_path: Path) -> None:
+    config = cfg(
+        steps=4, eval_every=0, checkpoint_every=0, checkpoint_every_s=1e-9, keep_checkpoints=2
+    )
+    train(agent(episodes), episodes, TASK, config, tmp_path, progress=False)
+    kept = sorted(p.name for p in (tmp_path / "checkpoints").glob("step_*"))
+    assert kept == ["step_00000003", "step_00000004"]  # one per step by time, newest two kept
+    assert json.loads((tmp_path / "checkpoints/latest.json").read_text()) == {
+        "step": 4,
+        "dir": "step_00000004",
+    }
+
+
+def test_resume_after_the_last_checkpoint_but_before_the_result(
+    episodes: EpisodeSet, tmp_path: Path
+) -> None:
+    first = train(
+        agent(episodes), episodes, TASK, cfg(steps=3, eval_every=0), tmp_path, progress=False
+    )
+    (tmp_path / "result.json").unlink()  # as if the run died right after its last checkpoint
+    again = train(
+        agent(episodes), episodes, TASK, cfg(steps=3, eval_every=0), tmp_path, progress=False
+    )
+    assert again.resumed_from == 3 and again.final_eval is not None
+    np.testing.assert_array_equal(again.final_eval.returns, first.final_eval.returns)  # type: ignore[union-attr]
+    assert [int(r["step"]) for r in rows(tmp_path / "evals.csv")] == [3]  # not logged twice
