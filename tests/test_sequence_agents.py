@@ -314,3 +314,20 @@ def test_multi_task_prompts_with_dotted_keys_survive_save_and_load(tmp_path: Pat
         )
         assert (fresh.eval_prompts[str(d)].observations[..., 0] == 10 * d).all()
         fresh.policy(task=d)
+
+
+@pytest.mark.parametrize("agent", ["dt", "gdt", "pldt"])
+def test_last_only_equals_the_last_row_of_the_full_forward(agent: str) -> None:
+    cls, cfg = {"dt": (DT, DTConfig), "gdt": (GDT, GDTConfig), "pldt": (PLDT, PLDTConfig)}[agent]
+    model = make(cls, cfg)
+    sampler = model.make_sampler(toy_episodes(), np.random.default_rng(0))
+    batch = sampler.sample(3)
+    seg, extra = (batch.segments, (batch.prompts.to_torch(),)) if agent == "pldt" else (batch, ())
+    s = seg.to_torch()
+    net = model.net.eval()
+    full = net(s.observations, s.actions, s.returns_to_go, s.timesteps, s.mask, *extra)
+    last = net(
+        s.observations, s.actions, s.returns_to_go, s.timesteps, s.mask, *extra, last_only=True
+    )
+    assert last.shape == (3, 1, 2)
+    assert torch.allclose(full[:, -1:], last, atol=1e-6)

@@ -80,12 +80,14 @@ class DTNet(nn.Module):
         returns_to_go: torch.Tensor,  # (B, K)
         timesteps: torch.Tensor,  # (B, K)
         mask: torch.Tensor,  # (B, K) bool
+        last_only: bool = False,  # evaluation: only the newest step's action is needed
     ) -> torch.Tensor:
         r, s, a = self.embed(returns_to_go, states, actions, timesteps)
         x = self.embed_ln(interleave(r, s, a))  # (B, 3K, C)
         rows = token_rows(states.shape[1], offset=1, device=x.device)  # the s_t tokens
-        h = self.transformer(x, attention_mask(mask, 3), out_rows=rows)  # (B, K, C)
-        return self.head(h)  # (B, K, act_dim)
+        rows = rows[-1:] if last_only else rows
+        h = self.transformer(x, attention_mask(mask, 3), out_rows=rows)  # (B, K or 1, C)
+        return self.head(h)  # (B, K or 1, act_dim)
 
 
 class DT(Agent):

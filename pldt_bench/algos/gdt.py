@@ -106,13 +106,18 @@ class GDTNet(nn.Module):
         returns_to_go: torch.Tensor,  # (B, K)
         timesteps: torch.Tensor,  # (B, K)
         mask: torch.Tensor,  # (B, K) bool
+        last_only: bool = False,  # evaluation: only the newest step's action is needed
     ) -> torch.Tensor:
         K = states.shape[1]
         r, s, a = self.embed(returns_to_go, states, actions, timesteps)
         x = self.embed_ln(interleave(r, s, a))  # (B, 3K, C)
-        rows = torch.cat([token_rows(K, S, device=x.device), token_rows(K, R, device=x.device)])
-        h = self.transformer(x, attention_mask(mask, 3), self.relations[: 3 * K, : 3 * K], rows)
-        return self.head(torch.cat([h[:, :K], h[:, K:]], dim=-1))  # [s_t ; R̂_t] → (B, K, act)
+        s_rows, r_rows = token_rows(K, S, device=x.device), token_rows(K, R, device=x.device)
+        if last_only:
+            s_rows, r_rows = s_rows[-1:], r_rows[-1:]
+        n = s_rows.shape[0]
+        rel = self.relations[: 3 * K, : 3 * K]  # type: ignore[index]
+        h = self.transformer(x, attention_mask(mask, 3), rel, torch.cat([s_rows, r_rows]))
+        return self.head(torch.cat([h[:, :n], h[:, n:]], dim=-1))  # [s_t ; R̂_t] → (B, n, act)
 
 
 class GDT(Agent):

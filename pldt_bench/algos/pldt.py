@@ -209,6 +209,7 @@ class PLDTNet(nn.Module):
         timesteps: torch.Tensor,  # (B, K)
         mask: torch.Tensor,  # (B, K) bool
         prompt: PromptBatch | None = None,  # tensors, K′ steps; required when use_prompt
+        last_only: bool = False,  # evaluation: only the newest step's action is needed
     ) -> torch.Tensor:
         cfg = self.cfg
         main_feat = None
@@ -230,6 +231,7 @@ class PLDTNet(nn.Module):
             full_mask = torch.cat([prompt.mask, mask], dim=1)
         K = states.shape[1]
         rows = token_rows(K, offset=1, start=tokens.shape[1] - 3 * K, device=tokens.device)
+        rows = rows[-1:] if last_only else rows
         h = self.transformer(self.embed_ln(tokens), attention_mask(full_mask, 3), out_rows=rows)
         return self.head(h)  # outputs at the main s_t tokens → (B, K, act)
 
@@ -369,13 +371,13 @@ class PLDT(Agent):
             prompt = self.eval_prompts[key].to_torch(self.device)
         net = self.net
 
-        def forward(states, actions, rtg, timesteps, mask):  # type: ignore[no-untyped-def]
+        def forward(states, actions, rtg, timesteps, mask, last_only=False):  # type: ignore[no-untyped-def]
             n = states.shape[0]
             p = None if prompt is None else PromptBatch(
                 **{f.name: getattr(prompt, f.name).expand(n, *getattr(prompt, f.name).shape[1:])
                    for f in fields(PromptBatch)}
             )  # fmt: skip
-            return net(states, actions, rtg, timesteps, mask, p)
+            return net(states, actions, rtg, timesteps, mask, p, last_only=last_only)
 
         return SequencePolicy(forward, self.task, self.config.context, self.device)
 

@@ -48,10 +48,8 @@ def gradient_step(
     return {"loss": loss.item(), "grad_norm": grad_norm.item()}
 
 
-# forward(states, actions, returns_to_go, timesteps, mask) -> (B, K, act_dim) predictions
-ForwardFn = Callable[
-    [torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor
-]
+# forward(states, actions, returns_to_go, timesteps, mask, last_only=True) -> (B, 1, act_dim)
+ForwardFn = Callable[..., torch.Tensor]
 
 
 class SequencePolicy:
@@ -106,7 +104,7 @@ class SequencePolicy:
         d = self.device
         pred = self.forward(
             to_tensor(self.obs, d), to_tensor(self.actions, d), to_tensor(self.rtg, d),
-            to_tensor(self.timesteps, d), to_tensor(self.mask, d),
+            to_tensor(self.timesteps, d), to_tensor(self.mask, d), last_only=True,
         )[:, -1]  # fmt: skip
         if t.discrete:
             action = pred.argmax(-1).cpu().numpy()
