@@ -14,12 +14,12 @@ field 'max_episode_steps' must be a positive integer, got -5``).
 from __future__ import annotations
 
 import sys
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, ClassVar, Generic, TypeVar
 
 from pldt_bench.errors import CatalogError, UnknownIdError
 from pldt_bench.paths import catalog_dir
@@ -29,6 +29,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
+T = TypeVar("T")
 FAMILIES = ("mujoco", "cheetah_dir", "maze2d", "adroit", "atari")
 SCORE_KINDS = ("d4rl", "atari_gamer", "measured")
 VARIANTS = ("delayed",)
@@ -238,15 +239,48 @@ def _choice(value: str, allowed: tuple[str, ...], what: str, where: str) -> str:
     return value
 
 
+def read_toml(path: Path) -> dict[str, Any]:
+    """Parse one catalogue file (tasks, dataset or agent cards, suites); a syntax error is one
+    line naming the file and the position."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise CatalogError(
+            f"{display_path(path)}: malformed TOML ({exc}); fix the syntax at that line"
+        ) from None
+
+
+class IdLookup(Generic[T]):
+    """Read-only id → spec mapping whose unknown ids fail with the closest matches."""
+
+    kind: ClassVar[str]
+    """What an id names ('task', 'dataset'), for the error message."""
+    hint: ClassVar[str]
+    """Where to list the known ids ('`pldt-bench tasks` lists them.')."""
+
+    def _entries(self) -> Mapping[str, T]:
+        raise NotImplementedError
+
+    def __getitem__(self, key: str) -> T:
+        try:
+            return self._entries()[key]
+        except KeyError:
+            raise UnknownIdError(self.kind, key, self._entries(), hint=self.hint) from None
+
+    def __iter__(self) -> Iterator[T]:
+        return iter(self._entries().values())
+
+    def __len__(self) -> int:
+        return len(self._entries())
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._entries()
+
+
 def load_family_file(path: Path) -> list[TaskSpec]:
     """Read one ``envs/<family>.toml`` file into its tasks (variants expanded)."""
     where = display_path(path)
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise CatalogError(
-            f"{where}: malformed TOML ({exc}); fix the syntax at that line"
-        ) from None
+    doc = read_toml(path)
     top = Fields(doc, where, _FILE_FIELDS)
     family = _choice(top.text("family"), FAMILIES, "family", where)
     default_score = top.text("score", "d4rl")
@@ -341,27 +375,15 @@ def _variant(spec: TaskSpec, variant: str) -> TaskSpec:
 
 
 @dataclass(frozen=True)
-class TaskRegistry:
+class TaskRegistry(IdLookup[TaskSpec]):
     """All tasks of all catalogue files, by id."""
 
+    kind: ClassVar[str] = "task"
+    hint: ClassVar[str] = "`pldt-bench tasks` lists them."
     tasks: Mapping[str, TaskSpec]
 
-    def __getitem__(self, task_id: str) -> TaskSpec:
-        try:
-            return self.tasks[task_id]
-        except KeyError:
-            raise UnknownIdError(
-                "task", task_id, self.tasks, hint="`pldt-bench tasks` lists them."
-            ) from None
-
-    def __iter__(self):  # type: ignore[no-untyped-def]
-        return iter(self.tasks.values())
-
-    def __len__(self) -> int:
-        return len(self.tasks)
-
-    def __contains__(self, task_id: object) -> bool:
-        return task_id in self.tasks
+    def _entries(self) -> Mapping[str, TaskSpec]:
+        return self.tasks
 
     def family(self, family: str) -> list[TaskSpec]:
         """Tasks of one family, in catalogue order."""

@@ -49,7 +49,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
-from pldt_bench.catalog import FAMILIES, TaskSpec, registry
+from pldt_bench.catalog import FAMILIES, TaskSpec, read_toml, registry
 from pldt_bench.errors import BenchError, CatalogError, UnknownIdError
 from pldt_bench.paths import catalog_dir
 
@@ -57,9 +57,9 @@ if TYPE_CHECKING:
     from pldt_bench.algos.base import Agent
 
 if sys.version_info >= (3, 11):
-    import tomllib
+    pass
 else:  # pragma: no cover - exercised on Python 3.10 only
-    import tomli as tomllib
+    pass
 
 _FIELDS = {
     "name", "class", "path", "citation", "description", "families", "paper_scores_key",
@@ -356,13 +356,7 @@ def read_card(path: str | Path) -> AgentCard:
         raise CatalogError(
             f"no agent card at {path}; check the path (`pldt-bench agents` lists the shipped ones)"
         )
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise CatalogError(
-            f"{where}: malformed TOML ({exc}); fix the syntax at that line"
-        ) from None
-    return parse_card(doc, where, path.resolve())
+    return parse_card(read_toml(path), where, path.resolve())
 
 
 def list_cards() -> list[str]:

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from pldt_bench.algos.base import Agent, Policy, TaskInfo, seeded
+from pldt_bench.algos.dt import DTConfig
 from pldt_bench.algos.sequence import SequencePolicy, adamw, gradient_step
 from pldt_bench.algos.transformer import (
     CausalTransformer,
@@ -55,33 +56,8 @@ def graph_relations(K: int) -> torch.Tensor:
 
 
 @dataclass(frozen=True)
-class GDTConfig:
-    """GDT hyperparameters; defaults are DT's MuJoCo settings with GDT's 3 layers."""
-
-    context: int = 20
-    """K: steps of context."""
-    n_layer: int = 3
-    """Transformer blocks (GDT: 3 on D4RL, 6 on Atari)."""
-    n_head: int = 1
-    """Attention heads."""
-    n_embd: int = 128
-    """Embedding width."""
-    dropout: float = 0.1
-    """Dropout."""
-    activation: str = "relu"
-    """MLP activation."""
-    lr: float = 1e-4
-    """AdamW learning rate."""
-    weight_decay: float = 1e-4
-    """AdamW weight decay."""
-    warmup_steps: int = 10_000
-    """Linear learning-rate warm-up."""
-    grad_clip: float = 0.25
-    """Gradient-norm clip."""
-    batch_size: int = 64
-    """Segments per update."""
-    precision: str = "fp32"
-    """'fp32', or 'bf16' to autocast matmuls to bfloat16 on the CPU."""
+class GDTConfig(DTConfig):
+    """GDT hyperparameters: DT's (dt.py), with GDT's 3 layers on D4RL (6 on Atari, in the card)."""
 
 
 class GDTNet(nn.Module):

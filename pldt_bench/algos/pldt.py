@@ -38,6 +38,7 @@ import torch
 from torch import nn
 
 from pldt_bench.algos.base import Agent, Policy, TaskInfo, seeded, to_tensor
+from pldt_bench.algos.dt import DTConfig
 from pldt_bench.algos.sequence import SequencePolicy, adamw, gradient_step
 from pldt_bench.algos.transformer import (
     CausalTransformer,
@@ -57,33 +58,16 @@ SELECTIONS = ("top_return", "random", "lowest_return")
 
 
 @dataclass(frozen=True)
-class PLDTConfig:
-    """PLDT hyperparameters; defaults are the seed paper's Table 3 (MuJoCo / Adroit)."""
+class PLDTConfig(DTConfig):
+    """PLDT hyperparameters: DT's fields (dt.py) plus the prompt and the extractor.
 
-    context: int = 20
-    """K: steps in the main sequence (Table 3: 20; Table 4: 50 Pong, 30 other games)."""
+    The inherited defaults are the seed paper's Table 3 (MuJoCo / Adroit): K = 20, dropout 0.1,
+    lr 1e-4, weight decay 1e-4, embedding 128, batch 64 (the reference code used 16), 1 head;
+    its code adds 3 layers, 10k warm-up steps and clip 0.25. Table 4 (Atari) — K 50 Pong / 30
+    other games, lr 6e-4, embedding 64 — is in agents/pldt.toml."""
+
     prompt_length: int = 5
     """K′: steps of the trajectory prompt (Tables 3 and 4: 5)."""
-    n_layer: int = 3
-    """Transformer blocks (the reference code: 3)."""
-    n_head: int = 1
-    """Attention heads (Tables 3 and 4: 1)."""
-    n_embd: int = 128
-    """Embedding width (Table 3: 128; Table 4: 64)."""
-    dropout: float = 0.1
-    """Dropout (Tables 3 and 4: 0.1)."""
-    activation: str = "relu"
-    """MLP activation (the reference code's GPT-2 config: relu)."""
-    lr: float = 1e-4
-    """AdamW learning rate (Table 3: 1e-4; Table 4: 6e-4)."""
-    weight_decay: float = 1e-4
-    """AdamW weight decay (Tables 3 and 4: 1e-4)."""
-    warmup_steps: int = 10_000
-    """Linear learning-rate warm-up (the reference code: 10k steps)."""
-    grad_clip: float = 0.25
-    """Gradient-norm clip (the reference code: 0.25)."""
-    batch_size: int = 64
-    """Segments per update (Table 3: 64; the reference code used 16)."""
     use_prompt: bool = True
     """False: the paper's no-prompt ablation (Fig. 11)."""
     extractor: str = "lstm"
@@ -107,8 +91,6 @@ class PLDTConfig:
     """Dataset id to draw prompts from ('' = the training set), e.g. 'hopper-expert-v0'."""
     prompt_return: str = "rtg"
     """What the prompt's R̂′ tokens carry: 'rtg' (Prompt-DT, the reference code) or 'reward' (r′)."""
-    precision: str = "fp32"
-    """'fp32', or 'bf16' to autocast matmuls to bfloat16 on the CPU."""
 
     def __post_init__(self) -> None:
         for name, allowed in (

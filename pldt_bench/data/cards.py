@@ -22,16 +22,16 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, ClassVar
 
-from pldt_bench.catalog import Fields, TaskRegistry, display_path, registry
+from pldt_bench.catalog import Fields, IdLookup, TaskRegistry, display_path, read_toml, registry
 from pldt_bench.errors import CatalogError, UnknownIdError
 from pldt_bench.paths import catalog_dir
 
 if sys.version_info >= (3, 11):
-    import tomllib
+    pass
 else:  # pragma: no cover - exercised on Python 3.10 only
-    import tomli as tomllib
+    pass
 
 SOURCES = ("generated", "minari", "d4rl_hdf5", "dqn_replay")
 RECIPES = ("random", "policy", "replay", "mixture", "waypoint", "dqn_mixture")
@@ -206,12 +206,7 @@ def _card(raw: Mapping[str, Any], where_file: str) -> DatasetSpec:
 def load_card_file(path: Path) -> list[DatasetSpec]:
     """Read one ``datasets/<family>.toml`` into its cards (not yet checked against tasks)."""
     where = display_path(path)
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise CatalogError(
-            f"{where}: malformed TOML ({exc}); fix the syntax at that line"
-        ) from None
+    doc = read_toml(path)
     top = Fields(doc, where, _FILE_FIELDS)
     defaults = top.table_of("defaults")
     unknown = sorted(set(defaults) - _CARD_FIELDS)
@@ -229,27 +224,15 @@ def load_card_file(path: Path) -> list[DatasetSpec]:
 
 
 @dataclass(frozen=True)
-class DatasetRegistry:
+class DatasetRegistry(IdLookup[DatasetSpec]):
     """All dataset cards, by id, checked against the task registry."""
 
+    kind: ClassVar[str] = "dataset"
+    hint: ClassVar[str] = "`pldt-bench datasets list` lists them."
     cards: Mapping[str, DatasetSpec] = field(default_factory=lambda: MappingProxyType({}))
 
-    def __getitem__(self, dataset_id: str) -> DatasetSpec:
-        try:
-            return self.cards[dataset_id]
-        except KeyError:
-            raise UnknownIdError(
-                "dataset", dataset_id, self.cards, hint="`pldt-bench datasets list` lists them."
-            ) from None
-
-    def __iter__(self):  # type: ignore[no-untyped-def]
-        return iter(self.cards.values())
-
-    def __len__(self) -> int:
-        return len(self.cards)
-
-    def __contains__(self, dataset_id: object) -> bool:
-        return dataset_id in self.cards
+    def _entries(self) -> Mapping[str, DatasetSpec]:
+        return self.cards
 
 
 def _check_against_tasks(cards: Mapping[str, DatasetSpec], tasks: TaskRegistry) -> None:
