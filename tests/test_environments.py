@@ -254,7 +254,7 @@ def test_flatten_goal_layout():
     import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
-    raw = gym.make("PointMaze_UMaze-v3", continuing_task=True, reset_target=False)
+    raw = gym.make("PointMaze_UMaze-v3", **get_task("maze2d-umaze").env_kwargs)
     env = make_task_env("maze2d-umaze")
     assert env.observation_space == gym.spaces.Box(-np.inf, np.inf, (6,), np.float64)
     raw_obs, _ = raw.reset(seed=4)

@@ -15,7 +15,9 @@
 - ``mixture``: the ``components`` datasets concatenated in order (medium-expert = medium,
   expert); their sizes must add up to ``n_steps``.
 - ``waypoint``: the Maze2D waypoint controller (:mod:`pldt_bench.data.maze`). Params:
-  ``noise_std`` (0.5), ``goal_radius`` (0.1), ``resample_goals`` (True), ``n_envs``.
+  ``noise_std`` (0.5), ``goal_radius`` (0.1), ``resample_goals`` (True), ``relabel``
+  (``"target"``: rewards and observed goal are the task's fixed target, as D4RL's relabelled
+  maze2d data; ``"current"``: they follow the goal the controller chases), ``n_envs``.
 - ``dqn_mixture``: DQN-replay in miniature: each DQN snapshot in ``policies`` (training stages,
   earliest first) collects an equal share ε-greedily; frames stored singly. Params: ``epsilon``
   (0.01), ``n_envs``, ``env_kwargs``.
@@ -66,7 +68,7 @@ _PARAMS: Mapping[str, frozenset[str]] = MappingProxyType({
     "policy": frozenset({"deterministic", "noise_std", "epsilon", "n_envs", "env_kwargs"}),
     "replay": frozenset({"file"}),
     "mixture": frozenset(),
-    "waypoint": frozenset({"noise_std", "goal_radius", "resample_goals", "n_envs"}),
+    "waypoint": frozenset({"noise_std", "goal_radius", "resample_goals", "relabel", "n_envs"}),
     "dqn_mixture": frozenset({"epsilon", "n_envs", "env_kwargs"}),
 })  # fmt: skip
 # A card file's [defaults] params reach every card of the file, so a parameter another recipe
@@ -213,6 +215,7 @@ def _waypoint(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> A
         noise_std=float(params.get("noise_std", maze.ACTION_NOISE_STD)),
         goal_radius=float(params.get("goal_radius", maze.GOAL_RADIUS)),
         resample_goals=bool(params.get("resample_goals", True)),
+        relabel=str(params.get("relabel", maze.RELABEL)),
         progress=progress,
         desc=spec.id,
     )
