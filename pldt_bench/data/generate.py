@@ -167,7 +167,7 @@ def _replay(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any
     if not path.exists():
         raise DataError(
             f"dataset {spec.id!r}: replay buffer {path} is missing; export the zoo run's buffer "
-            "there (`pldt-bench zoo replay RUN --out PATH`) or point params.file at the file"
+            "there (`pldt-bench policies replay RUN --out PATH`) or point params.file at the file"
         )
     ds = EpisodeSet.load_npz(path)
     n = spec.n_steps  # an upper bound: the run stopped when it reached medium return

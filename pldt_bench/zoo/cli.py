@@ -1,0 +1,213 @@
+"""`pldt-bench policies ...`: train, list, show, evaluate and ship behaviour policies.
+
+The package CLI calls :func:`register` with its subparsers; every subcommand sets
+``func(args) -> int`` (exit code) as its default, so the main CLI runs ``args.func(args)``.
+Until the main CLI exists, ``python -m pldt_bench.zoo.cli policies ...`` works the same.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from pldt_bench.errors import BenchError
+
+# Kept here, not in train.py, so that building the CLI does not import torch and SB3.
+ALGORITHMS = ("SAC", "TD3", "DQN")
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of `policies train` (shared by this module's main and the package CLI)."""
+    p.add_argument("env", help="catalogue env name: hopper, halfcheetah, walker2d, pen, ...")
+    p.add_argument(
+        "--quality",
+        default="expert",
+        choices=["expert", "medium", "stages"],
+        help="expert: train to --steps; medium: stop once the medium snapshot and "
+        "its replay are exported; stages: Atari mixture (keep every snapshot)",
+    )
+    p.add_argument(
+        "--algo",
+        default=None,
+        choices=ALGORITHMS,
+        help="default: TD3 for continuous control, DQN for Atari",
+    )
+    p.add_argument("--steps", type=int, default=1_000_000, help="environment-step target")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-every", type=int, default=10_000)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds")
+    p.add_argument("--no-replay", action="store_true", help="do not record transitions")
+    p.add_argument(
+        "--hp",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a hyperparameter (JSON value), e.g. --hp learning_starts=1000",
+    )
+    p.add_argument("--run", default="", help="run folder name (default <env>-<algo>-s<seed>)")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the `policies` command (and its subcommands) to the main CLI's subparsers."""
+    p = subparsers.add_parser(
+        "policies",
+        help="behaviour-policy zoo: train, list, show, evaluate, ship",
+        description="Behaviour policies that generate the benchmark's datasets.",
+    )
+    sub = p.add_subparsers(dest="policies_command", metavar="SUBCOMMAND", required=True)
+
+    t = sub.add_parser(
+        "train",
+        help="train (or --resume) a zoo run with stable-baselines3",
+        description="One SB3 run on one environment; checkpoints under $PLDT_BENCH_HOME/zoo/<run>. "
+        "Example: pldt-bench policies train hopper --quality expert --steps 1000000 --seed 0",
+    )
+    add_train_arguments(t)
+    t.set_defaults(func=_train)
+
+    ls = sub.add_parser("list", help="list shipped policies (and zoo runs with --runs)")
+    ls.add_argument("--runs", action="store_true", help="also list local zoo runs and progress")
+    ls.set_defaults(func=_list)
+
+    sh = sub.add_parser("show", help="print a policy's metadata (name or path)")
+    sh.add_argument("name", help="shipped policy name, or path to a policy .json")
+    sh.set_defaults(func=_show)
+
+    ev = sub.add_parser("evaluate", help="measure a policy's return over seeded episodes")
+    ev.add_argument("name", help="shipped policy name, or path to a policy .json")
+    ev.add_argument("--episodes", type=int, default=10)
+    ev.add_argument("--seed", type=int, default=0, help="episode i uses reset(seed=SEED+i)")
+    ev.add_argument("--stochastic", action="store_true", help="sample actions (SAC) instead")
+    ev.add_argument("--epsilon", type=float, default=0.0, help="ε-greedy (discrete policies)")
+    ev.set_defaults(func=_evaluate)
+
+    sp = sub.add_parser(
+        "ship",
+        help="copy a run snapshot into datasets/policies/NAME, re-measured (float16 if harmless)",
+    )
+    sp.add_argument("snapshot", help="path to a snapshot .json under a zoo run's snapshots/")
+    sp.add_argument("name", help="shipped name, e.g. hopper-medium or hopper-td3-300k")
+    sp.add_argument("--episodes", type=int, default=20)
+    sp.add_argument("--float32", action="store_true", help="keep float32 weights")
+    sp.add_argument("--out", default=None, help="target folder (default: datasets/policies)")
+    sp.set_defaults(func=_ship)
+
+    rp = sub.add_parser(
+        "replay", help="export a zoo run's medium-replay episodes (EpisodeSet npz) to a file"
+    )
+    rp.add_argument("run", help="zoo run name, e.g. hopper-td3-s0")
+    rp.add_argument("--out", default=None, help="default: <run>/medium-replay.npz")
+    rp.set_defaults(func=_replay)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from pldt_bench.zoo.train import train_main
+
+    return train_main(args)
+
+
+def _list(args: argparse.Namespace) -> int:
+    from pldt_bench.data.policy import list_policies, policies_dir, read_metadata
+
+    names = list_policies()
+    if not names:
+        print(f"no shipped policies in {policies_dir()}")
+    for name in names:
+        m = read_metadata(name)
+        ev, prov = m.get("evaluation") or {}, m.get("provenance") or {}
+        score = ev.get("normalised_score")
+        print(
+            f"{name:32s} {prov.get('algorithm', '?'):4s} {prov.get('total_steps', 0):>9d} steps  "
+            f"return {ev.get('return_mean', float('nan')):9.1f} ± {ev.get('return_std', 0):7.1f}  "
+            f"score {'-' if score is None else f'{score:6.1f}'}"
+        )
+    if args.runs:
+        from pldt_bench.paths import home
+
+        for state_path in sorted((home() / "zoo").glob("*/state.json")):
+            s = json.loads(state_path.read_text())
+            best = s.get("best") or {}
+            print(
+                f"run {state_path.parent.name:28s} {s.get('status', '?'):8s} "
+                f"step {s.get('steps', 0):>9d}  best {best.get('return_mean', float('nan')):9.1f}"
+                f" (score {best.get('normalised')})  medium @ "
+                f"{(s.get('medium') or {}).get('steps', '-')}"
+            )
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    from pldt_bench.data.policy import read_metadata
+
+    print(json.dumps(read_metadata(args.name), indent=2))
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from pldt_bench.data.policy import load_policy
+    from pldt_bench.zoo.train import _zenv_for, evaluate, make_env
+
+    policy = load_policy(args.name)
+    zenv = _zenv_for(policy.provenance)
+    ev = evaluate(
+        policy,
+        lambda: make_env(zenv.env_id, zenv.env_kwargs, train=False),
+        episodes=args.episodes,
+        first_seed=args.seed,
+        rng=np.random.default_rng(args.seed),
+        deterministic=not args.stochastic,
+        epsilon=args.epsilon,
+        zenv=zenv,
+    )
+    score = "-" if ev.normalised_score is None else f"{ev.normalised_score:.1f}"
+    print(
+        f"{policy.name}: return {ev.return_mean:.1f} ± {ev.return_std:.1f} over {ev.episodes} "
+        f"episodes (seeds {ev.first_seed}..{ev.first_seed + ev.episodes - 1}), normalised {score}"
+    )
+    return 0
+
+
+def _ship(args: argparse.Namespace) -> int:
+    from pldt_bench.zoo.train import ship
+
+    path = ship(
+        args.snapshot, args.name, out_dir=args.out, episodes=args.episodes, half=not args.float32
+    )
+    print(f"wrote {path} and {Path(path).with_suffix('.safetensors')}")
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from pldt_bench.data.episodes import EpisodeSet
+    from pldt_bench.zoo.train import reexport_replay
+
+    path = reexport_replay(args.run, args.out)
+    es = EpisodeSet.load_npz(path)
+    print(
+        f"wrote {path}: {es.n_episodes} episodes, {es.n_steps} steps, "
+        f"{path.stat().st_size / 2**20:.1f} MiB"
+    )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Standalone entry point: ``python -m pldt_bench.zoo.cli policies ...``."""
+    parser = argparse.ArgumentParser(prog="pldt-bench")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except BenchError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

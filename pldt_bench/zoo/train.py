@@ -1,0 +1,991 @@
+"""Zoo training jobs: one stable-baselines3 run on one environment, resumable, that exports
+behaviour-policy snapshots and records its own transitions (for medium-replay).
+
+A job lives in one run folder, ``$PLDT_BENCH_HOME/zoo/<run>/``::
+
+    config.json          the job (env, algorithm, step target, seed, hyperparameters)
+    state.json           progress: steps, wall time, evaluations, checkpoint, medium snapshot
+    ckpt-<steps>/        SB3 model.zip + replay_buffer.pkl + the recorder's open episode
+    eval.csv             one row per evaluation
+    snapshots/           every evaluation's actor as a BehaviourPolicy (safetensors + json)
+    replay/              recorded episodes in EpisodeSet npz chunks, until the medium snapshot
+    medium-replay.npz    all transitions from step 0 to the medium snapshot, as an EpisodeSet
+    log.txt              progress lines (when started with the nohup command of the README)
+
+The SB3 checkpoint files (zip, replay-buffer pickle) are local only: they resume a run on the
+machine that wrote them and never cross machines. Everything that leaves the machine is a
+BehaviourPolicy (safetensors) or an EpisodeSet (npz).
+
+Checkpoints are written every ``checkpoint_every_s`` seconds, at the end and on SIGTERM/SIGINT:
+first into ``ckpt-<steps>.tmp/``, renamed when complete, then ``state.json`` is replaced — so a
+crash at any moment leaves the previous checkpoint intact. ``--resume`` reloads the last one and
+continues to the same step target. A resumed run is not bit-identical to an uninterrupted one
+(the environment is reset and re-seeded with ``seed + steps``, the open episode is closed as
+truncated, and the step in flight when a stop was requested is lost).
+
+Quality levels (D4RL, Fu et al. 2020, sec. 5): "medium" = the policy of a run stopped at about a
+third of expert performance; "medium-replay" = that run's replay buffer; "expert" = the fully
+trained policy. Here the medium snapshot is the first evaluation whose normalised score reaches
+MEDIUM_SCORE; the expert candidate is the best evaluation at the end; names are only given when
+the measured score meets the level (:func:`quality_of`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import inspect
+import json
+import os
+import shutil
+import signal
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.data.policy import (
+    BehaviourPolicy,
+    Evaluation,
+    Provenance,
+    from_sb3,
+    load_policy,
+    package_versions,
+)
+from pldt_bench.errors import BenchError, DataError, UnknownIdError
+from pldt_bench.paths import home
+from pldt_bench.zoo.cli import ALGORITHMS, add_train_arguments
+
+CONFIG_VERSION = 1
+
+# D4RL "medium": about one third of expert (Fu et al. 2020). We take the first evaluation at or
+# above a normalised score of 100/3 and accept a shipped "medium" policy in [MEDIUM_MIN, MEDIUM_MAX]
+# (D4RL's own medium datasets average 40-62 normalised: d4rl infos, halfcheetah/hopper/walker2d).
+MEDIUM_SCORE = 100.0 / 3.0
+MEDIUM_MIN, MEDIUM_MAX = 25.0, 65.0
+# "expert": D4RL's expert defines 100; we call a policy expert when it reaches 90 (within 10%).
+EXPERT_MIN = 90.0
+
+# Per-algorithm defaults for continuous control. TD3: the author's code (sfujim/TD3 main.py:
+# 256-256 MLPs, lr 3e-4, batch 256, 25k random start steps, exploration noise 0.1, policy
+# delay 2, target noise 0.2 clipped at 0.5). SAC: SB3 defaults (256-256, lr 3e-4, batch 256,
+# automatic entropy) with rl-baselines3-zoo's 10k start steps for MuJoCo.
+CONTINUOUS_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
+    "TD3": {
+        "learning_rate": 3e-4, "batch_size": 256, "learning_starts": 25_000, "tau": 0.005,
+        "gamma": 0.99, "policy_delay": 2, "target_policy_noise": 0.2, "target_noise_clip": 0.5,
+        "net_arch": [256, 256], "action_noise_std": 0.1,
+    },
+    "SAC": {
+        "learning_rate": 3e-4, "batch_size": 256, "learning_starts": 10_000, "tau": 0.005,
+        "gamma": 0.99, "net_arch": [256, 256],
+    },
+}  # fmt: skip
+# DQN (Atari): rl-baselines3-zoo hyperparams/dqn.yml atari entry (Nature DQN CNN).
+DQN_DEFAULTS: Mapping[str, Any] = {
+    "learning_rate": 1e-4, "batch_size": 32, "learning_starts": 100_000, "buffer_size": 100_000,
+    "target_update_interval": 1000, "train_freq": 4, "gradient_steps": 1,
+    "exploration_fraction": 0.1, "exploration_final_eps": 0.01, "optimize_memory_usage": False,
+}  # fmt: skip
+
+
+# ------------------------------------------------------------------------ environments
+@dataclass(frozen=True)
+class ZooEnv:
+    """Which environment a zoo job trains on, and how its returns are normalised."""
+
+    name: str
+    """Catalogue env name ('hopper', 'cheetah_dir_forward', 'pen', 'breakout')."""
+    family: str
+    """Catalogue family ('mujoco', 'cheetah_dir', 'adroit', 'atari')."""
+    env_id: str
+    """Gymnasium id ('Hopper-v5', 'pldt_bench/CheetahDir-v0')."""
+    env_kwargs: Mapping[str, Any]
+    """Keyword arguments for gymnasium.make (Cheetah-dir: direction)."""
+    max_episode_steps: int
+    """Episode time limit (the catalogue's)."""
+    ref_min: float | None
+    """Return scored 0 (None while the catalogue's reference is a placeholder)."""
+    ref_max: float | None
+    """Return scored 100."""
+    ref_source: str
+    """Where the references come from."""
+
+
+def zoo_env(name: str) -> ZooEnv:
+    """Look an environment up in the task catalogue by env name ('hopper', 'cheetah-dir')."""
+    from pldt_bench.catalog import registry
+
+    key = name.replace("-", "_")
+    tasks: dict[str, Any] = {}
+    for task in registry():
+        tasks.setdefault(task.env_name, task)
+    if key not in tasks:
+        raise UnknownIdError(
+            "zoo environment", name, tasks, hint="use a catalogue env name ('hopper', 'pen', ...)"
+        )
+    t = tasks[key]
+    ref = t.reference
+    return ZooEnv(
+        name=key, family=t.family, env_id=t.env_id, env_kwargs=dict(t.env_kwargs),
+        max_episode_steps=t.max_episode_steps, ref_min=ref.min if ref.ready else None,
+        ref_max=ref.max if ref.ready else None, ref_source=ref.source,
+    )  # fmt: skip
+
+
+def make_env(
+    env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, train: bool = True
+) -> Any:
+    """Build one Gymnasium environment by id + kwargs (every job goes through here).
+
+    MuJoCo / Adroit / Cheetah-dir: ``gymnasium.make(env_id, **kwargs)``. Atari (``ALE/...``): the
+    DQN preprocessing of Mnih et al. 2015 as SB3's AtariWrapper does it (30 no-op starts, frame
+    skip 4 with max-pool, 84×84 grey, 4-frame stack), plus, when ``train``, life loss as
+    terminal and rewards clipped to their sign (training signals only; evaluations use
+    ``train=False`` and score the game's true return)."""
+    import gymnasium as gym
+
+    import pldt_bench  # noqa: F401 - registers pldt_bench/* environments (Cheetah-dir)
+
+    kwargs = dict(env_kwargs or {})
+    if env_id.startswith("ALE/"):
+        import ale_py
+
+        gym.register_envs(ale_py)
+        env = gym.make(env_id, **kwargs)
+        env = gym.wrappers.AtariPreprocessing(
+            env, noop_max=30, frame_skip=4, screen_size=84, terminal_on_life_loss=train,
+            grayscale_obs=True, scale_obs=False,
+        )  # fmt: skip
+        if train:
+            env = gym.wrappers.TransformReward(env, lambda r: float(np.sign(float(r))))
+        return gym.wrappers.FrameStackObservation(env, 4)
+    if env_id.startswith("AdroitHand"):
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+    return gym.make(env_id, **kwargs)
+
+
+# ------------------------------------------------------------------------ evaluation
+def _ref_range(env: ZooEnv) -> float | None:
+    if env.ref_min is None or env.ref_max is None:
+        return None
+    return env.ref_max - env.ref_min
+
+
+def normalised(value: float, env: ZooEnv) -> float | None:
+    """100·(R − ref_min)/(ref_max − ref_min), or None without references (scores.md)."""
+    if env.ref_min is None or env.ref_max is None:
+        return None
+    return 100.0 * (value - env.ref_min) / (env.ref_max - env.ref_min)
+
+
+def evaluate(
+    policy: BehaviourPolicy,
+    env_fn: Callable[[], Any],
+    *,
+    episodes: int = 10,
+    first_seed: int = 0,
+    rng: np.random.Generator | None = None,
+    deterministic: bool = True,
+    epsilon: float = 0.0,
+    zenv: ZooEnv | None = None,
+    env_id: str = "",
+) -> Evaluation:
+    """Play `episodes` episodes (episode i: reset(seed=first_seed + i)) in lockstep, one batched
+    act() per step, and summarise the returns. Same seeds → same numbers."""
+    if episodes < 1:
+        raise BenchError(f"episodes must be >= 1, got {episodes}")
+    rng = rng if rng is not None else np.random.default_rng(first_seed)
+    envs = [env_fn() for _ in range(episodes)]
+    obs = np.stack([e.reset(seed=first_seed + i)[0] for i, e in enumerate(envs)])
+    returns, lengths = np.zeros(episodes), np.zeros(episodes, dtype=np.int64)
+    alive = np.ones(episodes, dtype=bool)
+    while alive.any():
+        idx = np.flatnonzero(alive)
+        actions = policy.act(obs[idx], rng, deterministic=deterministic, epsilon=epsilon)
+        for j, i in enumerate(idx):
+            o, r, term, trunc, _ = envs[i].step(actions[j])
+            returns[i] += float(r)
+            lengths[i] += 1
+            obs[i] = o
+            if term or trunc:
+                alive[i] = False
+    for e in envs:
+        e.close()
+    mean, std = float(returns.mean()), float(returns.std())
+    score = normalised(mean, zenv) if zenv else None
+    scale = _ref_range(zenv) if zenv else None
+    return Evaluation(
+        return_mean=mean, return_std=std, episodes=episodes, first_seed=first_seed,
+        env_id=env_id or (zenv.env_id if zenv else ""), deterministic=deterministic,
+        epsilon=epsilon, length_mean=float(lengths.mean()), normalised_score=score,
+        normalised_std=100.0 * std / scale if scale else None,
+        reference=f"{zenv.name}: {zenv.ref_source}" if zenv and score is not None else "",
+    )  # fmt: skip
+
+
+def quality_of(score: float | None) -> str | None:
+    """'expert' / 'medium' when a normalised score meets that level's definition, else None."""
+    if score is None:
+        return None
+    if score >= EXPERT_MIN:
+        return "expert"
+    if MEDIUM_MIN <= score <= MEDIUM_MAX:
+        return "medium"
+    return None
+
+
+# ------------------------------------------------------------------------ job config / state
+@dataclass(frozen=True)
+class JobConfig:
+    """One zoo training job (written to config.json; a resumed job must match it)."""
+
+    env: str
+    """Catalogue env name ('hopper')."""
+    algorithm: str = "TD3"
+    """'TD3', 'SAC' (continuous control) or 'DQN' (Atari)."""
+    total_steps: int = 1_000_000
+    """Environment-step target of the whole run (all resumed segments together)."""
+    seed: int = 0
+    """Training seed (SB3 model and environment)."""
+    quality: str = "expert"
+    """What the run is for: 'expert' (train to the end), 'medium' (stop after the medium
+    snapshot and its replay export), 'stages' (Atari mixture: keep every snapshot)."""
+    eval_every: int = 10_000
+    """Evaluate (and export a snapshot) every this many environment steps."""
+    eval_episodes: int = 10
+    """Episodes per evaluation (>= 10: the zoo issue's minimum)."""
+    eval_seed: int = 1_000_000
+    """Evaluation episode i uses reset(seed=eval_seed + i): fixed, apart from training seeds."""
+    eval_epsilon: float | None = None
+    """ε-greedy during evaluations of discrete policies; None → 0.05 for DQN (Mnih et al. 2015
+    evaluated with ε = 0.05; a greedy Atari policy can stall forever, e.g. never pressing FIRE)."""
+    checkpoint_every_s: float = 300.0
+    """Seconds between periodic checkpoints."""
+    record_replay: bool = True
+    """Record every training transition until the medium snapshot (medium-replay)."""
+    medium_score: float = MEDIUM_SCORE
+    """Normalised score at which the first snapshot becomes the medium policy."""
+    hyperparameters: Mapping[str, Any] = field(default_factory=dict)
+    """Overrides of the algorithm defaults (CONTINUOUS_DEFAULTS / DQN_DEFAULTS)."""
+    run: str = ""
+    """Run folder name under $PLDT_BENCH_HOME/zoo ('' → '<env>-<algo>-s<seed>')."""
+
+    @property
+    def run_name(self) -> str:
+        return self.run or f"{self.env.replace('_', '-')}-{self.algorithm.lower()}-s{self.seed}"
+
+    @property
+    def evaluation_epsilon(self) -> float:
+        if self.eval_epsilon is not None:
+            return float(self.eval_epsilon)
+        return 0.05 if self.algorithm == "DQN" else 0.0
+
+    def resolved_hyperparameters(self) -> dict[str, Any]:
+        """The defaults of the algorithm with this job's overrides applied."""
+        base = DQN_DEFAULTS if self.algorithm == "DQN" else CONTINUOUS_DEFAULTS[self.algorithm]
+        return {**base, **self.hyperparameters}
+
+    def validate(self) -> None:
+        if self.algorithm not in ALGORITHMS:
+            raise BenchError(f"unknown algorithm {self.algorithm!r}; use one of {ALGORITHMS}")
+        if self.total_steps <= 0 or self.eval_every <= 0:
+            raise BenchError("--steps and eval_every must be positive")
+        if self.eval_episodes < 1:
+            raise BenchError("eval_episodes must be >= 1 (the zoo ships evaluations of >= 10)")
+        if self.quality not in ("expert", "medium", "stages"):
+            raise BenchError(f"unknown quality {self.quality!r}; use expert, medium or stages")
+
+
+def run_dir(name: str) -> Path:
+    """The folder of zoo run `name`: $PLDT_BENCH_HOME/zoo/<name>."""
+    return home() / "zoo" / name
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataError(f"{path} is missing; start the run without --resume") from None
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path} is corrupt ({exc}); delete the run folder to restart") from None
+
+
+# ------------------------------------------------------------------------ transition recorder
+def _obs32(obs: Any) -> np.ndarray:
+    """A copy of one observation; MuJoCo's float64 vectors become float32 (as D4RL stores them)."""
+    a = np.asarray(obs)
+    return a.astype(np.float32) if a.dtype == np.float64 else a.copy()
+
+
+class Recorder:
+    """Keeps the training run's transitions in episode form (single environment).
+
+    Episode ends come from the environment's own flags as SB3 reports them: a VecEnv "done" with
+    ``info["TimeLimit.truncated"]`` is a truncation (timeout), any other done is a termination;
+    the observation after the last action is ``info["terminal_observation"]``."""
+
+    def __init__(self) -> None:
+        self.obs: list[np.ndarray] = []  # T+1 observations of the open episode (last = current)
+        self.actions: list[np.ndarray] = []
+        self.rewards: list[float] = []
+        self.done: list[dict[str, Any]] = []  # finished episodes not yet written to a chunk
+
+    def step(self, obs: np.ndarray, action: np.ndarray, reward: float, new_obs: np.ndarray,
+             done: bool, info: Mapping[str, Any]) -> None:  # fmt: skip
+        """Record one transition; obs is the observation the action was taken in."""
+        if not self.obs:
+            self.obs.append(_obs32(obs))
+        self.actions.append(np.array(action, copy=True))
+        self.rewards.append(float(reward))
+        if done:
+            truncated = bool(info.get("TimeLimit.truncated", False))
+            self.obs.append(_obs32(info["terminal_observation"]))
+            self._close(terminated=not truncated, truncated=truncated)
+        else:
+            self.obs.append(_obs32(new_obs))
+
+    def _close(self, *, terminated: bool, truncated: bool) -> None:
+        if self.actions:
+            self.done.append({
+                "observations": np.stack(self.obs), "actions": np.stack(self.actions),
+                "rewards": np.asarray(self.rewards, np.float32),
+                "terminated": terminated, "truncated": truncated,
+            })  # fmt: skip
+        self.obs, self.actions, self.rewards = [], [], []
+
+    def cut(self) -> None:
+        """End the open episode as truncated (end of collection, not a terminal)."""
+        self._close(terminated=False, truncated=True)
+
+    def n_steps(self) -> int:
+        return sum(len(e["rewards"]) for e in self.done) + len(self.rewards)
+
+    def flush(self, path: Path, metadata: Mapping[str, Any]) -> Path | None:
+        """Write finished episodes to an EpisodeSet npz chunk and forget them."""
+        if not self.done:
+            return None
+        EpisodeSet.from_episodes(self.done, metadata=metadata).save_npz(path)
+        self.done = []
+        return path
+
+    def save_open(self, path: Path) -> None:
+        """Store the open episode (to be closed as truncated when the run resumes)."""
+        arrays: dict[str, Any] = {}
+        if self.actions:
+            arrays = {"obs": np.stack(self.obs), "actions": np.stack(self.actions),
+                      "rewards": np.asarray(self.rewards, np.float32)}  # fmt: skip
+        np.savez(path, **arrays)
+
+    def load_open(self, path: Path) -> None:
+        if not path.exists():
+            return
+        with np.load(path, allow_pickle=False) as z:
+            if "obs" in z.files:
+                self.obs, self.actions = list(z["obs"]), list(z["actions"])
+                self.rewards = [float(r) for r in z["rewards"]]
+        self.cut()
+
+
+# ------------------------------------------------------------------------ the job
+class Job:
+    """A resumable zoo training run (see the module docstring for the folder layout)."""
+
+    def __init__(
+        self,
+        config: JobConfig,
+        *,
+        zenv: ZooEnv | None = None,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
+        """`zenv` overrides the catalogue lookup of config.env (tests, custom environments)."""
+        config.validate()
+        self.config = config
+        self.zenv = zenv if zenv is not None else zoo_env(config.env)
+        self.dir = run_dir(config.run_name)
+        self.log = log or (lambda msg: print(msg, flush=True))
+        self.stop_requested = False
+        self.state: dict[str, Any] = {}
+        self.model: Any = None
+        self.recorder = Recorder()
+
+    # ---------------------------------------------------------------- setup
+    def _env_fn(self, train: bool) -> Callable[[], Any]:
+        return lambda: make_env(self.zenv.env_id, self.zenv.env_kwargs, train=train)
+
+    def _new_model(self) -> Any:
+        import stable_baselines3 as sb3
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        hp = self.config.resolved_hyperparameters()
+        env = self._env_fn(train=True)()
+        kw: dict[str, Any] = {
+            k: v for k, v in hp.items() if k not in ("net_arch", "action_noise_std")
+        }
+        kw.setdefault("buffer_size", self.config.total_steps)
+        if "net_arch" in hp:
+            kw["policy_kwargs"] = {"net_arch": list(hp["net_arch"])}
+        if self.config.algorithm == "TD3":
+            n = int(np.prod(env.action_space.shape))
+            std = float(hp.get("action_noise_std", 0.1))
+            kw["action_noise"] = NormalActionNoise(np.zeros(n), std * np.ones(n))
+        policy = "CnnPolicy" if self.config.algorithm == "DQN" else "MlpPolicy"
+        cls = getattr(sb3, self.config.algorithm)
+        known = set(inspect.signature(cls.__init__).parameters)
+        unknown = sorted(set(kw) - known)
+        if unknown:
+            raise BenchError(
+                f"unknown {self.config.algorithm} hyperparameter(s) {', '.join(unknown)}; see "
+                f"stable_baselines3.{self.config.algorithm} for the accepted --hp keys"
+            )
+        return cls(policy, env, seed=self.config.seed, device="cpu", verbose=0, **kw)
+
+    def _load_model(self, ckpt: Path) -> Any:
+        import stable_baselines3 as sb3
+
+        cls = getattr(sb3, self.config.algorithm)
+        env = self._env_fn(train=True)()
+        model = cls.load(ckpt / "model.zip", env=env, device="cpu")
+        if (ckpt / "replay_buffer.pkl").exists():
+            model.load_replay_buffer(ckpt / "replay_buffer.pkl")
+        # Start a fresh episode in the new environment, seeded apart from the first segment's.
+        model._last_obs = None
+        model.env.seed(self.config.seed + int(model.num_timesteps))
+        if model.action_noise is not None:
+            model.action_noise.reset()
+        return model
+
+    def start(self, *, resume: bool) -> None:
+        """Create the run folder and model, or reload both from the last checkpoint."""
+        cfg_path, state_path = self.dir / "config.json", self.dir / "state.json"
+        if resume:
+            if not state_path.exists():
+                raise DataError(f"no run to resume at {self.dir}; start it without --resume first")
+            old = _read_json(cfg_path)
+            mine = self._config_json()
+            diff = sorted(k for k in mine if k not in _MUTABLE and k in old and old[k] != mine[k])
+            if diff:
+                raise BenchError(
+                    f"--resume with different settings ({', '.join(diff)}) than {cfg_path}; "
+                    "use the original arguments or another --run name"
+                )
+            self.state = _read_json(state_path)
+            if old.get("total_steps") != self.config.total_steps:
+                self.log(
+                    f"step target changed {old.get('total_steps')} -> {self.config.total_steps}"
+                )
+            _write_json(cfg_path, mine)
+            self._clean_partial_files()
+            ckpt = self.dir / self.state["checkpoint"] if self.state.get("checkpoint") else None
+            if ckpt is None:
+                self.log("no checkpoint yet: restarting from step 0")
+                for stale in ("eval.csv", "medium-replay.npz"):
+                    (self.dir / stale).unlink(missing_ok=True)
+                shutil.rmtree(self.dir / "snapshots", ignore_errors=True)
+                shutil.rmtree(self.dir / "replay", ignore_errors=True)
+                self.model = self._new_model()
+                self.state = _initial_state()
+                self.state["recording"] = bool(self.config.record_replay) and self._can_record()
+            else:
+                self.model = self._load_model(ckpt)
+                if self.state.get("recording", False):
+                    self.recorder.load_open(ckpt / "open_episode.npz")
+                self.log(f"resumed {self.config.run_name} at step {self.model.num_timesteps}")
+        else:
+            if state_path.exists():
+                raise BenchError(
+                    f"run {self.config.run_name!r} already exists at {self.dir}; pass --resume "
+                    "to continue it, or --run NAME / --seed to start another"
+                )
+            self.model = self._new_model()  # first, so bad settings leave no run folder
+            self.dir.mkdir(parents=True, exist_ok=True)
+            _write_json(cfg_path, self._config_json())
+            self.state = _initial_state()
+            self.state["recording"] = bool(self.config.record_replay) and self._can_record()
+            _write_json(state_path, self.state)
+            self.log(f"started {self.config.run_name} in {self.dir}")
+
+    def _config_json(self) -> dict[str, Any]:
+        return {**_jsonable_config(self.config), "zoo_env": asdict(self.zenv)}
+
+    def _can_record(self) -> bool:
+        return self.config.algorithm != "DQN" and self.zenv.ref_min is not None
+
+    def _clean_partial_files(self) -> None:
+        """Drop checkpoint folders and replay chunks newer than the state file knows about."""
+        keep = self.state.get("checkpoint")
+        for p in self.dir.glob("ckpt-*"):
+            if p.name != keep:
+                shutil.rmtree(p, ignore_errors=True)
+        listed = set(self.state.get("replay_chunks", []))
+        for p in (self.dir / "replay").glob("*.npz"):
+            if f"replay/{p.name}" not in listed:
+                p.unlink()
+
+    # ---------------------------------------------------------------- checkpoints
+    def checkpoint(self) -> None:
+        """Write model + replay buffer + open episode, then state.json (atomic as a whole)."""
+        steps = int(self.model.num_timesteps)
+        name = f"ckpt-{steps:010d}"
+        final, tmp = self.dir / name, self.dir / f"{name}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        self.model.save(tmp / "model.zip")
+        if hasattr(self.model, "replay_buffer") and self.model.replay_buffer is not None:
+            self.model.save_replay_buffer(tmp / "replay_buffer.pkl")
+        if self.state.get("recording"):
+            self.recorder.save_open(tmp / "open_episode.npz")
+            self._flush_replay(steps)
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        old = self.state.get("checkpoint")
+        self.state.update(checkpoint=name, steps=steps, wall_time_s=self.wall_time())
+        _write_json(self.dir / "state.json", self.state)
+        if old and old != name:
+            shutil.rmtree(self.dir / old, ignore_errors=True)
+        self._last_ckpt = time.time()
+        self.log(f"checkpoint {name} ({self.wall_time() / 3600:.2f} h of training)")
+
+    def _flush_replay(self, steps: int) -> None:
+        meta = {"source": "zoo training run", "run": self.config.run_name}
+        path = self.recorder.flush(self.dir / "replay" / f"chunk-{steps:010d}.npz", meta)
+        if path is not None:
+            self.state.setdefault("replay_chunks", []).append(f"replay/{path.name}")
+
+    def wall_time(self) -> float:
+        return self._wall_base + (time.time() - self._segment_start)
+
+    # ---------------------------------------------------------------- evaluation + snapshots
+    def provenance(self) -> Provenance:
+        return Provenance(
+            algorithm=self.config.algorithm, env_id=self.zenv.env_id,
+            env_kwargs=dict(self.zenv.env_kwargs), total_steps=int(self.model.num_timesteps),
+            seed=self.config.seed, wall_time_s=round(self.wall_time(), 3),
+            hyperparameters=self.config.resolved_hyperparameters(), versions=package_versions(),
+            run=self.config.run_name,
+        )  # fmt: skip
+
+    def evaluate_and_snapshot(self) -> dict[str, Any]:
+        """Evaluate the current actor, export it to snapshots/, log it, update medium/best."""
+        steps = int(self.model.num_timesteps)
+        policy = from_sb3(self.model, provenance=self.provenance())
+        ev = evaluate(
+            policy, self._env_fn(train=False), episodes=self.config.eval_episodes,
+            first_seed=self.config.eval_seed, zenv=self.zenv,
+            epsilon=self.config.evaluation_epsilon,
+        )  # fmt: skip
+        name = f"{self.config.run_name}-{steps:09d}"
+        policy.with_info(name=name, evaluation=ev).save(self.dir / "snapshots" / name)
+        row = {
+            "steps": steps, "wall_time_s": round(self.wall_time(), 1),
+            "return_mean": round(ev.return_mean, 3), "return_std": round(ev.return_std, 3),
+            "length_mean": ev.length_mean,
+            "normalised": None if ev.normalised_score is None else round(ev.normalised_score, 2),
+            "snapshot": f"snapshots/{name}",
+        }  # fmt: skip
+        self.state.setdefault("evaluations", []).append(row)
+        self.state["steps"] = steps
+        _append_csv(self.dir / "eval.csv", row)
+        best = self.state.get("best")
+        if best is None or ev.return_mean > best["return_mean"]:
+            self.state["best"] = row
+        score = ev.normalised_score
+        self.log(
+            f"eval @ {steps}: return {ev.return_mean:.1f} ± {ev.return_std:.1f} "
+            f"(normalised {'-' if score is None else f'{score:.1f}'}, length {ev.length_mean:.0f})"
+        )
+        if (
+            self.state.get("medium") is None
+            and score is not None
+            and score >= self.config.medium_score
+        ):
+            self.state["medium"] = row
+            self.log(f"medium snapshot: {name} (normalised {score:.1f})")
+            if self.state.get("recording"):
+                self._export_medium_replay(steps)
+        _write_json(self.dir / "state.json", self.state)
+        return row
+
+    def _export_medium_replay(self, steps: int) -> None:
+        self.recorder.cut()
+        self._flush_replay(steps)
+        self.state["recording"] = False
+        path = export_replay(self.dir, self.state, self.zenv, self.config)
+        self.state["medium_replay"] = {
+            "file": path.name,
+            "steps": steps,
+            "bytes": path.stat().st_size,
+        }
+        self.log(f"medium-replay: {path} ({path.stat().st_size / 2**20:.1f} MiB)")
+
+    # ---------------------------------------------------------------- training loop
+    def run(self) -> dict[str, Any]:
+        """Train to the step target (or until stopped), checkpointing; returns the state."""
+        import torch
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        torch.set_num_threads(1)
+        job = self
+        self._segment_start = time.time()
+        self._wall_base = float(self.state.get("wall_time_s", 0.0))  # earlier segments
+        self._last_ckpt = time.time()
+        remaining = self.config.total_steps - int(self.model.num_timesteps)
+        if self.config.quality == "medium" and self.state.get("medium") is not None:
+            remaining = 0
+        if remaining <= 0:
+            self.log("nothing to do: the step target is reached")
+            return self.state
+
+        class ZooCallback(BaseCallback):
+            def __init__(self) -> None:
+                super().__init__()
+                self.t_log, self.n_log = time.time(), int(job.model.num_timesteps)
+
+            def _on_step(self) -> bool:
+                medium_done = job.config.quality == "medium" and job.state.get("medium")
+                if job.stop_requested or medium_done:
+                    return False  # the step in flight is dropped (documented)
+                if job.state.get("recording"):
+                    infos, dones = self.locals["infos"], self.locals["dones"]
+                    job.recorder.step(
+                        job.model._last_obs[0], self.locals["actions"][0],
+                        float(self.locals["rewards"][0]), self.locals["new_obs"][0],
+                        bool(dones[0]), infos[0],
+                    )  # fmt: skip
+                return True
+
+            def _on_rollout_end(self) -> None:
+                # After the transition is stored in SB3's buffer: a consistent point to save.
+                steps = job.model.num_timesteps
+                if (
+                    steps // job.config.eval_every
+                    > job.state.get("evals_done_at", 0) // job.config.eval_every
+                ):
+                    job.state["evals_done_at"] = steps
+                    job.evaluate_and_snapshot()
+                if time.time() - job._last_ckpt >= job.config.checkpoint_every_s:
+                    job.checkpoint()
+                if time.time() - self.t_log >= 60:
+                    rate = (steps - self.n_log) / (time.time() - self.t_log)
+                    left = (job.config.total_steps - steps) / rate / 3600 if rate else float("nan")
+                    job.log(f"step {steps}/{job.config.total_steps}  {rate:.1f} steps/s  "
+                            f"ETA {left:.1f} h")  # fmt: skip
+                    self.t_log, self.n_log = time.time(), steps
+
+        def on_signal(signum: int, _frame: Any) -> None:
+            job.log(f"signal {signum}: checkpointing and stopping")
+            job.stop_requested = True
+
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+        self.state["status"] = "running"
+        try:
+            while remaining > 0 and not self.stop_requested:
+                self.model.learn(remaining, callback=ZooCallback(), reset_num_timesteps=False,
+                                 progress_bar=False)  # fmt: skip
+                remaining = self.config.total_steps - int(self.model.num_timesteps)
+                if self.config.quality == "medium" and self.state.get("medium") is not None:
+                    break
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            done = int(self.model.num_timesteps) >= self.config.total_steps or (
+                self.config.quality == "medium" and self.state.get("medium") is not None
+            )
+            self.state["status"] = "finished" if done else "stopped"
+            if self.state.get("recording"):
+                self.recorder.cut()  # the next segment starts a fresh episode in any case
+            self.checkpoint()
+        self.log(f"{self.state['status']} at step {self.model.num_timesteps}")
+        return self.state
+
+
+# Settings a resumed run may change; every other one defines the run and must match.
+# zoo_env is descriptive (catalogue references may be filled in later); settings a newer
+# version added are compared only when the run's config.json has them.
+_MUTABLE = frozenset({"total_steps", "checkpoint_every_s", "quality", "config_version", "zoo_env"})
+
+
+def _initial_state() -> dict[str, Any]:
+    return {
+        "format_version": CONFIG_VERSION, "steps": 0, "wall_time_s": 0.0, "checkpoint": None,
+        "evaluations": [], "best": None, "medium": None, "recording": False,
+        "replay_chunks": [], "medium_replay": None, "status": "new", "evals_done_at": 0,
+    }  # fmt: skip
+
+
+def _jsonable_config(cfg: JobConfig) -> dict[str, Any]:
+    d = asdict(cfg)
+    d["hyperparameters"] = dict(cfg.hyperparameters)
+    d["config_version"] = CONFIG_VERSION
+    return d
+
+
+def _append_csv(path: Path, row: Mapping[str, Any]) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def export_replay(
+    run: Path,
+    state: Mapping[str, Any],
+    zenv: ZooEnv,
+    cfg: JobConfig,
+    out: Path | None = None,
+) -> Path:
+    """Concatenate the run's replay chunks into ``medium-replay.npz`` (or `out`), an EpisodeSet
+    with float32 observations (chunks of early runs hold float64)."""
+    chunks = [EpisodeSet.load_npz(run / c) for c in state.get("replay_chunks", [])]
+    if not chunks:
+        raise DataError(f"{run} recorded no transitions; was record_replay off?")
+    medium = state.get("medium") or {}
+    meta = {
+        "source": "pldt-bench zoo: every transition of the training run up to its medium snapshot",
+        "env_id": zenv.env_id, "env_kwargs": dict(zenv.env_kwargs), "algorithm": cfg.algorithm,
+        "seed": cfg.seed, "run": cfg.run_name, "until_step": medium.get("steps"),
+        "medium_snapshot": medium.get("snapshot"), "versions": package_versions(),
+    }  # fmt: skip
+    es = EpisodeSet.concatenate(chunks, metadata=meta)
+    if es.observations.dtype == np.float64:
+        es = dataclasses.replace(
+            es,
+            observations=es.observations.astype(np.float32),
+            final_observations=es.final_observations.astype(np.float32),
+        )
+    return es.save_npz(out if out is not None else run / "medium-replay.npz")
+
+
+def reexport_replay(run_name: str, out: str | Path | None = None) -> Path:
+    """Export a run's medium-replay again (e.g. into ``datasets/replay/``) from its chunks."""
+    run = run_dir(run_name)
+    cfg_json = _read_json(run / "config.json")
+    state = _read_json(run / "state.json")
+    if not state.get("medium"):
+        raise DataError(
+            f"run {run_name!r} has no medium snapshot yet (best normalised score so far: "
+            f"{(state.get('best') or {}).get('normalised')}); resume it until it does"
+        )
+    zenv = ZooEnv(**cfg_json["zoo_env"]) if "zoo_env" in cfg_json else zoo_env(cfg_json["env"])
+    known = {f.name for f in dataclasses.fields(JobConfig)}
+    cfg = JobConfig(**{k: v for k, v in cfg_json.items() if k in known})
+    return export_replay(run, state, zenv, cfg, Path(out) if out is not None else None)
+
+
+# ------------------------------------------------------------------------ shipping
+def ship(
+    snapshot: str | Path,
+    name: str,
+    *,
+    out_dir: str | Path | None = None,
+    episodes: int = 20,
+    first_seed: int = 0,
+    half: bool = True,
+    quality: str | None = None,
+) -> Path:
+    """Copy a run snapshot into the shipped policies (`datasets/policies/<name>`), re-measured.
+
+    Re-evaluates over `episodes` seeded episodes (float32 and, if `half`, float16 weights: float16
+    is kept only when its mean return is within 1% of the reference range — or of |R| without
+    references — of float32's). Refuses an 'expert'/'medium' name (or `quality`) that the measured
+    score does not reach."""
+    from pldt_bench.data.policy import policies_dir
+
+    policy = load_policy(snapshot)
+    prov = policy.provenance
+    if prov is None:
+        raise DataError(f"{snapshot} has no provenance; export snapshots with the zoo")
+    zenv = _zenv_for(prov)
+    env_fn = lambda: make_env(zenv.env_id, zenv.env_kwargs, train=False)  # noqa: E731
+    eps = 0.05 if policy.spec.discrete else 0.0  # as JobConfig.evaluation_epsilon
+    ev32 = evaluate(
+        policy, env_fn, episodes=episodes, first_seed=first_seed, zenv=zenv, epsilon=eps
+    )
+    level = quality or next((q for q in ("expert", "medium") if name.endswith(f"-{q}")), None)
+    got = quality_of(ev32.normalised_score)
+    unreferenced = ev32.normalised_score is None
+    if level in ("expert", "medium") and got != level and not unreferenced:
+        raise BenchError(
+            f"{name!r} claims {level} but the measured normalised score is "
+            f"{ev32.normalised_score}; name it for what it is (e.g. '{zenv.name}-"
+            f"{prov.algorithm.lower()}-{prov.total_steps // 1000}k')"
+        )
+    out = Path(out_dir) if out_dir is not None else policies_dir()
+    tmp = out / f".{name}-f16-check"
+    use_half, ev = False, ev32
+    if half:
+        policy.save(tmp, half=True)
+        ev16 = evaluate(load_policy(tmp), env_fn, episodes=episodes, first_seed=first_seed,
+                        zenv=zenv, epsilon=eps)  # fmt: skip
+        scale = _ref_range(zenv) or abs(ev32.return_mean)
+        use_half = abs(ev16.return_mean - ev32.return_mean) <= 0.01 * max(scale, 1e-9)
+        ev = ev16 if use_half else ev32
+        for suffix in (".json", ".safetensors"):
+            tmp.with_suffix(suffix).unlink(missing_ok=True)
+    note = (
+        f"float16 weights; float32 mean return {ev32.return_mean:.1f}" if use_half
+        else "float32 weights"
+    )  # fmt: skip
+    if unreferenced:
+        # Cheetah-dir: no published reference; its REF_MAX is defined as this policy's return.
+        note += "; no reference score for this environment: the quality name is the trainer's"
+    meta = policy.with_info(name=name, evaluation=ev, notes=note).save(out / name, half=use_half)
+    write_readme(out)
+    return meta
+
+
+README_HEAD = """# Shipped behaviour policies
+
+Generated by `pldt-bench policies ship` from zoo runs (`pldt_bench/zoo/train.py`); do not edit
+the table by hand. Each policy is `<name>.safetensors` (actor weights only, no pickle) plus
+`<name>.json` (architecture, spaces, training provenance, evaluation, sha256 of the weights);
+`pldt-bench policies show NAME` prints the metadata and `pldt-bench policies evaluate NAME`
+re-measures it.
+
+Returns are undiscounted, deterministic actions (ε = 0.05 for DQN), episode i seeded
+`reset(seed=i)`, on the Gymnasium environment named (MuJoCo v5, not D4RL's v2). Normalised
+score = 100·(R − ref_min)/(ref_max − ref_min) with D4RL's references (`envs/*.toml`).
+Names: `<env>-expert` only at ≥ 90 normalised, `<env>-medium` only in [25, 65] (D4RL: a run
+stopped at about a third of expert); otherwise the name says what it is (algorithm, steps).
+
+The **random** level needs no file: uniform random actions from the action space.
+
+How they are made (hours of CPU, one torch thread per job, resumable; logs, checkpoints and
+every evaluation's snapshot under `$PLDT_BENCH_HOME/zoo/<run>/`):
+
+    pldt-bench policies train hopper --quality expert --steps 1000000 --seed 0
+    pldt-bench policies train hopper --quality expert --steps 1000000 --seed 0 --resume
+    pldt-bench policies list --runs
+    pldt-bench policies ship ~/.cache/pldt-bench/zoo/hopper-td3-s0/snapshots/SNAP.json NAME
+    pldt-bench policies replay hopper-td3-s0 --out datasets/replay/hopper-medium-replay-v0.npz
+
+MuJoCo runs use TD3 (Fujimoto et al. 2018, the author's settings: 256-256, lr 3e-4, batch 256,
+25k random steps, exploration noise 0.1): on this machine it ran 1.6x more steps per second
+than SAC with the same networks (29.6 vs 18.5 steps/s on Hopper-v5, both jobs sharing 2
+cores), and its paper's 1M-step returns (Table 1, v1 envs: HalfCheetah 9637, Hopper 3564,
+Walker2d 4683) are at or near D4RL's expert references. D4RL used SAC; data
+from a TD3 actor needs exploration noise (`noise_std`) to be stochastic like SAC's samples.
+"""
+
+
+def write_readme(directory: str | Path) -> Path:
+    """Rewrite `directory`/README.md: a fixed header and a table of every policy there."""
+    from pldt_bench.data.policy import list_policies, read_metadata
+
+    d = Path(directory)
+    rows = [
+        "| name | env | algorithm | steps | seed | return (mean ± std) | episodes | normalised "
+        "| weights | size | wall time |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    total = 0
+    for name in list_policies(d):
+        m = read_metadata(d / f"{name}.json")
+        pv, ev = m.get("provenance") or {}, m.get("evaluation") or {}
+        size = (d / f"{name}.safetensors").stat().st_size
+        total += size
+        score = ev.get("normalised_score")
+        env = pv.get("env_id", "?") + (f" {pv['env_kwargs']}" if pv.get("env_kwargs") else "")
+        rows.append(
+            f"| {name} | {env} | {pv.get('algorithm', '?')} | {pv.get('total_steps', 0):,} "
+            f"| {pv.get('seed', '?')} | {ev.get('return_mean', float('nan')):.1f} ± "
+            f"{ev.get('return_std', float('nan')):.1f} | {ev.get('episodes', 0)} "
+            f"| {'-' if score is None else f'{score:.1f}'} | {m['weights']['dtype']} "
+            f"| {size / 1024:.0f} KiB | {pv.get('wall_time_s', 0) / 3600:.1f} h |"
+        )
+    text = README_HEAD + "\n" + "\n".join(rows) + f"\n\nTotal weights: {total / 2**20:.2f} MiB.\n"
+    path = d / "README.md"
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def _zenv_for(prov: Provenance | None) -> ZooEnv:
+    if prov is None or not prov.run:
+        raise DataError("the snapshot has no provenance (run name); export it with the zoo")
+    cfg_path = run_dir(prov.run) / "config.json"
+    if cfg_path.exists():
+        cfg = _read_json(cfg_path)
+        if "zoo_env" in cfg:
+            return ZooEnv(**cfg["zoo_env"])
+        return zoo_env(cfg["env"])
+    from pldt_bench.catalog import registry
+
+    for task in registry():
+        if task.env_id == prov.env_id and dict(task.env_kwargs) == dict(prov.env_kwargs):
+            return zoo_env(task.env_name)
+    raise DataError(f"no catalogue environment matches {prov.env_id} {dict(prov.env_kwargs)}")
+
+
+# ------------------------------------------------------------------------ command line
+def config_from_args(args: argparse.Namespace) -> JobConfig:
+    """Build the JobConfig of `policies train` arguments."""
+    zenv = zoo_env(args.env)
+    algo = args.algo or ("DQN" if zenv.family == "atari" else "TD3")
+    hp: dict[str, Any] = {}
+    for item in args.hp:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise BenchError(f"--hp {item!r}: expected KEY=VALUE, e.g. --hp learning_starts=1000")
+        try:
+            hp[key] = json.loads(value)
+        except json.JSONDecodeError:
+            hp[key] = value
+    return JobConfig(
+        env=zenv.name, algorithm=algo, total_steps=args.steps, seed=args.seed,
+        quality=args.quality, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+        checkpoint_every_s=args.checkpoint_every, record_replay=not args.no_replay,
+        hyperparameters=hp, run=args.run,
+    )  # fmt: skip
+
+
+def train_main(args: argparse.Namespace) -> int:
+    """Run `policies train` with parsed arguments."""
+    job = Job(config_from_args(args))
+    job.start(resume=args.resume)
+    state = job.run()
+    return 0 if state.get("status") == "finished" else 3
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m pldt_bench.zoo.train ENV ...` (same arguments as `pldt-bench policies train`)."""
+    parser = argparse.ArgumentParser(
+        prog="python -m pldt_bench.zoo.train",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_train_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return train_main(args)
+    except BenchError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+__all__ = [
+    "EXPERT_MIN", "MEDIUM_MAX", "MEDIUM_MIN", "MEDIUM_SCORE", "Job", "JobConfig", "Recorder",
+    "ZooEnv", "evaluate", "export_replay", "main", "make_env", "normalised", "quality_of",
+    "run_dir", "ship", "zoo_env",
+]  # fmt: skip
+
+if __name__ == "__main__":
+    sys.exit(main())

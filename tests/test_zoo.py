@@ -1,0 +1,201 @@
+"""Zoo training jobs: stop on SIGTERM + resume, snapshot metadata, replay episode boundaries."""
+
+from __future__ import annotations
+
+import json
+import signal
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.data.policy import load_policy, read_metadata
+from pldt_bench.errors import BenchError
+from pldt_bench.zoo.train import (
+    Job,
+    JobConfig,
+    ZooEnv,
+    normalised,
+    quality_of,
+    reexport_replay,
+    ship,
+)
+
+torch.set_num_threads(1)
+
+TOY_ID = "pldt_test/ToyWalk-v0"
+BOUND, LIMIT = 2.0, 10
+
+
+class ToyWalk(gym.Env):
+    """x ← x + a; reward 1 per step; terminated when |x| > BOUND; a TimeLimit of LIMIT steps.
+
+    Deterministic given the actions, so a recorded episode can be replayed exactly, and random
+    actions give a mix of terminations (|x| left the bound) and truncations (time limit)."""
+
+    observation_space = spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = np.zeros(1, np.float32)
+        return self.x.copy(), {}
+
+    def step(self, action):
+        self.x = (self.x + np.asarray(action, np.float32)).astype(np.float32)
+        return self.x.copy(), 1.0, bool(abs(self.x[0]) > BOUND), False, {}
+
+
+if TOY_ID not in gym.registry:
+    gym.register(TOY_ID, entry_point=ToyWalk, max_episode_steps=LIMIT)
+
+# References chosen so a policy that survives all 10 steps (return 10) scores 100/3.
+TOY = ZooEnv(
+    name="toywalk", family="test", env_id=TOY_ID, env_kwargs={}, max_episode_steps=LIMIT,
+    ref_min=0.0, ref_max=30.0, ref_source="test references",
+)  # fmt: skip
+FAST = {"learning_starts": 100, "batch_size": 32, "net_arch": [16, 16]}
+
+
+def _config(**kw) -> JobConfig:
+    base = dict(env="toywalk", algorithm="TD3", seed=3, eval_every=100, eval_episodes=10,
+                checkpoint_every_s=3600.0, hyperparameters=FAST, run="toy")  # fmt: skip
+    return JobConfig(**{**base, **kw})
+
+
+def _replay_check(es: EpisodeSet) -> None:
+    """Every recorded episode replays exactly in ToyWalk, and ends the way its flags say."""
+    assert not np.any(es.terminated & es.truncated)
+    for i in range(es.n_episodes):
+        ep = es.episode(i)
+        x = np.concatenate([ep.observations, ep.final_observation[None]])
+        np.testing.assert_allclose(x[1:], x[:-1] + ep.actions, atol=1e-6)
+        np.testing.assert_array_equal(ep.rewards, 1.0)
+        if ep.terminated:
+            assert abs(ep.final_observation[0]) > BOUND
+        elif len(ep) == LIMIT:
+            assert abs(x[:, 0]).max() <= BOUND  # a timeout, not a terminal
+
+
+@pytest.mark.slow
+def test_stop_on_sigterm_then_resume_continues_steps(tmp_path, monkeypatch):
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
+    # medium_score out of reach: the recorder stays on across the stop and the resume
+    cfg = _config(total_steps=300, medium_score=1e9)
+
+    def log_and_kill(msg: str) -> None:
+        if msg.startswith("eval @ 200"):
+            signal.raise_signal(signal.SIGTERM)  # as `kill PID` would
+
+    job = Job(cfg, zenv=TOY, log=log_and_kill)
+    job.start(resume=False)
+    state = job.run()
+    stopped_at = state["steps"]
+    assert state["status"] == "stopped" and 200 <= stopped_at < 300
+    assert [e["steps"] for e in state["evaluations"]] == [100, 200]
+    assert (tmp_path / "zoo" / "toy" / state["checkpoint"] / "model.zip").exists()
+
+    with pytest.raises(BenchError, match="already exists"):
+        Job(cfg, zenv=TOY, log=lambda m: None).start(resume=False)
+    with pytest.raises(BenchError, match="different settings"):
+        Job(_config(total_steps=300, medium_score=1e9, seed=4, run="toy"), zenv=TOY).start(
+            resume=True
+        )
+
+    job2 = Job(cfg, zenv=TOY, log=lambda m: None)
+    job2.start(resume=True)
+    assert job2.model.num_timesteps == stopped_at
+    state2 = job2.run()
+    assert state2["status"] == "finished" and state2["steps"] == 300
+    assert [e["steps"] for e in state2["evaluations"]] == [100, 200, 300]
+    rows = (tmp_path / "zoo" / "toy" / "eval.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 3
+    assert state2["wall_time_s"] > state["wall_time_s"]
+    # recorded transitions: every step except the one dropped at the stop, split into chunks
+    chunks = [EpisodeSet.load_npz(tmp_path / "zoo" / "toy" / c) for c in state2["replay_chunks"]]
+    es = EpisodeSet.concatenate(chunks)
+    assert es.n_steps == 300 - 1
+    assert es.terminated.any() and es.truncated.any()
+    _replay_check(es)
+
+
+@pytest.mark.slow
+def test_medium_snapshot_replay_export_and_ship(tmp_path, monkeypatch):
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
+    # learning starts at step 100, so the first evaluation sees the initial actor: near-zero
+    # actions, all 10 steps survived, return 10 → normalised 33.3 ≥ medium_score 30.
+    cfg = _config(total_steps=1000, quality="medium", medium_score=30.0)
+    job = Job(cfg, zenv=TOY, log=lambda m: None)
+    job.start(resume=False)
+    state = job.run()
+    assert state["status"] == "finished"
+    assert state["medium"]["steps"] == 100 and state["steps"] <= 101  # stopped after medium
+    assert state["medium"]["normalised"] == pytest.approx(normalised(10.0, TOY), abs=0.01)
+    run = tmp_path / "zoo" / "toy"
+    es = EpisodeSet.load_npz(run / "medium-replay.npz")
+    assert es.n_steps == 100  # every transition from step 1 to the medium snapshot
+    assert es.metadata["until_step"] == 100 and es.metadata["algorithm"] == "TD3"
+    _replay_check(es)
+    assert es.truncated[-1]  # the episode open at the medium snapshot is cut, not terminal
+    again = EpisodeSet.load_npz(reexport_replay("toy", tmp_path / "replay.npz"))
+    assert again.checksum() == es.checksum() and again.observations.dtype == np.float32
+
+    snap = run / (state["medium"]["snapshot"] + ".json")
+    meta = read_metadata(snap)
+    prov, ev = meta["provenance"], meta["evaluation"]
+    assert prov["algorithm"] == "TD3" and prov["total_steps"] == 100 and prov["seed"] == 3
+    assert prov["wall_time_s"] > 0 and "stable_baselines3" in prov["versions"]
+    assert ev["episodes"] == 10 and ev["return_mean"] == 10.0 and ev["return_std"] == 0.0
+    assert ev["normalised_score"] == pytest.approx(100 / 3)
+
+    out = tmp_path / "ship"
+    with pytest.raises(BenchError, match="claims expert"):
+        ship(snap, "toy-expert", out_dir=out, episodes=10)
+    path = ship(snap, "toy-medium", out_dir=out, episodes=10)
+    shipped = load_policy(path)
+    assert shipped.name == "toy-medium" and shipped.evaluation.return_mean == 10.0
+    assert read_metadata(path)["weights"]["dtype"] == "float16"  # same return at half size
+
+
+def test_quality_levels():
+    assert quality_of(95.0) == "expert" and quality_of(40.0) == "medium"
+    assert quality_of(10.0) is None and quality_of(75.0) is None and quality_of(None) is None
+    hopper = ZooEnv("hopper", "mujoco", "Hopper-v5", {}, 1000, -20.272305, 3234.3, "D4RL")
+    assert normalised(3234.3, hopper) == pytest.approx(100.0)
+    assert normalised(-20.272305, hopper) == pytest.approx(0.0)
+
+
+def test_config_json_round_trip_and_bad_hyperparameter(tmp_path, monkeypatch):
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
+    job = Job(_config(total_steps=10, hyperparameters={**FAST, "no_such_knob": 1}), zenv=TOY)
+    with pytest.raises(BenchError, match="no_such_knob"):
+        job.start(resume=False)
+    assert not (tmp_path / "zoo" / "toy").exists()  # bad settings leave no run folder
+    with pytest.raises(BenchError, match="no run to resume"):
+        Job(_config(total_steps=10), zenv=TOY).start(resume=True)
+    cfg = json.loads(json.dumps(_config().__dict__, default=dict))
+    assert cfg["algorithm"] == "TD3"
+
+
+def test_cli_show_list_and_help(tmp_path, monkeypatch, capsys):
+    import argparse
+
+    import pldt_bench.data.policy as policy_mod
+    from pldt_bench.zoo.cli import main, register
+
+    parser = argparse.ArgumentParser(prog="pldt-bench")
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["policies", "train", "hopper", "--steps", "5", "--resume"])
+    assert args.func.__name__ == "_train" and args.steps == 5 and args.resume
+
+    monkeypatch.setattr(policy_mod, "policies_dir", lambda: tmp_path)
+    assert main(["policies", "list"]) == 0
+    assert "no shipped policies" in capsys.readouterr().out
+    assert main(["policies", "show", "nope"]) == 2
+    assert "unknown policy 'nope'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["policies", "evaluate", "--help"])
+    assert "--episodes" in capsys.readouterr().out
