@@ -147,7 +147,9 @@ def test_medium_snapshot_replay_export_and_ship(tmp_path, monkeypatch):
     meta = read_metadata(snap)
     prov, ev = meta["provenance"], meta["evaluation"]
     assert prov["algorithm"] == "TD3" and prov["total_steps"] == 100 and prov["seed"] == 3
-    assert prov["wall_time_s"] >= 0 and "stable_baselines3" in prov["versions"]  # a toy run can round to 0.0 s
+    assert (
+        prov["wall_time_s"] >= 0 and "stable_baselines3" in prov["versions"]
+    )  # a toy run can round to 0.0 s
     assert ev["episodes"] == 10 and ev["return_mean"] == 10.0 and ev["return_std"] == 0.0
     assert ev["normalised_score"] == pytest.approx(100 / 3)
 
