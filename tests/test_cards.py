@@ -30,7 +30,7 @@ def test_known_cards_hold_their_recipes() -> None:
     assert medium.minari_id == "mujoco/hopper/medium-v0"
     assert medium.d4rl_file == "hopper_medium-v2.hdf5"
     # [defaults] params merge key by key with the card's own.
-    assert dict(medium.params) == {"n_envs": 8, "deterministic": False}
+    assert dict(medium.params) == {"n_envs": 8, "noise_std": 0.1}
     assert medium.checksum is None and medium.card_file == "datasets/mujoco.toml"
 
     me = get_dataset("walker2d-medium-expert-v0")
