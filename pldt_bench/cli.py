@@ -19,7 +19,12 @@ from pldt_bench import __version__
 from pldt_bench.errors import BenchError
 
 # Command groups registered from other modules, in the order `--help` shows them.
-_GROUPS = ("pldt_bench.data.datasets_cli", "pldt_bench.zoo.cli", "pldt_bench.algos.cli")
+_GROUPS = (
+    "pldt_bench.data.datasets_cli",
+    "pldt_bench.zoo.cli",
+    "pldt_bench.algos.cli",
+    "pldt_bench.runner.cli",
+)
 
 
 def _short_source(source: str) -> str:
@@ -135,13 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     show.set_defaults(func=_cmd_tasks, action="show")
 
     for module in _GROUPS:
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:  # a real missing dependency inside the module: surface it
-                raise
-            continue
-        mod.register(sub)
+        importlib.import_module(module).register(sub)
     return parser
 
 

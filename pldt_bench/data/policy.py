@@ -328,6 +328,7 @@ class BehaviourPolicy(nn.Module):
         tmp_m = meta_path.with_name(f".{meta_path.name}.tmp-{os.getpid()}")
         try:
             save_file(tensors, str(tmp_w), metadata={"format": FORMAT})
+            os.chmod(tmp_w, 0o644)  # safetensors creates 0600 files; these are shared data
             digest = _sha256(tmp_w)
             meta = self.metadata("float16" if half else "float32", digest)
             meta["name"] = stem.name  # a policy is called by its file name

@@ -118,6 +118,22 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class TrainProgress:
+    """What ``train(on_progress=...)`` reports: after every metrics row and every evaluation."""
+
+    step: int
+    """Updates done so far (over all sessions of the run)."""
+    steps: int
+    """Updates the run does in total (``TrainConfig.steps``)."""
+    wall_time: float
+    """Seconds of training so far, over all sessions (what metrics.csv / evals.csv record)."""
+    metrics: Mapping[str, float] | None = None
+    """Means of the agent's metrics over the last ``log_every`` updates (a metrics row), or None."""
+    eval: EvalResult | None = None
+    """The evaluation done at ``step`` (an evaluation event), or None."""
+
+
+@dataclass(frozen=True)
 class TrainResult:
     """What a call to :func:`train` produced."""
 
@@ -332,14 +348,17 @@ def train(
     progress: bool = True,
     on_eval: Callable[[int, EvalResult], None] | None = None,
     run_info: Mapping[str, Any] | None = None,
+    on_progress: Callable[[TrainProgress], None] | None = None,
 ) -> TrainResult:
     """Train ``agent`` on ``episodes`` for ``cfg.steps`` updates in ``run_dir``.
 
     ``resume=True`` continues from the run's latest checkpoint (same agent, config, task, seed
     and data, or a one-line error); ``resume=False`` starts over, deleting the trainer's files
     in ``run_dir``. ``on_eval(step, result)`` is called after every evaluation. ``run_info`` is
-    stored in run.json (the CLI records the agent card there). A NaN / inf loss stops the run
-    with a BenchError, keeping the last good checkpoint."""
+    stored in run.json (the CLI records the agent card there). ``on_progress`` gets a
+    :class:`TrainProgress` after every metrics row and every evaluation (the suite runner's
+    progress display and results store). A NaN / inf loss stops the run with a BenchError,
+    keeping the last good checkpoint."""
     cfg.check()
     if torch.device(cfg.device).type != agent.device.type:
         raise BenchError(
@@ -407,7 +426,7 @@ def train(
         return _loop(
             agent, sampler, generators, optimizers, schedulers, task, cfg, run_dir, start,
             elapsed_before, batch_size, metrics_log, evals_log, progress, on_eval,
-            resumed_from=start if latest is not None else None,
+            resumed_from=start if latest is not None else None, on_progress=on_progress,
         )  # fmt: skip
 
 
@@ -428,6 +447,7 @@ def _loop(
     progress: bool,
     on_eval: Callable[[int, EvalResult], None] | None,
     resumed_from: int | None,
+    on_progress: Callable[[TrainProgress], None] | None = None,
 ) -> TrainResult:
     from tqdm.auto import tqdm
 
@@ -487,9 +507,10 @@ def _loop(
             if done % cfg.log_every == 0 or done == cfg.steps:
                 means = {k: v / count for k, v in sums.items()}
                 lr = next(iter(optimizers.values())).param_groups[0]["lr"] if optimizers else 0.0
-                metrics_log.write(
-                    {"step": done, "wall_time": round(elapsed(), 3), "lr": lr, **means}
-                )
+                wall = round(elapsed(), 3)
+                metrics_log.write({"step": done, "wall_time": wall, "lr": lr, **means})
+                if on_progress is not None:
+                    on_progress(TrainProgress(done, cfg.steps, wall, metrics=means))
                 if tb is not None:
                     for k, v in means.items():
                         tb.add_scalar(f"train/{k}", v, done)
@@ -499,12 +520,15 @@ def _loop(
 
             if (cfg.eval_every and done % cfg.eval_every == 0) or done == cfg.steps:
                 result = _evaluate(agent, task, cfg)
-                _log_eval(done, elapsed(), result, evals_log, run_dir, tb)
+                wall = elapsed()
+                _log_eval(done, wall, result, evals_log, run_dir, tb)
                 evals.append((done, result))
                 if done == cfg.steps:
                     final_eval = result
                 if on_eval is not None:
                     on_eval(done, result)
+                if on_progress is not None:
+                    on_progress(TrainProgress(done, cfg.steps, round(wall, 3), eval=result))
                 bar.set_postfix(
                     {
                         "return": f"{result.mean:.1f}",
@@ -535,6 +559,8 @@ def _loop(
                 final_eval = _evaluate(agent, task, cfg)
                 _log_eval(start, elapsed(), final_eval, evals_log, run_dir, tb)
             evals.append((start, final_eval))
+            if on_progress is not None:
+                on_progress(TrainProgress(start, cfg.steps, round(elapsed(), 3), eval=final_eval))
     finally:
         bar.close()
         if tb is not None:

@@ -1,0 +1,228 @@
+"""Reports: a suite's stored results as comparison tables (Markdown, CSV, LaTeX), rliable
+statistics and plots; ``leaderboard.md`` from the committed results.
+
+Everything here reads the results store only, so any report can be rebuilt from a clean
+clone: ``pldt-bench report SUITE`` and ``pldt-bench leaderboard``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from pldt_bench.io import atomic_write_text
+from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, collect, verdict
+from pldt_bench.report.tables import (
+    WHICH,
+    aggregates_table,
+    improvement_table,
+    reported_table,
+    score_table,
+    summary_csv,
+)
+from pldt_bench.results import ResultsStore
+from pldt_bench.runner.progress import fmt_seconds
+from pldt_bench.runner.suite import RunSpec, Suite, expand
+
+FORMATS = ("md", "csv", "latex")
+
+
+def model_summary(config: Mapping[str, Any]) -> str:
+    """'K 20, 2 × 64-d, 1 head, K′ 5, batch 32, lr 3e-4' from an agent's resolved Config."""
+    parts = []
+    if "n_embd" in config:
+        parts.append(
+            f"K {config.get('context')}, {config.get('n_layer')} × {config.get('n_embd')}-d, {config.get('n_head')} head"
+        )
+        if "prompt_length" in config and config.get("use_prompt", True):
+            parts.append(f"K′ {config['prompt_length']}")
+    elif "hidden_dim" in config:
+        parts.append(f"MLP {config.get('n_hidden_layers')} × {config.get('hidden_dim')}")
+    if "batch_size" in config:
+        parts.append(f"batch {config['batch_size']}")
+    for k in ("lr", "q_lr", "policy_lr"):
+        if k in config:
+            parts.append(f"{k} {config[k]:g}")
+    if "warmup_steps" in config:
+        parts.append(f"warm-up {config['warmup_steps']}")
+    return ", ".join(parts)
+
+
+def budget_table(res: SuiteResults) -> str:
+    """Per agent: updates, evaluations, model, stated and measured cost."""
+    from pldt_bench.report.tables import md_table
+
+    first: dict[str, RunSpec] = {}
+    for spec in expand(res.suite):
+        first.setdefault(spec.agent_id, spec)
+    rows = []
+    for a in res.agents:
+        r = first.get(a)
+        if r is None:  # a user agent found only in the store
+            head = next((h for k, h in res.headers.items() if k.startswith(a + "/")), None)
+            if head is None:
+                continue
+            cfg, train = head.get("config", {}), head.get("train", {})
+            stated = "—"
+        else:
+            cfg, train = r.config, {"steps": r.train.steps, "eval_every": r.train.eval_every,
+                                    "eval_episodes": r.train.eval_episodes}  # fmt: skip
+            entry = res.suite.agent(a)
+            stated = "—" if entry.ms_per_step is None else f"{entry.ms_per_step:g} ms/step"
+        secs = [
+            s
+            for t in res.tasks
+            if (c := res.cell(a, t)) is not None
+            for s in c.train_seconds.values()
+        ]
+        measured = (f"{fmt_seconds(sum(secs) / len(secs))} per run ({len(secs)} run{'s' * (len(secs) > 1)})"
+                    if secs else "—")  # fmt: skip
+        every = train.get("eval_every") or train.get("steps")
+        rows.append([a, f"{train.get('steps')}", f"every {every}, {train.get('eval_episodes')} episodes",
+                     model_summary(cfg), stated, measured])  # fmt: skip
+    return md_table(
+        [
+            "agent",
+            "updates",
+            "evaluation",
+            "model and optimiser",
+            "stated cost",
+            "measured wall time",
+        ],
+        rows,
+    )
+
+
+def notes(res: SuiteResults) -> list[str]:
+    """Plain statements about what is missing or odd in the results."""
+    out = []
+    asked = len(res.suite.seeds)
+    for (a, t), c in res.cells.items():
+        if c.n < asked and (c.n or c.curves):
+            out.append(
+                f"{a} on {t}: {c.n} of {asked} seeds complete"
+                + (" (others still running or interrupted)" if c.curves else "")
+            )
+        elif c.n == 0 and a in [x.id for x in res.suite.agents]:
+            out.append(f"{a} on {t}: no results yet")
+        if c.stale:
+            out.append(
+                f"{a} on {t} (†): stored with another configuration than the suite now gives"
+            )
+    if res.not_run:
+        out.append(f"not run yet, left out of these tables: {', '.join(res.not_run)}")
+    return out
+
+
+def render_markdown(
+    res: SuiteResults, agg: Aggregates | None, *, heading: int = 1, plots: Sequence[str] = ()
+) -> str:
+    h = "#" * heading
+    s = res.suite
+    lines = [f"{h} Suite `{s.name}`", ""]
+    if s.description:
+        lines += [s.description, ""]
+    seeds = ", ".join(map(str, s.seeds))
+    lines += [
+        f"Seeds {seeds}; {res.n_evals} evaluations stored"
+        + (f", the latest {res.latest}" if res.latest else "") + ".",
+        "Scores are normalised (100 × (R − random) / (expert − random), D4RL's references) "
+        "unless marked raw; mean ± std over seeds (population std).",
+        "",
+        f"{h}# Budget",
+        "",
+        budget_table(res),
+        "",
+    ]  # fmt: skip
+    for which in ("final", "best"):
+        lines += [f"{h}# {WHICH[which]}", "", score_table(res, which), ""]
+    if agg is not None and agg.intervals:
+        lines += [
+            f"{h}# Aggregate statistics (final evaluation)",
+            "",
+            f"rliable (Agarwal et al. 2021) over runs × tasks ({len(agg.tasks)} normalised tasks), "
+            "95 % stratified-bootstrap confidence intervals; IQM = interquartile mean.",
+            "",
+            aggregates_table(agg),
+            "",
+        ]
+        if agg.improvement:
+            lines += [f"{h}# Probability of improvement of {agg.reference} (final evaluation)", "",
+                      improvement_table(agg), ""]  # fmt: skip
+            ref = str(agg.reference)
+            lines += [
+                f"- {verdict(ref, a, p, (agg.runs[ref], agg.runs[a]))}"
+                for a, p in agg.improvement.items()
+            ]
+            lines.append("")
+    reported = reported_table(res)
+    if reported is not None:
+        table, sources = reported
+        lines += [f"{h}# Reported by others — not measured here",
+                  "",
+                  "Published numbers for the same task names (agent cards, task registry). They "
+                  "were measured on other environment versions (D4RL's v2 MuJoCo), other data and "
+                  "far larger budgets: context, not a column to compare the tables above with.",
+                  "", table, ""] + [f"{s_}  " for s_ in sources] + [""]  # fmt: skip
+    if plots:
+        lines += [f"{h}# Plots", ""] + [f"![{Path(p).stem}]({Path(p).name})" for p in plots] + [""]
+    note = notes(res)
+    if note or s.notes:
+        lines += [f"{h}# Notes", ""] + [f"- {n}" for n in note] + [f"- {n}" for n in s.notes] + [""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def write_report(
+    suite: Suite,
+    store: ResultsStore,
+    out_dir: str | Path,
+    formats: Iterable[str] = FORMATS,
+    *,
+    plots: bool = True,
+    reps: int = 2000,
+) -> dict[str, Path]:
+    """Write report.md / summary.csv / evaluations.csv / report.tex and the PNG plots into
+    ``out_dir``; returns what was written, by kind."""
+    from pldt_bench.errors import BenchError
+
+    formats = list(formats)
+    bad = [f for f in formats if f not in FORMATS]
+    if bad:
+        raise BenchError(
+            f"unknown report format {bad[0]!r}; use a comma list of {', '.join(FORMATS)}"
+        )
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    res = collect(suite, store)
+    agg = aggregates(res, reps=reps)
+    written: dict[str, Path] = {}
+    pngs: list[str] = []
+    if plots:
+        from pldt_bench.report.plots import aggregate_plot, learning_curves, profile_plot
+
+        for name, fn in (
+            ("learning_curves", lambda p: learning_curves(res, p)),
+            ("aggregates", lambda p: aggregate_plot(agg, p)),
+            ("performance_profile", lambda p: profile_plot(res, agg, p)),
+        ):
+            p = fn(out / f"{name}.png")
+            if p is not None:
+                written[name] = p
+                pngs.append(str(p))
+    if "md" in formats:
+        written["md"] = atomic_write_text(out / "report.md", render_markdown(res, agg, plots=pngs))
+    if "csv" in formats:
+        written["csv"] = atomic_write_text(out / "summary.csv", summary_csv(res))
+        written["evaluations"] = out / "evaluations.csv"
+        store.export_csv(suite.name, written["evaluations"])
+    if "latex" in formats:
+        tex = (
+            "\n\n".join(f"% {WHICH[w]}\n{score_table(res, w, 'latex')}" for w in ("final", "best"))
+            + "\n"
+        )
+        written["latex"] = atomic_write_text(out / "report.tex", tex)
+    return written
+
+
+__all__ = ["FORMATS", "collect", "render_markdown", "write_report"]

@@ -1,0 +1,226 @@
+"""From stored evaluations to the numbers a report prints: per (agent, task) final and best
+scores over seeds, learning curves, and rliable aggregates.
+
+Definitions (CORL's, tinkoff-ai/CORL: it reports both):
+
+- **final**: a run's score at its last evaluation (the step its budget ends at);
+- **best**: a run's highest mean score over all its evaluations — optimistic, since picking the
+  best evaluation uses the evaluation episodes to choose.
+
+A run counts only once complete (its final evaluation stored). Scores are D4RL / gamer
+normalised where the task has references; a task without them is reported in raw returns and
+left out of the aggregates (raw returns of different tasks cannot be averaged).
+Aggregates (IQM, mean, median with 95 % stratified-bootstrap CIs, probability of improvement)
+come from :mod:`pldt_bench.scoring`, i.e. rliable; their matrix is runs × tasks, so an agent
+enters them over the seeds it completed on every task.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pldt_bench.results import ResultsStore, RunRecords
+from pldt_bench.runner.suite import RunSpec, Suite, expand, task_label
+from pldt_bench.scoring import (
+    Interval,
+    aggregate_intervals,
+    probability_of_improvement,
+    summarize_seeds,
+)
+
+
+def eval_score(e: Mapping[str, Any]) -> float:
+    """An evaluation's mean normalised score, or its mean return when the task has none."""
+    return float(e["score"]) if e.get("score") is not None else float(e["return_mean"])
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One agent on one task: its complete runs' scores and curves."""
+
+    agent: str
+    task: str
+    """Task label (id, or id@interval<k>)."""
+    seeds_asked: int
+    """Seeds the suite asks for."""
+    final: Mapping[int, float]
+    """Seed → score at the final evaluation (complete runs only)."""
+    best: Mapping[int, float]
+    """Seed → best mean score over the run's evaluations (complete runs only)."""
+    curves: Mapping[int, tuple[tuple[int, float], ...]]
+    """Seed → (step, score) of every stored evaluation (incomplete runs too)."""
+    raw: bool
+    """True when the scores are raw returns (the task has no normalisation reference)."""
+    stale: bool = False
+    """True when a run was stored with another configuration than the suite now gives."""
+    train_seconds: Mapping[int, float] = field(default_factory=dict)
+    """Seed → training wall time of the complete run (seconds)."""
+
+    @property
+    def n(self) -> int:
+        return len(self.final)
+
+    def stats(self, which: str = "final") -> tuple[float, float] | None:
+        """(mean, population std) over seeds, or None without a complete run."""
+        vals = self.final if which == "final" else self.best
+        if not vals:
+            return None
+        s = summarize_seeds(np.array(list(vals.values())))
+        return s.mean, s.std
+
+
+@dataclass
+class SuiteResults:
+    """Everything a report of one suite needs."""
+
+    suite: Suite
+    agents: list[str]
+    """Suite agents in order, then agents found only in the store (user cards)."""
+    tasks: list[str]
+    """Task labels in suite order."""
+    cells: dict[tuple[str, str], Cell]
+    headers: dict[str, Mapping[str, Any]]
+    """Run key → the run's header line."""
+    n_evals: int
+    """Evaluations stored for the suite."""
+    latest: str | None
+    """UTC time of the newest stored evaluation."""
+    not_run: list[str] = field(default_factory=list)
+    """Suite tasks left out because nothing of them is stored (``collect(only_stored=True)``)."""
+
+    def cell(self, agent: str, task: str) -> Cell | None:
+        return self.cells.get((agent, task))
+
+    @property
+    def normalised_tasks(self) -> list[str]:
+        """Tasks whose scores are normalised (the ones aggregates use)."""
+        return [
+            t
+            for t in self.tasks
+            if not any(c.raw for (a, tt), c in self.cells.items() if tt == t and c.n)
+        ]
+
+
+def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRecords],
+          expected: Mapping[str, str]) -> Cell:  # fmt: skip
+    final, best, curves, walls = {}, {}, {}, {}
+    raw, stale = False, False
+    for seed in seeds:
+        key = f"{agent}/{task}/seed{seed}"
+        rec = runs.get(key)
+        if rec is None or not rec.evals:
+            continue
+        if key in expected and rec.config_hash not in (None, expected[key]):
+            stale = True
+        raw = raw or any(e.get("score") is None for e in rec.evals)
+        curves[seed] = tuple((int(e["step"]), eval_score(e)) for e in rec.evals)
+        fin = rec.final()
+        if fin is not None:
+            final[seed] = eval_score(fin)
+            best[seed] = max(eval_score(e) for e in rec.evals)
+            if fin.get("train_wall_time") is not None:
+                walls[seed] = float(fin["train_wall_time"])
+    return Cell(agent, task, len(seeds), final, best, curves, raw, stale, walls)
+
+
+def collect(
+    suite: Suite, store: ResultsStore, runs: Sequence[RunSpec] | None = None,
+    only_stored: bool = False,
+) -> SuiteResults:  # fmt: skip
+    """Read a suite's stored results; agents in the store but not in the suite (added with
+    ``--agent``) are included over the suite's tasks and seeds. ``only_stored`` keeps only the
+    tasks something is stored for (the leaderboard's sections of partly run suites)."""
+    stored = store.runs(suite.name)
+    grid = list(runs) if runs is not None else expand(suite)
+    expected = {r.key: r.config_hash for r in grid}
+    agents = [a.id for a in suite.agents]
+    for key in stored:
+        aid = key.split("/")[0]
+        if aid not in agents:
+            agents.append(aid)
+    tasks = [task_label(t.id, k) for t in suite.tasks for k in suite.reward_intervals]
+    cells = {(a, t): _cell(a, t, suite.seeds, stored, expected) for a in agents for t in tasks}
+    not_run: list[str] = []
+    if only_stored:
+        not_run = [t for t in tasks if not any(cells[(a, t)].curves for a in agents)]
+        tasks = [t for t in tasks if t not in not_run]
+        cells = {k: c for k, c in cells.items() if k[1] in tasks}
+    headers = {k: r.header for k, r in stored.items() if r.header is not None}
+    times = [str(e.get("time")) for r in stored.values() for e in r.evals if e.get("time")]
+    n = sum(len(r.evals) for r in stored.values())
+    latest = max(times) if times else None
+    return SuiteResults(suite, agents, tasks, cells, headers, n, latest, not_run)
+
+
+# ---------------------------------------------------------------------------- aggregates
+def score_matrix(
+    res: SuiteResults, agent: str, tasks: Sequence[str], which: str = "final"
+) -> np.ndarray | None:
+    """(n_runs, n_tasks) of an agent's scores over the seeds it completed on every task."""
+    cells = [res.cell(agent, t) for t in tasks]
+    if not tasks or any(c is None or c.n == 0 for c in cells):
+        return None
+    pick = [c.final if which == "final" else c.best for c in cells]  # type: ignore[union-attr]
+    common = sorted(set.intersection(*(set(p) for p in pick)))
+    if not common:
+        return None
+    return np.array([[p[s] for p in pick] for s in common], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Aggregates:
+    """rliable aggregates of one suite (final evaluation)."""
+
+    tasks: tuple[str, ...]
+    """The normalised tasks they are over."""
+    intervals: Mapping[str, Mapping[str, Interval]]
+    """agent → {'iqm' | 'mean' | 'median': Interval}."""
+    runs: Mapping[str, int]
+    """agent → runs per task in its matrix."""
+    reference: str | None
+    """Agent whose probability of improvement is given."""
+    improvement: Mapping[str, Interval]
+    """other agent → P(reference > other)."""
+    left_out: Mapping[str, str]
+    """agent → why it is not aggregated."""
+
+
+def aggregates(
+    res: SuiteResults, *, which: str = "final", reps: int = 2000, seed: int = 0
+) -> Aggregates:
+    tasks = res.normalised_tasks
+    mats: dict[str, np.ndarray] = {}
+    left: dict[str, str] = {}
+    for a in res.agents:
+        m = score_matrix(res, a, tasks, which)
+        if m is None:
+            left[a] = "no complete run on some task"
+        else:
+            mats[a] = m
+    intervals = aggregate_intervals(mats, reps=reps, seed=seed) if mats else {}
+    ref = res.suite.reference_agent
+    improvement: dict[str, Interval] = {}
+    if ref in mats:
+        for a, m in mats.items():
+            if a != ref:
+                improvement[a] = probability_of_improvement(mats[ref], m, reps=reps, seed=seed)
+    return Aggregates(tuple(tasks), intervals, {a: m.shape[0] for a, m in mats.items()}, ref,
+                      improvement, left)  # fmt: skip
+
+
+def verdict(ref: str, other: str, p: Interval, runs: tuple[int, int] = (2, 2)) -> str:
+    """One sentence on whether ``ref`` beats ``other``, read off the CI of P(ref > other);
+    ``runs`` are the two agents' runs per task (one run per task gives no interval at all)."""
+    stat = f"P({ref} > {other}) = {p.estimate:.2f}, 95 % CI [{p.low:.2f}, {p.high:.2f}]"
+    if min(runs) < 2:
+        return (f"cannot tell {ref} from {other}: with one run per task the bootstrap has "
+                f"nothing to resample (P({ref} > {other}) = {p.estimate:.2f}, no CI).")  # fmt: skip
+    if p.low > 0.5:
+        return f"{ref} beats {other}: {stat}, above 0.5."
+    if p.high < 0.5:
+        return f"{other} beats {ref}: {stat}, below 0.5."
+    return f"no significant difference between {ref} and {other}: {stat} includes 0.5."

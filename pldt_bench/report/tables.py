@@ -1,0 +1,208 @@
+"""Comparison tables in Markdown, CSV and LaTeX, from :mod:`pldt_bench.report.summary`.
+
+Layout (CORL's and the seed paper's): one row per task, one column per agent, mean ± std over
+seeds, an average row, the best mean of each row in bold. Measured numbers and numbers other
+people reported never share a table: reported ones (the agent cards' ``paper_scores``, the task
+registry's seed-paper columns) get their own tables, one per source, labelled as such.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Sequence
+
+import numpy as np
+
+from pldt_bench.report.summary import Aggregates, SuiteResults, verdict
+from pldt_bench.scoring import Interval
+
+WHICH = {
+    "final": "Final evaluation: score at the run's last step",
+    "best": "Best evaluation: the run's highest mean score over its evaluations (optimistic)",
+}
+
+
+def _num(x: float) -> str:
+    return f"{x:.1f}"
+
+
+def row_values(res: SuiteResults, task: str, which: str) -> dict[str, tuple[float, float, int]]:
+    """agent → (mean, std, n seeds) on one task (agents with a complete run only)."""
+    out = {}
+    for a in res.agents:
+        c = res.cell(a, task)
+        if c is not None and c.n:
+            m, s = c.stats(which)  # type: ignore[misc]
+            out[a] = (m, s, c.n)
+    return out
+
+
+def average_row(res: SuiteResults, which: str) -> dict[str, float]:
+    """agent → mean over normalised tasks of its per-task means (agents with all of them)."""
+    tasks = res.normalised_tasks
+    out = {}
+    for a in res.agents:
+        vals = [row_values(res, t, which).get(a) for t in tasks]
+        if tasks and all(v is not None for v in vals):
+            out[a] = float(np.mean([v[0] for v in vals]))  # type: ignore[index]
+    return out
+
+
+def _best(values: dict[str, float]) -> set[str]:
+    """The agents whose mean is the row's highest at the printed precision (ties all bold)."""
+    if not values:
+        return set()
+    top = max(round(v, 1) for v in values.values())
+    return {a for a, v in values.items() if round(v, 1) == top}
+
+
+def score_table(res: SuiteResults, which: str = "final", fmt: str = "md") -> str:
+    """The task × agent table of mean ± std (Markdown or LaTeX)."""
+    agents, asked = res.agents, len(res.suite.seeds)
+    rows: list[list[str]] = []
+    for t in res.tasks:
+        vals = row_values(res, t, which)
+        bold = _best({a: v[0] for a, v in vals.items()})
+        cells = []
+        for a in agents:
+            c = res.cell(a, t)
+            if a not in vals:
+                partial = c is not None and c.curves
+                cells.append("(running)" if partial else "—")
+                continue
+            m, s, n = vals[a]
+            text = f"{_num(m)} ± {_num(s)}" if n > 1 else _num(m)
+            if fmt == "md":
+                text = f"**{text}**" if a in bold else text
+            else:
+                text = text.replace("±", r"$\pm$")
+                text = rf"\textbf{{{text}}}" if a in bold else text
+            if n < asked:
+                text += f" ({n}/{asked} seeds)"
+            if c is not None and c.stale:
+                text += " †"
+            cells.append(text)
+        raw = any(c.raw for a in agents if (c := res.cell(a, t)) is not None)
+        label = t + (" (raw return)" if raw else "")
+        rows.append([label, *cells])
+    avg = average_row(res, which)
+    if len(res.normalised_tasks) > 1:
+        bold = _best(avg)
+        cells = []
+        for a in agents:
+            if a not in avg:
+                cells.append("—")
+                continue
+            text = _num(avg[a])
+            if fmt == "md":
+                cells.append(f"**{text}**" if a in bold else text)
+            else:
+                cells.append(rf"\textbf{{{text}}}" if a in bold else text)
+        rows.append(["average" if fmt != "md" else "**average**", *cells])
+    if fmt == "latex":
+        return latex_table(["task", *agents], rows)
+    return md_table(["task", *agents], rows)
+
+
+def md_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _tex(s: str) -> str:
+    return s.replace("_", r"\_").replace("%", r"\%").replace("&", r"\&").replace("@", "@")
+
+
+def latex_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A booktabs tabular (needs \\usepackage{booktabs})."""
+    cols = "l" + "r" * (len(headers) - 1)
+    out = [
+        rf"\begin{{tabular}}{{{cols}}}",
+        r"\toprule",
+        " & ".join(_tex(h) for h in headers) + r" \\",
+        r"\midrule",
+    ]
+    for i, r in enumerate(rows):
+        if r[0] == "average" and i == len(rows) - 1:
+            out.append(r"\midrule")
+        out.append(" & ".join([_tex(r[0]), *r[1:]]) + r" \\")
+    out += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(out)
+
+
+def _iv(iv: Interval, runs: int) -> str:
+    if runs < 2:
+        return f"{iv.estimate:.1f} (1 run: no CI)"
+    return f"{iv.estimate:.1f} [{iv.low:.1f}, {iv.high:.1f}]"
+
+
+def aggregates_table(agg: Aggregates) -> str:
+    rows = []
+    for a, iv in agg.intervals.items():
+        rows.append([a, *(_iv(iv[k], agg.runs[a]) for k in ("iqm", "mean", "median")),
+                     f"{agg.runs[a]} × {len(agg.tasks)}"])  # fmt: skip
+    for a, why in agg.left_out.items():
+        rows.append([a, "—", "—", "—", why])
+    return md_table(
+        ["agent", "IQM [95 % CI]", "mean [95 % CI]", "median [95 % CI]", "runs × tasks"], rows
+    )
+
+
+def improvement_table(agg: Aggregates) -> str:
+    ref = str(agg.reference)
+    rows = []
+    for a, p in agg.improvement.items():
+        runs = (agg.runs[ref], agg.runs[a])
+        ci = f"[{p.low:.2f}, {p.high:.2f}]" if min(runs) > 1 else "no CI (1 run)"
+        rows.append(
+            [f"{ref} > {a}", f"{p.estimate:.2f}", ci, verdict(ref, a, p, runs).split(":")[0]]
+        )
+    return md_table(["comparison", f"P({ref} > other)", "95 % CI", "reading"], rows)
+
+
+def reported_table(res: SuiteResults) -> tuple[str, list[str]] | None:
+    """Reported scores of the suite's agents on its tasks: a Markdown table whose cells cite
+    their sources as [n], and the numbered sources; None when nothing is reported."""
+    from pldt_bench.algos.cards import load_card
+    from pldt_bench.catalog import get_task
+
+    if res.suite.reward_intervals != (None,):
+        return None  # interval variants have no reported numbers
+    sources: list[str] = []
+    cells: dict[tuple[str, str], list[str]] = {}
+    cols: list[str] = []
+    tasks = [t for t in res.suite.tasks if t.id in res.tasks]
+    for entry in res.suite.agents:
+        card = load_card(entry.card)
+        for t in tasks:
+            for score, source in card.paper_scores(get_task(t.id)):
+                if source not in sources:
+                    sources.append(source)
+                cells.setdefault((entry.id, t.id), []).append(
+                    f"{_num(score)} [{sources.index(source) + 1}]"
+                )
+                if entry.id not in cols:
+                    cols.append(entry.id)
+    if not cells:
+        return None
+    rows = [[t.id, *(", ".join(cells.get((a, t.id), ["—"])) for a in cols)] for t in tasks]
+    return md_table(["task", *cols], rows), [f"[{i + 1}] {s}" for i, s in enumerate(sources)]
+
+
+def summary_csv(res: SuiteResults) -> str:
+    """One row per (agent, task): seeds done / asked, final and best mean ± std."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["suite", "agent", "task", "seeds_done", "seeds_asked", "final_mean", "final_std",
+                "best_mean", "best_std", "raw_returns", "stale"])  # fmt: skip
+    for t in res.tasks:
+        for a in res.agents:
+            c = res.cell(a, t)
+            if c is None:
+                continue
+            f = c.stats("final") or ("", "")
+            b = c.stats("best") or ("", "")
+            w.writerow([res.suite.name, a, t, c.n, c.seeds_asked, *f, *b, c.raw, c.stale])
+    return buf.getvalue()

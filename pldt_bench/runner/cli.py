@@ -1,0 +1,293 @@
+"""`pldt-bench run | report | leaderboard | quickstart`: suites in, tables out.
+
+pldt-bench run quick                                  # every agent, one task, tiny budget
+pldt-bench run cpu-leaderboard --workers 2            # resumable: repeat after any crash
+pldt-bench run cpu-leaderboard --agent my_agent.toml  # add your agent to the board
+pldt-bench run paper-table2 --backend ray --address auto
+pldt-bench run delayed --only-agent dt --only-task hopper-medium --dry-run
+pldt-bench report cpu-leaderboard --format md,csv,latex --out reports/cpu
+pldt-bench leaderboard                                # rebuild leaderboard.md
+pldt-bench quickstart                                 # ≤ 5 minutes on 2 CPU cores
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from pldt_bench.errors import BenchError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `run`, `report`, `leaderboard` and `quickstart` to the main CLI."""
+    r = subparsers.add_parser(
+        "run",
+        help="run a suite (agents × tasks × seeds), resuming whatever is already done",
+        description="Expand a suite into runs, skip the ones whose results are stored, resume "
+        "interrupted ones from their checkpoints, and store every evaluation. "
+        "Example: pldt-bench run cpu-leaderboard --workers 2",
+    )
+    r.add_argument("suite", nargs="?", help="suite name (`pldt-bench run --list`) or a suite .toml")
+    r.add_argument("--list", action="store_true", help="list the shipped suites and exit")
+    r.add_argument("--workers", type=int, default=1, help="runs at once (default 1)")
+    r.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local process pool (default) or Ray (pip install -e .[ray])")  # fmt: skip
+    r.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
+    r.add_argument("--agent", action="append", default=[], metavar="CARD",
+                   help="add an agent card (name or .toml path) to the suite; repeatable")  # fmt: skip
+    r.add_argument(
+        "--only-agent",
+        action="append",
+        default=[],
+        metavar="ID",
+        help="only this agent id (repeatable)",
+    )
+    r.add_argument(
+        "--only-task",
+        action="append",
+        default=[],
+        metavar="TASK",
+        help="only this task id (repeatable)",
+    )
+    r.add_argument(
+        "--only-seed", action="append", default=[], type=int, metavar="SEED",
+        help="only this seed (repeatable)",
+    )  # fmt: skip
+    r.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="show the runs, their state and the estimated cost; run nothing",
+    )
+    r.add_argument(
+        "--results",
+        help="results root (default: the checkout's results/, else $PLDT_BENCH_HOME/results)",
+    )
+    r.add_argument(
+        "--runs-dir", help="where run dirs / checkpoints go (default $PLDT_BENCH_HOME/runs/suites)"
+    )
+    r.add_argument("--threads", type=int, default=1, help="torch CPU threads per run (default 1)")
+    r.add_argument("--no-progress", action="store_true", help="no progress display")
+    r.set_defaults(func=_run)
+
+    p = subparsers.add_parser(
+        "report",
+        help="comparison tables, statistics and plots of a suite's stored results",
+        description="Write report.md (+ summary.csv, evaluations.csv, report.tex) and PNG plots "
+        "from the results store. Example: pldt-bench report quick --format md,csv --out out/quick",
+    )
+    p.add_argument("suite", help="suite name or .toml")
+    p.add_argument(
+        "--format", default="md,csv,latex", help="comma list of md, csv, latex (default all)"
+    )
+    p.add_argument("--out", help="output folder (default: $PLDT_BENCH_HOME/reports/<suite>)")
+    p.add_argument("--results", help="results root (default as for `run`)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    p.add_argument("--print", action="store_true", help="also print the Markdown report")
+    p.set_defaults(func=_report)
+
+    lb = subparsers.add_parser(
+        "leaderboard",
+        help="regenerate leaderboard.md from the committed results",
+        description="Rebuild leaderboard.md (repository root) from the results store.",
+    )
+    lb.add_argument("--results", help="results root (default as for `run`)")
+    lb.add_argument(
+        "--out", help="file to write (default: leaderboard.md next to the results root)"
+    )
+    lb.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    lb.set_defaults(func=_leaderboard)
+
+    q = subparsers.add_parser(
+        "quickstart",
+        help="build a dataset, train every agent briefly, print the comparison (≤ 5 min, 2 CPUs)",
+        description="Runs the `quickstart` suite into $PLDT_BENCH_HOME/quickstart and prints "
+        "its table and statistics. Tiny budget: it shows the pipeline, not which agent is best.",
+    )
+    q.add_argument("--workers", type=int, default=2, help="runs at once (default 2)")
+    q.add_argument(
+        "--fresh", action="store_true", help="discard a previous quickstart's results first"
+    )
+    q.add_argument("--suite", default="quickstart", help="suite to run (default quickstart)")
+    q.add_argument("--no-progress", action="store_true", help="no progress display")
+    q.set_defaults(func=_quickstart)
+
+
+# ---------------------------------------------------------------------------- run
+def _suite(args: argparse.Namespace) -> Any:
+    from pldt_bench.runner.suite import agent_entry, load_suite
+
+    suite = load_suite(args.suite)
+    if getattr(args, "agent", None):
+        suite = suite.with_agents([agent_entry(a) for a in args.agent])
+    if any(getattr(args, k, None) for k in ("only_agent", "only_task", "only_seed")):
+        suite = suite.filtered(args.only_agent, args.only_task, args.only_seed)
+    return suite
+
+
+def _run(args: argparse.Namespace) -> int:
+    from pldt_bench.runner.driver import default_results_root, default_runs_root, run_suite
+    from pldt_bench.runner.suite import list_suites, load_suite
+
+    if args.list or not args.suite:
+        from pldt_bench.cli import render_table
+
+        rows = []
+        for name in list_suites():
+            s = load_suite(name)
+            n = len(s.agents) * len(s.tasks) * len(s.seeds) * len(s.reward_intervals)
+            rows.append([name, str(n), s.description])
+        print(render_table(["suite", "runs", "description"], rows))
+        if not args.list:
+            print("\ngive a suite: pldt-bench run SUITE", file=sys.stderr)
+            return 2
+        return 0
+    if args.threads is not None and args.threads < 1:
+        raise BenchError(f"--threads must be a positive integer, got {args.threads}")
+    suite = _suite(args)
+    results = Path(args.results) if args.results else default_results_root()
+    runs_dir = Path(args.runs_dir) if args.runs_dir else default_runs_root()
+    if args.dry_run:
+        return _dry_run(suite, results, runs_dir, args.workers)
+    print(f"suite {suite.name}: results in {results / suite.name}", file=sys.stderr)
+    out = run_suite(
+        suite, backend=args.backend, workers=args.workers, address=args.address,
+        results_root=results, runs_root=runs_dir, progress=not args.no_progress,
+        threads=args.threads,
+    )  # fmt: skip
+    print(
+        f"suite {suite.name}: {out.already_complete + len(out.done)}/{out.total} runs complete "
+        f"({out.already_complete} before, {len(out.done)} now), {len(out.failed)} failed; "
+        f"{out.evals_after} evaluations stored ({out.evals_after - out.evals_before} new)"
+    )
+    for key, err in out.failed.items():
+        print(f"  failed {key}: {err}")
+    if not out.failed:
+        print(f"next: pldt-bench report {args.suite}")
+    return 1 if out.failed else 0
+
+
+def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
+    from pldt_bench.cli import render_table
+    from pldt_bench.data.cache import is_built, resolve
+    from pldt_bench.results import ResultsStore
+    from pldt_bench.runner.driver import datasets_needed, plan
+    from pldt_bench.runner.progress import fmt_seconds
+    from pldt_bench.runner.suite import estimate_seconds, expand
+
+    runs = expand(suite)
+    states = plan(runs, ResultsStore(results), runs_dir)
+    rows = []
+    for s in states:
+        if s.complete:
+            state = "complete"
+        elif s.evals_stored or s.checkpoint_step:
+            state = f"partial: {s.evals_stored} evals, checkpoint at {s.checkpoint_step or 0}"
+        else:
+            state = "pending"
+        t = s.spec.train
+        rows.append(
+            [s.spec.key, str(t.steps), f"{t.eval_every or t.steps}×{t.eval_episodes}", state]
+        )
+    print(render_table(["run", "steps", "eval", "state"], rows))
+    todo = [s.spec for s in states if not s.complete]
+    print(f"\n{len(runs)} runs, {len(runs) - len(todo)} complete, {len(todo)} to do")
+    need = datasets_needed(todo)
+    if need:
+        parts = []
+        for ident in need:
+            try:
+                spec, _ = resolve(ident)
+                parts.append(f"{spec.id} ({'built' if is_built(spec.id) else 'to build'})")
+            except BenchError:
+                parts.append(f"{ident} (unknown)")
+        print("datasets: " + ", ".join(parts))
+    est = estimate_seconds(suite, todo)
+    if est is None:
+        print("cost: not stated for every agent (ms_per_step / eval_s in the suite)")
+    else:
+        print(f"estimated cost: {est / 3600:.1f} CPU-hours (the suite's measured ms_per_step and "
+              f"eval_s); with --workers {workers}: about {fmt_seconds(est / max(workers, 1))} wall time")  # fmt: skip
+    return 0
+
+
+# ---------------------------------------------------------------------------- report
+def _report(args: argparse.Namespace) -> int:
+    from pldt_bench.report import write_report
+    from pldt_bench.results import ResultsStore
+    from pldt_bench.runner.driver import default_results_root
+
+    suite = _suite(args)
+    results = Path(args.results) if args.results else default_results_root()
+    store = ResultsStore(results)
+    if not store.runs(suite.name):
+        raise BenchError(
+            f"no results for suite {suite.name!r} under {results}; run `pldt-bench run {args.suite}` "
+            "first (or pass --results DIR)"
+        )
+    from pldt_bench.paths import home
+
+    out = Path(args.out) if args.out else home() / "reports" / suite.name
+    formats = [f.strip() for f in args.format.split(",") if f.strip()]
+    written = write_report(suite, store, out, formats, plots=not args.no_plots, reps=args.reps)
+    if args.print and "md" in written:
+        print(written["md"].read_text(encoding="utf-8"))
+    for kind, path in written.items():
+        print(f"{kind:20s} {path}")
+    return 0
+
+
+def _leaderboard(args: argparse.Namespace) -> int:
+    from pldt_bench.report.leaderboard import write_leaderboard
+    from pldt_bench.results import ResultsStore
+    from pldt_bench.runner.driver import default_results_root
+
+    results = Path(args.results) if args.results else default_results_root()
+    out = Path(args.out) if args.out else results.resolve().parent / "leaderboard.md"
+    label = f"{results.name}/"
+    path = write_leaderboard(ResultsStore(results), out, reps=args.reps, results_label=label)
+    print(f"wrote {path}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- quickstart
+def _quickstart(args: argparse.Namespace) -> int:
+    import time
+
+    from pldt_bench.paths import home
+    from pldt_bench.report import render_markdown
+    from pldt_bench.report.summary import aggregates, collect
+    from pldt_bench.results import ResultsStore
+    from pldt_bench.runner.driver import run_suite
+    from pldt_bench.runner.suite import load_suite
+
+    t0 = time.perf_counter()
+    suite = load_suite(args.suite)
+    root = home() / "quickstart"
+    if args.fresh:
+        shutil.rmtree(root, ignore_errors=True)
+    results, runs = root / "results", root / "runs"
+    tasks = ", ".join(t.id for t in suite.tasks)
+    print(f"pldt-bench quickstart: {len(suite.agents)} agents × {tasks} × {len(suite.seeds)} seeds "
+          f"at a tiny budget, {args.workers} workers; everything under {root}", flush=True)  # fmt: skip
+    out = run_suite(suite, workers=args.workers, results_root=results, runs_root=runs,
+                    progress=not args.no_progress)  # fmt: skip
+    res = collect(suite, ResultsStore(results))
+    agg = aggregates(res, reps=1000)
+    text = render_markdown(res, agg)
+    print()
+    print("=" * 78)
+    print("TINY-BUDGET NUMBERS: every agent trained for a few hundred updates on one small task.")
+    print("They show that data, training, evaluation, storage and statistics work end to end;")
+    print("they do not say which agent is better. For that: pldt-bench run cpu-leaderboard.")
+    print("=" * 78)
+    print()
+    print(text)
+    print(f"quickstart took {time.perf_counter() - t0:.0f} s; full report: "
+          f"pldt-bench report {args.suite} --results {results}")  # fmt: skip
+    for key, err in out.failed.items():
+        print(f"failed {key}: {err}", file=sys.stderr)
+    return 1 if out.failed else 0

@@ -1,0 +1,202 @@
+"""Run a suite: expand the grid, skip what the store already holds, build the datasets the
+remaining runs need, hand the runs to a backend, and show progress.
+
+Resume is the default and the only mode: a run whose final evaluation is stored is skipped; a
+run that was interrupted resumes from its trainer checkpoint (``execute.run_dir``) and the
+store keeps each (run, step) once, so the same command can be repeated after any crash.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pldt_bench.errors import BenchError
+from pldt_bench.paths import home
+from pldt_bench.results import ResultsStore
+from pldt_bench.runner.execute import check_store, run_dir
+from pldt_bench.runner.suite import RunSpec, Suite, expand
+
+
+def default_results_root() -> Path:
+    """``$PLDT_BENCH_RESULTS``; in a source checkout its ``results/`` (the committed store);
+    otherwise ``$PLDT_BENCH_HOME/results``."""
+    import os
+
+    env = os.environ.get("PLDT_BENCH_RESULTS")
+    if env:
+        return Path(env).expanduser()
+    repo = repo_root()
+    return repo / "results" if repo is not None else home() / "results"
+
+
+def repo_root() -> Path | None:
+    """The source checkout the package runs from, or None for an installed package."""
+    root = Path(__file__).resolve().parents[2]
+    return root if (root / "pyproject.toml").is_file() and (root / "suites").is_dir() else None
+
+
+def default_runs_root() -> Path:
+    """Where the trainer's run dirs (checkpoints) go: ``$PLDT_BENCH_HOME/runs/suites``."""
+    return home() / "runs" / "suites"
+
+
+@dataclass(frozen=True)
+class RunState:
+    """A run of the grid and what the store holds of it."""
+
+    spec: RunSpec
+    evals_stored: int
+    """Evaluations already in the store."""
+    complete: bool
+    """The final evaluation is stored."""
+    checkpoint_step: int | None
+    """Step of the run dir's last checkpoint (a crashed run resumes there), if any."""
+
+
+def plan(runs: Sequence[RunSpec], store: ResultsStore, runs_root: str | Path) -> list[RunState]:
+    """The state of every run; a results file of another configuration is refused."""
+    import json
+
+    out = []
+    for spec in runs:
+        steps = check_store(store.run_file(spec.suite, spec.key), spec)
+        pointer = run_dir(runs_root, spec) / "checkpoints" / "latest.json"
+        ckpt = None
+        if pointer.exists():
+            try:
+                ckpt = int(json.loads(pointer.read_text())["step"])
+            except (ValueError, KeyError, TypeError):
+                ckpt = None
+        out.append(RunState(spec, len(steps), spec.train.steps in steps, ckpt))
+    return out
+
+
+def datasets_needed(specs: Sequence[RunSpec]) -> dict[str, list[str]]:
+    """Dataset ids to build before the runs start → the run keys that need each (a delayed
+    task shares its dense parent's dataset; PLDT's ``prompt_dataset`` is one more)."""
+    from pldt_bench.data.cache import resolve
+
+    need: dict[str, list[str]] = {}
+    for s in specs:
+        idents = [] if s.dataset_file is not None else [s.task_id]
+        prompt = s.config.get("prompt_dataset") if s.config.get("use_prompt", True) else None
+        if prompt:
+            idents.append(str(prompt))
+        for ident in idents:
+            try:
+                ident = resolve(ident)[0].id
+            except BenchError:
+                pass  # reported by prepare_datasets
+            need.setdefault(ident, []).append(s.key)
+    return need
+
+
+def prepare_datasets(specs: Sequence[RunSpec], progress: bool = True) -> dict[str, str]:
+    """Build (or open) every dataset the runs need, here, one at a time — not in N workers at
+    once. Returns {run key: error} for runs whose data cannot be had (they are not started)."""
+    from pldt_bench.data.cache import is_built, load_dataset, resolve
+
+    failed: dict[str, str] = {}
+    for ident, keys in datasets_needed(specs).items():
+        try:
+            spec, _ = resolve(ident)
+            if not is_built(spec.id):
+                print(f"building dataset {spec.id} (once; cached under {home()})", flush=True)
+            load_dataset(ident, progress=progress)
+        except BenchError as exc:
+            for k in keys:
+                failed.setdefault(k, f"dataset {ident}: {exc}")
+    return failed
+
+
+@dataclass
+class SuiteOutcome:
+    """What one `pldt-bench run` did."""
+
+    total: int
+    """Runs in the grid."""
+    already_complete: int
+    """Runs complete before this session (skipped)."""
+    done: list[str] = field(default_factory=list)
+    """Runs completed in this session."""
+    failed: dict[str, str] = field(default_factory=dict)
+    """Run key → one-line error."""
+    evals_before: int = 0
+    """Evaluations in the store for the suite before the session."""
+    evals_after: int = 0
+    """... and after."""
+    seconds: float = 0.0
+    """Wall time of the session."""
+
+
+def run_suite(
+    suite: Suite,
+    *,
+    backend: str = "local",
+    workers: int = 1,
+    address: str | None = None,
+    results_root: str | Path | None = None,
+    runs_root: str | Path | None = None,
+    progress: bool = True,
+    threads: int | None = 1,
+    runs: Sequence[RunSpec] | None = None,
+) -> SuiteOutcome:
+    """Run every incomplete run of ``suite`` (or of ``runs``, a subset of its grid)."""
+    from pldt_bench.runner.backends import BACKENDS, import_ray, run_local, run_ray
+    from pldt_bench.runner.progress import Board
+
+    if backend not in BACKENDS:
+        raise BenchError(f"unknown backend {backend!r}; use one of {', '.join(BACKENDS)}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise BenchError(f"--workers must be a positive integer, got {workers!r}")
+    if backend == "ray":
+        import_ray()  # fail before building anything
+    results_root = Path(results_root) if results_root is not None else default_results_root()
+    runs_root = Path(runs_root) if runs_root is not None else default_runs_root()
+    store = ResultsStore(results_root)
+    t0 = time.perf_counter()
+    grid = list(runs) if runs is not None else expand(suite)
+    states = plan(grid, store, runs_root)
+    todo = [s.spec for s in states if not s.complete]
+    out = SuiteOutcome(total=len(grid), already_complete=len(grid) - len(todo))
+    out.evals_before = out.evals_after = store.count(suite.name)
+    if not todo:
+        out.seconds = time.perf_counter() - t0
+        return out
+    if backend == "local" or address is None:  # workers share this machine's cache
+        import sys
+
+        # The builders' progress bars only on a terminal (in a log they are thousands of lines).
+        out.failed.update(prepare_datasets(todo, progress=progress and sys.stderr.isatty()))
+    todo = [s for s in todo if s.key not in out.failed]
+
+    board = Board(len(grid), out.already_complete, enabled=progress)
+    for key, err in out.failed.items():
+        board.write(f"failed {key}: {err}")
+        board.failed += 1
+
+    def on_outcome(o: dict[str, Any]) -> None:
+        if o["status"] == "done":
+            out.done.append(o["key"])
+        elif o["status"] == "failed":
+            out.failed[o["key"]] = o["error"]
+            board.write(f"failed {o['key']}: {o['error']}")
+        elif o["status"] == "skipped":
+            board.handle(("end", o["key"], "done", 0.0))
+
+    try:
+        if backend == "ray":
+            run_ray(todo, workers, str(results_root), str(runs_root), board.handle, on_outcome,
+                    address=address, threads=threads)  # fmt: skip
+        else:
+            run_local(todo, workers, str(results_root), str(runs_root), board.handle, on_outcome,
+                      threads=threads)  # fmt: skip
+    finally:
+        board.close()
+        out.evals_after = store.count(suite.name)
+        out.seconds = time.perf_counter() - t0
+    return out

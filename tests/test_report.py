@@ -1,0 +1,194 @@
+"""Reports from a store with known numbers: final and best tables (mean ± std, bold best,
+average row, missing seeds said plainly), rliable aggregates, probability of improvement,
+reported numbers kept apart, CSV / LaTeX / PNG outputs, and leaderboard.md."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pldt_bench.cli import main
+from pldt_bench.report import collect, render_markdown, write_report
+from pldt_bench.report.leaderboard import render_leaderboard
+from pldt_bench.report.summary import aggregates, verdict
+from pldt_bench.results import ResultsStore
+from pldt_bench.runner import expand, load_suite
+from pldt_bench.scoring import Interval, iqm
+
+SUITE = """
+name = "rep"
+description = "report test"
+tasks = ["hopper-medium", "walker2d-medium"]
+seeds = [0, 1, 2]
+
+[budget]
+steps = 100
+eval_every = 50
+
+[[agent]]
+card = "pldt"
+
+[[agent]]
+card = "dt"
+
+[[agent]]
+card = "bc"
+"""
+# Final scores per (agent, task) over seeds 0, 1, 2; the step-50 evaluation scores 10 less,
+# except dt on walker2d whose step-50 evaluation is its best (90).
+FINAL = {
+    ("pldt", "hopper-medium"): [50.0, 52.0, 54.0],
+    ("pldt", "walker2d-medium"): [70.0, 72.0, 74.0],
+    ("dt", "hopper-medium"): [40.0, 42.0, 44.0],
+    ("dt", "walker2d-medium"): [60.0, 60.0, 60.0],
+    ("bc", "hopper-medium"): [30.0, 31.0],  # seed 2 missing
+    ("bc", "walker2d-medium"): [20.0, 21.0, 22.0],
+}
+
+
+def fill(store: ResultsStore, suite_path: Path | str, final: dict, *, suite_name: str | None = None,
+         extra_agent: str | None = None) -> None:  # fmt: skip
+    suite = load_suite(suite_path)
+    for spec in expand(suite):
+        scores = final.get((spec.agent_id, spec.task_id))
+        if scores is None or spec.seed >= len(scores):
+            continue
+        _write(store, spec.suite, spec.key, spec.config_hash, spec.task_id, spec.train.steps,
+               scores[spec.seed], dt_walker=(spec.agent_id, spec.task_id) == ("dt", "walker2d-medium"))  # fmt: skip
+        if extra_agent and spec.agent_id == "dt":
+            key = spec.key.replace("dt/", f"{extra_agent}/")
+            _write(
+                store,
+                spec.suite,
+                key,
+                "sha256:user",
+                spec.task_id,
+                spec.train.steps,
+                scores[spec.seed] + 100,
+            )
+
+
+def _write(store: ResultsStore, suite: str, key: str, h: str, task: str, steps: int, score: float,
+           dt_walker: bool = False) -> None:  # fmt: skip
+    rf = store.run_file(suite, key)
+    rf.write_header({"run": key, "config_hash": h, "task": task, "dataset_checksum": "sha256:" + "ab" * 32,
+                     "versions": {"gymnasium": "1.4.0", "mujoco": "4.0.1", "torch": "2.13.0"},
+                     "git_revision": "0123456789abcdef", "config": {"n_embd": 64}, "train": {"steps": steps}})  # fmt: skip
+    for step, s in ((steps // 2, 90.0 if dt_walker else score - 10), (steps, score)):
+        rf.write_eval({"run": key, "step": step, "steps": steps, "returns": [s * 10, s * 10],
+                       "lengths": [100, 100], "normalized": [s, s], "return_mean": s * 10,
+                       "score": s, "score_std": 0.0, "train_wall_time": 60.0 * step / steps,
+                       "config_hash": h, "time": "2026-12-13T04:00:00Z"})  # fmt: skip
+
+
+@pytest.fixture()
+def store(tmp_path: Path) -> tuple[Path, ResultsStore]:
+    path = tmp_path / "rep.toml"
+    path.write_text(SUITE)
+    st = ResultsStore(tmp_path / "results")
+    fill(st, path, FINAL, extra_agent="my_agent")
+    return path, st
+
+
+def _row(md: str, section: str, task: str) -> list[str]:
+    part = md.split(section, 1)[1]
+    line = next(x for x in part.splitlines() if x.startswith(f"| {task}"))
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+def test_tables_and_statistics(store: tuple[Path, ResultsStore]) -> None:
+    path, st = store
+    stale = st.run_path("rep", "dt/walker2d-medium/seed1")  # stored under an older config
+    text = stale.read_text()
+    h = text.split('"config_hash": "')[1].split('"')[0]
+    stale.write_text(text.replace(h, "sha256:older"))
+    res = collect(load_suite(path), st)
+    assert res.agents == ["pldt", "dt", "bc", "my_agent"]  # a user agent found in the store
+    agg = aggregates(res, reps=300)
+    md = render_markdown(res, agg)
+    final = "Final evaluation"
+    assert _row(md, final, "hopper-medium") == [
+        "hopper-medium",
+        "52.0 ± 1.6",
+        "42.0 ± 1.6",
+        "30.5 ± 0.5 (2/3 seeds)",
+        "**142.0 ± 1.6**",
+    ]  # population std of 50, 52, 54 is 1.63
+    assert _row(md, final, "**average**")[1:] == ["62.0", "51.0", "25.8", "**151.0**"]
+    assert _row(md, final, "walker2d-medium")[2] == "60.0 ± 0.0 †"
+    assert "dt on walker2d-medium (†): stored with another configuration" in md
+    best = _row(md, "Best evaluation", "walker2d-medium")
+    assert best[2] == "90.0 ± 0.0 †"  # dt's best is its first evaluation
+    assert "bc on hopper-medium: 2 of 3 seeds complete" in md
+    # rliable aggregates over the seeds complete on both tasks.
+    want = iqm(np.array([[50, 70], [52, 72], [54, 74]]))
+    assert agg.intervals["pldt"]["iqm"].estimate == pytest.approx(want)
+    assert agg.runs["bc"] == 2 and agg.runs["pldt"] == 3
+    assert agg.improvement["dt"].estimate == pytest.approx(1.0)  # every pldt run beats every dt run
+    assert agg.improvement["my_agent"].estimate == pytest.approx(0.0)
+    assert "pldt beats dt: P(pldt > dt) = 1.00" in md and "my_agent beats pldt" in md
+    # Reported numbers: their own table, never in a measured one.
+    rep = md.split("Reported by others", 1)[1]
+    assert (
+        "69.4 [1]" in _row(rep, "|", "hopper-medium")[1]
+        and "69.4" not in md.split("Reported by others")[0]
+    )
+
+
+def test_verdict_reads_the_interval() -> None:
+    assert verdict("a", "b", Interval(0.7, 0.55, 0.85)).startswith("a beats b")
+    assert verdict("a", "b", Interval(0.3, 0.1, 0.45)).startswith("b beats a")
+    assert verdict("a", "b", Interval(0.6, 0.4, 0.8)).startswith("no significant difference")
+    assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (1, 1)).startswith("cannot tell")
+
+
+def test_report_files(store: tuple[Path, ResultsStore], tmp_path: Path) -> None:
+    path, st = store
+    out = write_report(load_suite(path), st, tmp_path / "out", reps=200)
+    assert set(out) == {"md", "csv", "evaluations", "latex", "learning_curves", "aggregates",
+                        "performance_profile"}  # fmt: skip
+    for kind in ("learning_curves", "aggregates", "performance_profile"):
+        assert out[kind].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = list(csv.DictReader(io.StringIO(out["csv"].read_text())))
+    bc = next(r for r in rows if r["agent"] == "bc" and r["task"] == "hopper-medium")
+    assert (bc["seeds_done"], bc["seeds_asked"], float(bc["final_mean"])) == ("2", "3", 30.5)
+    tex = out["latex"].read_text()
+    assert r"\textbf{52.0 $\pm$ 1.6}" not in tex and r"\textbf{142.0 $\pm$ 1.6}" in tex
+    assert tex.count(r"\begin{tabular}") == 2
+    assert (
+        len(out["evaluations"].read_text().splitlines()) == 1 + 2 * 23
+    )  # (6 + 6 + 5 + 6) runs × 2 evals
+
+
+def test_report_cli(
+    store: tuple[Path, ResultsStore], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, st = store
+    assert main(["report", str(path), "--results", str(st.root), "--out", str(tmp_path / "o"),
+                 "--format", "md,csv", "--no-plots", "--reps", "100"]) == 0  # fmt: skip
+    assert (tmp_path / "o/report.md").exists() and not (tmp_path / "o/report.tex").exists()
+    assert main(["report", str(path), "--results", str(tmp_path / "empty")]) == 2
+    assert "no results for suite 'rep'" in capsys.readouterr().err
+
+
+def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
+    st = ResultsStore(tmp_path / "results")
+    tasks = [t.id for t in load_suite("cpu-leaderboard").tasks]
+    scores = {("pldt", t): [60.0, 61.0, 62.0] for t in tasks}
+    scores |= {("dt", t): [50.0, 59.0, 65.0] for t in tasks}
+    fill(st, "cpu-leaderboard", scores)
+    text = render_leaderboard(st, reps=200)
+    assert text.startswith("# pldt-bench leaderboard") and "do not edit by hand" in text
+    assert "Measured 2026-12-13; seeds 0, 1, 2; 72 evaluations" in text
+    assert "between PLDT and DT" in text and "IQM: PLDT" in text  # the headline statement
+    for part in ("### Budget", "### Data", "hopper-medium-expert-v0", "400,000 steps",
+                 "Hopper-v5", "gymnasium 1.4.0", "2500"):  # fmt: skip
+        assert part in text, part
+    assert "gdt on hopper-medium: no results yet" in text
+    out = tmp_path / "leaderboard.md"
+    assert main(["leaderboard", "--results", str(st.root), "--out", str(out), "--reps", "200"]) == 0
+    assert out.read_text() == text  # rebuilt from the store alone: the same file

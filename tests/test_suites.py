@@ -1,0 +1,168 @@
+"""Suites: every shipped suite loads and expands to the grid it promises; budgets merge card →
+suite → agent; interval-reward variants; config hashes; user mistakes are one-line errors that
+name the fix."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from pldt_bench.catalog import get_task
+from pldt_bench.cli import main
+from pldt_bench.errors import BenchError
+from pldt_bench.runner.suite import (
+    agent_entry,
+    estimate_seconds,
+    expand,
+    list_suites,
+    load_suite,
+    with_reward_interval,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+TABLE2 = {
+    "halfcheetah-medium", "hopper-medium", "walker2d-medium",
+    "halfcheetah-medium-expert", "hopper-medium-expert", "walker2d-medium-expert",
+}  # fmt: skip
+FIVE = ["pldt", "dt", "gdt", "cql", "bc"]
+
+
+def write(tmp_path: Path, text: str, name: str = "s") -> Path:
+    p = tmp_path / f"{name}.toml"
+    p.write_text(f'name = "{name}"\n' + text)
+    return p
+
+
+MIN = 'tasks = ["hopper-medium"]\n[budget]\nsteps = 10\n[[agent]]\ncard = "bc"\n'
+
+
+def test_every_shipped_suite_loads_and_expands() -> None:
+    want = {
+        "quick", "cpu-leaderboard", "paper-table2", "delayed", "sparse-sweep", "prompt-quality",
+        "prompt-selection", "prompt-length", "ablations", "maze2d", "adroit", "atari",
+    }  # fmt: skip
+    assert want <= set(list_suites())
+    for name in list_suites():
+        suite = load_suite(name)
+        runs = expand(suite)
+        n = len(suite.agents) * len(suite.tasks) * len(suite.seeds) * len(suite.reward_intervals)
+        assert len(runs) == n and len({r.key for r in runs}) == n, name
+
+
+def test_quick_is_every_agent_once() -> None:
+    runs = expand(load_suite("quick"))
+    assert sorted(r.agent_id for r in runs) == sorted(FIVE)
+    assert {r.seed for r in runs} == {0} and len({r.task_id for r in runs}) == 1
+
+
+def test_cpu_leaderboard_is_table2_at_about_six_cpu_hours() -> None:
+    suite = load_suite("cpu-leaderboard")
+    runs = expand(suite)
+    assert {r.task_id for r in runs} == TABLE2 and {r.seed for r in runs} == {0, 1, 2}
+    assert [a.id for a in suite.agents] == FIVE and len(runs) == 90
+    hours = estimate_seconds(suite, runs) / 3600  # type: ignore[operator]
+    assert 5.0 <= hours <= 7.0, hours
+    by = {r.agent_id: r for r in runs}
+    # PLDT and DT share the transformer and the budget (a like-for-like comparison).
+    for k in ("n_layer", "n_embd", "context", "batch_size", "lr"):
+        assert by["pldt"].config[k] == by["dt"].config[k]
+    assert by["pldt"].train.steps == by["dt"].train.steps == 2500
+    assert by["bc"].train.steps == 10000 and by["cql"].config["batch_size"] == 128
+    assert by["pldt"].config["prompt_length"] == 5  # the paper's K′
+
+
+def test_budget_merges_card_then_suite_then_agent() -> None:
+    paper = {r.agent_id: r.train for r in expand(load_suite("paper-table2"))}
+    # No [budget] steps: the cards' (authors') budgets.
+    assert paper["pldt"].steps == 60000 and paper["pldt"].eval_episodes == 50
+    assert paper["dt"].steps == 100000 and paper["bc"].steps == 1_000_000
+    assert paper["dt"].checkpoint_every == 10000  # from the suite's [budget]
+    quick = {r.agent_id: r.train for r in expand(load_suite("quick"))}
+    assert quick["dt"].steps == 400 and quick["bc"].steps == 1000  # agent budget over [budget]
+    assert quick["dt"].eval_every == 200  # the card's eval_every (10000) is not used
+
+
+def test_reward_interval_variants() -> None:
+    suite = load_suite("sparse-sweep")
+    labels = {r.task_label for r in expand(suite)}
+    assert "hopper-medium@interval10" in labels and "halfcheetah-medium@interval200" in labels
+    task = with_reward_interval(get_task("hopper-medium"), 10)
+    assert task.id == "hopper-medium" and task.wrappers[-1].name == "interval_reward"
+    assert dict(task.wrappers[-1].kwargs) == {"interval": 10} and not task.paper_scores
+    with pytest.raises(BenchError, match="hopper-medium"):
+        with_reward_interval(get_task("hopper-medium-delayed"), 10)
+
+
+def test_config_hash_covers_results_not_bookkeeping(tmp_path: Path) -> None:
+    def h(extra: str) -> str:
+        return expand(load_suite(write(tmp_path, MIN.replace("steps = 10", extra))))[0].config_hash
+
+    base = h("steps = 10")
+    assert base == h("steps = 10\ncheckpoint_every = 3\nlog_every = 2\neval_n_envs = 1")
+    assert base != h("steps = 11") and base != h("steps = 10\neval_episodes = 3")
+    other = load_suite(write(tmp_path, MIN + "set = { lr = 1e-3 }\n"))
+    assert expand(other)[0].config_hash != base
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ('tasks = ["hoper-medium"]\n[[agent]]\ncard = "bc"\n', "did you mean 'hopper-medium'"),
+        ('tasks = ["hopper-medium"]\n[[agent]]\ncard = "bcc"\n', "unknown agent 'bcc'"),
+        ('tasks = ["hopper-medium"\n', "malformed TOML"),
+        (MIN.replace("steps = 10", "steps = 0"), "impossible; it must be an integer >= 1"),
+        (MIN.replace("steps = 10", "steps = 10\neval_every = 50"), "lower eval_every"),
+        (MIN + "set = { hiden_dim = 3 }\n", "unknown hyperparameter"),
+        (MIN + "colour = 1\n", "unknown field 'colour'"),
+        (MIN + '[[agent]]\ncard = "bc"\n', "used twice"),
+        (MIN.replace("[budget]", "seeds = [0, 0]\n[budget]"), "lists a seed twice"),
+        ('tasks = ["hopper-medium-delayed"]\nreward_intervals = [5]\n' + MIN[MIN.index("[budget]"):],
+         "needs dense tasks"),
+        (MIN.replace('[budget]', '[task.hopper-medium]\ndataset_file = "nope.npz"\n[budget]'),
+         "does not exist"),
+        ('tasks = ["hopper-medium"]\n[[agent]]\ncard = "dt"\n[budget]\nstep = 3\n', "unknown"),
+    ],
+)  # fmt: skip
+def test_mistakes_are_one_line_errors(tmp_path: Path, text: str, match: str) -> None:
+    with pytest.raises(BenchError, match=match) as info:
+        load_suite(write(tmp_path, text))
+    assert "\n" not in str(info.value)
+
+
+def test_suite_name_must_match_file_and_unknown_suite(tmp_path: Path) -> None:
+    p = tmp_path / "other.toml"
+    p.write_text('name = "s"\n' + MIN)
+    with pytest.raises(BenchError, match="must match the file name"):
+        load_suite(p)
+    with pytest.raises(BenchError, match="did you mean 'quick'"):
+        load_suite("quik")
+
+
+def test_user_card_joins_with_the_suite_budget() -> None:
+    suite = load_suite("cpu-leaderboard")
+    card = str(REPO / "examples/my_agent/my_agent.toml")
+    bigger = suite.with_agents([agent_entry(card)])
+    mine = [r for r in expand(bigger) if r.agent_id == "my_agent"]
+    assert len(mine) == 18 and all(r.train.steps == 2500 for r in mine)
+    assert mine[0].agent_class == "my_agent:MyAgent"
+    with pytest.raises(BenchError, match="already in suite"):
+        suite.with_agents([agent_entry("dt")])
+    only = bigger.filtered(["my_agent"], ["hopper-medium"])
+    assert [r.key for r in expand(only)] == [f"my_agent/hopper-medium/seed{s}" for s in range(3)]
+    with pytest.raises(BenchError, match="did you mean 'hopper-medium'"):
+        suite.filtered([], ["hopper-mediun"])
+
+
+def test_dry_run_prints_the_grid_and_its_cost(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert (
+        main(["run", "cpu-leaderboard", "--dry-run", "--results", str(tmp_path), "--workers", "2"])
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "pldt/hopper-medium/seed2" in out and "90 runs, 0 complete, 90 to do" in out
+    assert "estimated cost: 5.9 CPU-hours" in out
+    assert main(["run", "--list"]) == 0
+    assert "sparse-sweep" in capsys.readouterr().out
