@@ -97,11 +97,13 @@ class DT(Agent):
     Config = DTConfig
     batch_kind = "segments"
     supports_discrete = True
+    Net: type[nn.Module] = DTNet
+    """The network; GDT (gdt.py) differs from DT only here."""
 
     def __init__(self, task: TaskInfo, config: DTConfig, seed: int, device: str = "cpu") -> None:
         super().__init__(task, config, seed, device)
         with seeded(seed):  # module init draws from torch's default generator
-            self.net = DTNet(task, config).to(self.device)
+            self.net = self.Net(task, config).to(self.device)
         self.opt = adamw([self.net], config.lr, config.weight_decay)
 
     def modules(self) -> dict[str, nn.Module]:

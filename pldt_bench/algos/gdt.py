@@ -17,21 +17,17 @@ representation); GDT's text leaves the self-pair unstated.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import nn
 
-from pldt_bench.algos.base import Agent, Policy, TaskInfo, seeded
-from pldt_bench.algos.dt import DTConfig
-from pldt_bench.algos.sequence import SequencePolicy, adamw, gradient_step
+from pldt_bench.algos.base import TaskInfo
+from pldt_bench.algos.dt import DT, DTConfig
 from pldt_bench.algos.transformer import (
     CausalTransformer,
     StepEmbedder,
     action_head,
-    action_loss,
     attention_mask,
-    autocast,
     interleave,
     token_rows,
 )
@@ -96,33 +92,9 @@ class GDTNet(nn.Module):
         return self.head(torch.cat([h[:, :n], h[:, n:]], dim=-1))  # [s_t ; R̂_t] → (B, n, act)
 
 
-class GDT(Agent):
-    """Graph Decision Transformer."""
+class GDT(DT):
+    """Graph Decision Transformer: DT's training and evaluation with GDTNet."""
 
     name = "gdt"
     Config = GDTConfig
-    batch_kind = "segments"
-    supports_discrete = True
-
-    def __init__(self, task: TaskInfo, config: GDTConfig, seed: int, device: str = "cpu") -> None:
-        super().__init__(task, config, seed, device)
-        with seeded(seed):
-            self.net = GDTNet(task, config).to(self.device)
-        self.opt = adamw([self.net], config.lr, config.weight_decay)
-
-    def modules(self) -> dict[str, nn.Module]:
-        return {"net": self.net}
-
-    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {"opt": self.opt}
-
-    def update(self, batch: Any, step: int) -> dict[str, float]:
-        b = batch.to_torch(self.device)
-        with autocast(self.config.precision):
-            pred = self.net(b.observations, b.actions, b.returns_to_go, b.timesteps, b.mask)
-        loss = action_loss(pred.float(), b.actions, b.mask, self.task.discrete)
-        return gradient_step(loss, self.net, self.opt, self.config.grad_clip)
-
-    def policy(self, **context: Any) -> Policy:
-        self.net.eval()
-        return SequencePolicy(self.net, self.task, self.config.context, self.device)
+    Net = GDTNet
