@@ -33,7 +33,8 @@ class UnknownIdError(BenchError, KeyError):
         if close:
             msg += "; did you mean " + " or ".join(repr(c) for c in close) + "?"
         if hint:
-            msg += f" {hint}"
+            # "unknown task 'x'; `pldt-bench tasks` lists them." / "… (in envs/mujoco.toml …)"
+            msg += f" {hint}" if close or hint.startswith("(") else f"; {hint}"
         super().__init__(msg)
         self.kind, self.name, self.close = kind, name, close
 
