@@ -192,3 +192,57 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
     out = tmp_path / "leaderboard.md"
     assert main(["leaderboard", "--results", str(st.root), "--out", str(out), "--reps", "200"]) == 0
     assert out.read_text() == text  # rebuilt from the store alone: the same file
+
+
+def _fill_labels(store: ResultsStore, suite_path: Path, final: dict) -> None:
+    """Like fill, keyed by (agent, task label) so interval variants get their own scores."""
+    for spec in expand(load_suite(suite_path)):
+        scores = final.get((spec.agent_id, spec.task_label))
+        for seed, s in enumerate(scores or []):
+            if seed == spec.seed:
+                _write(store, spec.suite, spec.key, spec.config_hash, spec.task_id,
+                       spec.train.steps, s)  # fmt: skip
+
+
+def test_score_vs_interval_and_dense_vs_delayed(tmp_path: Path) -> None:
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(SUITE.replace('name = "rep"', 'name = "sweep"')
+                     .replace("seeds = [0, 1, 2]", "seeds = [0, 1]\nreward_intervals = [1, 10, 50]"))  # fmt: skip
+    st = ResultsStore(tmp_path / "results")
+    _fill_labels(st, sweep, {
+        ("pldt", "hopper-medium@interval1"): [50.0, 54.0],
+        ("pldt", "hopper-medium@interval10"): [40.0, 42.0],
+        ("pldt", "hopper-medium@interval50"): [30.0],  # seed 1 missing
+        ("dt", "hopper-medium@interval1"): [45.0, 45.0],
+    })  # fmt: skip
+    md = render_markdown(collect(load_suite(sweep), st), None)
+    part = md.split("## Score vs reward-release interval", 1)[1].split("\n## ", 1)[0]
+    assert "**walker2d-medium**" not in part  # nothing stored for it: no table
+    assert _row(part, "**hopper-medium**", "agent") == [
+        "agent",
+        "k = 1",
+        "k = 10",
+        "k = 50",
+        "seeds",
+    ]
+    # Means over seeds and the change from k = 1 in brackets; the seeds each cell is over.
+    assert _row(part, "**hopper-medium**", "pldt") == [
+        "pldt", "52.0 ± 2.0", "41.0 ± 1.0 (-11.0)", "30.0 (-22.0)", "1–2 of 2"
+    ]  # fmt: skip
+    assert _row(part, "**hopper-medium**", "dt") == ["dt", "45.0 ± 0.0", "—", "—", "2 of 2"]
+    assert "| bc |" not in part  # an agent with nothing stored on the task has no row
+
+    delayed = tmp_path / "dl.toml"
+    delayed.write_text(SUITE.replace('name = "rep"', 'name = "dl"').replace(
+        'tasks = ["hopper-medium", "walker2d-medium"]',
+        'tasks = ["hopper-medium", "hopper-medium-delayed", "walker2d-medium"]'))  # fmt: skip
+    fill(st, delayed, {("dt", "hopper-medium"): [60.0], ("dt", "hopper-medium-delayed"): [55.5]})
+    md = render_markdown(collect(load_suite(delayed), st), None)
+    part = md.split("## Dense vs delayed reward", 1)[1]
+    assert _row(part, "**hopper-medium**", "dt") == ["dt", "60.0", "55.5 (-4.5)", "1 of 3"]
+    # Suites without reward variants have no such section.
+    assert "Dense vs delayed" not in render_markdown(collect(load_suite(sweep), st), None)
+    rep = tmp_path / "rep.toml"
+    rep.write_text(SUITE)
+    text = render_markdown(collect(load_suite(rep), st), None)
+    assert "reward-release interval" not in text and "Dense vs delayed" not in text

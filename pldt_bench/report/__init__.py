@@ -20,6 +20,8 @@ from pldt_bench.report.tables import (
     reported_table,
     score_table,
     summary_csv,
+    variant_groups,
+    variant_table,
 )
 from pldt_bench.results import ResultsStore
 from pldt_bench.runner.progress import fmt_seconds
@@ -115,6 +117,34 @@ def notes(res: SuiteResults) -> list[str]:
     return out
 
 
+VARIANT_HEADINGS = {
+    "interval": (
+        "Score vs reward-release interval (final evaluation)",
+        "Reward released every k steps and at the episode's end (k = 1: dense), in the data and "
+        "in the environment; the score is the normalised true return, mean ± std over seeds; "
+        "in brackets the change from the first column, in normalised points.",
+    ),
+    "delayed": (
+        "Dense vs delayed reward (final evaluation)",
+        "Delayed: all of an episode's reward at its last step, in the data and in the "
+        "environment; the score is the normalised true (dense) return, mean ± std over seeds; in "
+        "brackets the change from dense, in normalised points.",
+    ),
+}
+
+
+def variant_section(res: SuiteResults, h: str = "#") -> list[str]:
+    """Markdown lines of the reward-variant tables (one per task); none without variants."""
+    kind, groups = variant_groups(res)
+    if not groups:
+        return []
+    title, text = VARIANT_HEADINGS[kind]
+    lines = [f"{h}# {title}", "", text, ""]
+    for task, cols in groups:
+        lines += [f"**{task}**", "", variant_table(res, cols), ""]
+    return lines
+
+
 def render_markdown(
     res: SuiteResults, agg: Aggregates | None, *, heading: int = 1, plots: Sequence[str] = ()
 ) -> str:
@@ -137,6 +167,7 @@ def render_markdown(
     ]  # fmt: skip
     for which in ("final", "best"):
         lines += [f"{h}# {WHICH[which]}", "", score_table(res, which), ""]
+    lines += variant_section(res, h)
     if agg is not None and agg.intervals:
         lines += [
             f"{h}# Aggregate statistics (final evaluation)",

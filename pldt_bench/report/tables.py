@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from pldt_bench.report.summary import Aggregates, SuiteResults, verdict
+from pldt_bench.runner.suite import task_label
 from pldt_bench.scoring import Interval
 
 WHICH = {
@@ -206,3 +207,69 @@ def summary_csv(res: SuiteResults) -> str:
             b = c.stats("best") or ("", "")
             w.writerow([res.suite.name, a, t, c.n, c.seeds_asked, *f, *b, c.raw, c.stale])
     return buf.getvalue()
+
+
+# ---------------------------------------------------------------------------- variants
+def variant_groups(res: SuiteResults) -> tuple[str, list[tuple[str, list[tuple[str, str]]]]]:
+    """The suite's reward variants side by side: (kind, [(dense task, [(column, task label)])]).
+
+    Interval suites give one group per task with a column per reward-release interval; a suite
+    holding a task and its delayed variant (``<task>-delayed``) gives a dense / delayed pair.
+    Groups with nothing stored are left out; ``kind`` is "" when the suite has no variants."""
+    s = res.suite
+    groups: list[tuple[str, list[tuple[str, str]]]] = []
+    if s.reward_intervals != (None,):
+        kind = "interval"
+        for t in s.tasks:
+            cols = [
+                ("dense" if k is None else f"k = {k}", task_label(t.id, k))
+                for k in s.reward_intervals
+            ]
+            groups.append((t.id, cols))
+    else:
+        from pldt_bench.catalog import get_task
+
+        kind = "delayed"
+        ids = {t.id for t in s.tasks}
+        for t in s.tasks:
+            spec = get_task(t.id)
+            if spec.reward_transform is not None and spec.parent in ids:
+                groups.append((str(spec.parent), [("dense", str(spec.parent)), ("delayed", t.id)]))
+    if not groups:
+        return "", []
+    stored = [
+        g for g in groups
+        if any((c := res.cell(a, lab)) is not None and c.curves for a in res.agents for _, lab in g[1])
+    ]  # fmt: skip
+    return kind, stored
+
+
+def variant_table(
+    res: SuiteResults, columns: Sequence[tuple[str, str]], which: str = "final"
+) -> str:
+    """Agent × variant table of one task: mean ± std over seeds, each variant's change from the
+    first column in brackets (normalised points), and the complete seeds per agent."""
+    asked = len(res.suite.seeds)
+    rows = []
+    for a in res.agents:
+        cells: list[str] = []
+        base: float | None = None
+        done: set[int] = set()
+        for i, (_, lab) in enumerate(columns):
+            c = res.cell(a, lab)
+            if c is None or not c.n:
+                cells.append("(running)" if c is not None and c.curves else "—")
+                continue
+            m, sd = c.stats(which) or (0.0, 0.0)
+            text = f"{_num(m)} ± {_num(sd)}" if c.n > 1 else _num(m)
+            if i == 0:
+                base = m
+            elif base is not None:
+                text += f" ({m - base:+.1f})"
+            cells.append(text + (" †" if c.stale else ""))
+            done.add(c.n)
+        if done or any(x != "—" for x in cells):
+            lo, hi = min(done, default=0), max(done, default=0)
+            seeds = f"{lo} of {asked}" if lo == hi else f"{lo}–{hi} of {asked}"
+            rows.append([a, *cells, seeds])
+    return md_table(["agent", *(col for col, _ in columns), "seeds"], rows)
