@@ -13,6 +13,8 @@ from setuptools.command.build_py import build_py
 
 CATALOG_DIRS = ("envs", "agents", "datasets", "suites")
 CATALOG_SUFFIXES = {".toml", ".json", ".safetensors", ".md"}
+# Parked zoo training runs (checkpoints for resuming on another machine) stay in the repository.
+EXCLUDED = ("datasets/zoo-runs",)
 
 
 class BuildPyWithCatalog(build_py):
@@ -22,6 +24,9 @@ class BuildPyWithCatalog(build_py):
         target = Path(self.build_lib) / "pldt_bench" / "_catalog"
         for name in CATALOG_DIRS:
             for src in sorted((root / name).rglob("*")):
+                rel = src.relative_to(root).as_posix()
+                if rel.startswith(EXCLUDED):
+                    continue
                 if src.is_file() and src.suffix in CATALOG_SUFFIXES:
                     dst = target / src.relative_to(root)
                     dst.parent.mkdir(parents=True, exist_ok=True)

@@ -201,3 +201,72 @@ def test_cli_show_list_and_help(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit):
         main(["policies", "evaluate", "--help"])
     assert "--episodes" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_park_then_resume_on_a_machine_without_the_run(tmp_path, monkeypatch):
+    """A parked run resumes from the repository alone: networks and optimisers exactly, counters,
+    evaluations and recording kept, the buffer refilled by acting; a corrupt park is refused."""
+    import shutil
+
+    from pldt_bench.errors import DataError
+    from pldt_bench.zoo import park as parking
+
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("PLDT_BENCH_CATALOG", str(tmp_path / "catalog"))
+    monkeypatch.setattr(parking, "REFILL_STEPS", 40)
+    cfg = _config(total_steps=200, medium_score=1e9)
+    job = Job(cfg, zenv=TOY, log=lambda m: None)
+    job.start(resume=False)
+    job.run()
+    before = {k: v.clone() for k, v in job.model.policy.state_dict().items()}
+    adam = job.model.critic.optimizer.state_dict()["state"][0]["exp_avg"].clone()
+    n_updates = job.model._n_updates
+
+    # an evaluation made after the last checkpoint (state.json runs ahead) is not parked
+    run = tmp_path / "home" / "zoo" / "toy"
+    live = json.loads((run / "state.json").read_text())
+    live["evaluations"].append({**live["evaluations"][-1], "steps": 250})
+    (run / "state.json").write_text(json.dumps(live))
+    with open(run / "eval.csv", "a") as f:
+        f.write("250,1.0,1.0,0.0,10,3.3,snapshots/none\n")
+
+    out = Job(cfg, zenv=TOY, log=lambda m: None).park()
+    assert out == tmp_path / "catalog" / "datasets" / "zoo-runs" / "toy"
+    parked = json.loads((out / "state.json").read_text())
+    assert parked["parked"]["steps"] == 200 and parked["checkpoint"] is None
+    assert [e["steps"] for e in parked["evaluations"]] == [100, 200]
+    assert len((out / "eval.csv").read_text().splitlines()) == 1 + 2
+    assert (out / f"{parked['best']['snapshot']}.safetensors").exists()
+    assert not list(out.glob("ckpt-*")) and not list(out.rglob("*.pkl"))  # nothing local-only
+
+    shutil.rmtree(tmp_path / "home")  # a new machine: only the repository is there
+    cfg2 = _config(total_steps=300, medium_score=1e9)
+    job2 = Job(cfg2, zenv=TOY, log=lambda m: None)
+    job2.start(resume=True)
+    for k, v in job2.model.policy.state_dict().items():
+        torch.testing.assert_close(v, before[k], rtol=0, atol=0)  # refilling does not update
+    torch.testing.assert_close(
+        job2.model.critic.optimizer.state_dict()["state"][0]["exp_avg"], adam, rtol=0, atol=0
+    )
+    assert job2.model._n_updates == n_updates
+    assert job2.model.num_timesteps == 240 and job2.model.replay_buffer.size() == 40
+    assert job2.state["unparked"][0]["steps"] == 200
+    state = job2.run()
+    assert state["status"] == "finished" and state["steps"] == 300
+    assert [e["steps"] for e in state["evaluations"]] == [100, 200, 300]
+    # the recording continued through the refill: every transition replays exactly
+    chunks = [EpisodeSet.load_npz(tmp_path / "home" / "zoo" / "toy" / c)
+              for c in state["replay_chunks"]]  # fmt: skip
+    es = EpisodeSet.concatenate(chunks)
+    assert es.n_steps >= 290
+    _replay_check(es)
+
+    # a truncated checkpoint is refused with the fix named, and nothing is left half-made
+    Job(cfg2, zenv=TOY, log=lambda m: None).park()
+    w = out / "checkpoint.safetensors"
+    w.write_bytes(w.read_bytes()[:-100])
+    shutil.rmtree(tmp_path / "home")
+    with pytest.raises(DataError, match="sha256"):
+        Job(cfg2, zenv=TOY, log=lambda m: None).start(resume=True)
+    assert not (tmp_path / "home" / "zoo" / "toy").exists()  # no half-made local run

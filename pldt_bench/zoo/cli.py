@@ -58,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the `policies` command (and its subcommands) to the main CLI's subparsers."""
     p = subparsers.add_parser(
         "policies",
-        help="behaviour-policy zoo: train, list, show, evaluate, ship",
+        help="behaviour-policy zoo: train, list, show, evaluate, ship, park",
         description="Behaviour policies that generate the benchmark's datasets.",
     )
     sub = p.add_subparsers(dest="policies_command", metavar="SUBCOMMAND", required=True)
@@ -99,6 +99,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sp.add_argument("--out", default=None, help="target folder (default: datasets/policies)")
     sp.set_defaults(func=_ship)
 
+    pk = sub.add_parser(
+        "park",
+        help="save a zoo run's last checkpoint as portable files in datasets/zoo-runs/RUN",
+        description="Park a run so that a machine with only the repository resumes it "
+        "(`policies train ... --resume`): networks and optimisers as safetensors, progress as "
+        "JSON; the replay buffer is refilled by acting on resume. Commit the folder.",
+    )
+    pk.add_argument("run", help="zoo run name, e.g. walker2d-td3-s0")
+    pk.add_argument("--out", default=None, help="target folder (default datasets/zoo-runs/RUN)")
+    pk.set_defaults(func=_park)
+
     rp = sub.add_parser(
         "replay", help="export a zoo run's medium-replay episodes (EpisodeSet npz) to a file"
     )
@@ -130,7 +141,19 @@ def _list(args: argparse.Namespace) -> int:
         )
     if args.runs:
         from pldt_bench.paths import home
+        from pldt_bench.zoo.park import parked_dir
 
+        local = {p.parent.name for p in (home() / "zoo").glob("*/state.json")}
+        for state_path in sorted(parked_dir("x").parent.glob("*/state.json")):
+            if state_path.parent.name in local:
+                continue
+            s = json.loads(state_path.read_text())
+            best = s.get("best") or {}
+            print(
+                f"run {state_path.parent.name:28s} parked   step {s['parked']['steps']:>9d}  "
+                f"best {best.get('return_mean', float('nan')):9.1f} (score "
+                f"{best.get('normalised')}); resume with `policies train ... --resume`"
+            )
         for state_path in sorted((home() / "zoo").glob("*/state.json")):
             s = json.loads(state_path.read_text())
             best = s.get("best") or {}
@@ -181,6 +204,16 @@ def _ship(args: argparse.Namespace) -> int:
         args.snapshot, args.name, out_dir=args.out, episodes=args.episodes, half=not args.float32
     )
     print(f"wrote {path} and {Path(path).with_suffix('.safetensors')}")
+    return 0
+
+
+def _park(args: argparse.Namespace) -> int:
+    from pldt_bench.zoo.train import park_run
+
+    out = park_run(args.run, args.out)
+    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    state = json.loads((out / "state.json").read_text())
+    print(f"parked {args.run} at step {state['parked']['steps']} in {out} ({size / 2**20:.1f} MiB)")
     return 0
 
 

@@ -14,7 +14,8 @@ A job lives in one run folder, ``$PLDT_BENCH_HOME/zoo/<run>/``::
 
 The SB3 checkpoint files (zip, replay-buffer pickle) are local only: they resume a run on the
 machine that wrote them and never cross machines. Everything that leaves the machine is a
-BehaviourPolicy (safetensors) or an EpisodeSet (npz).
+BehaviourPolicy (safetensors), an EpisodeSet (npz) or a parked run (:mod:`pldt_bench.zoo.park`:
+networks and optimisers as safetensors, committed so another machine resumes the run).
 
 Checkpoints are written every ``checkpoint_every_s`` seconds, at the end and on SIGTERM/SIGINT:
 first into ``ckpt-<steps>.tmp/``, renamed when complete, then ``state.json`` is replaced — so a
@@ -75,16 +76,18 @@ EXPERT_MIN = 90.0
 # Per-algorithm defaults for continuous control. TD3: the author's code (sfujim/TD3 main.py:
 # 256-256 MLPs, lr 3e-4, batch 256, 25k random start steps, exploration noise 0.1, policy
 # delay 2, target noise 0.2 clipped at 0.5). SAC: SB3 defaults (256-256, lr 3e-4, batch 256,
-# automatic entropy) with rl-baselines3-zoo's 10k start steps for MuJoCo.
+# automatic entropy) with rl-baselines3-zoo's 10k start steps for MuJoCo. fused_adam: torch's
+# fused CPU Adam for actor and critics (same update rule; ~10 % more steps/s here than SB3's
+# default per-tensor loop, measured on Walker2d-v5 at 65 vs 72 steps/s).
 CONTINUOUS_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
     "TD3": {
         "learning_rate": 3e-4, "batch_size": 256, "learning_starts": 25_000, "tau": 0.005,
         "gamma": 0.99, "policy_delay": 2, "target_policy_noise": 0.2, "target_noise_clip": 0.5,
-        "net_arch": [256, 256], "action_noise_std": 0.1,
+        "net_arch": [256, 256], "action_noise_std": 0.1, "fused_adam": True,
     },
     "SAC": {
         "learning_rate": 3e-4, "batch_size": 256, "learning_starts": 10_000, "tau": 0.005,
-        "gamma": 0.99, "net_arch": [256, 256],
+        "gamma": 0.99, "net_arch": [256, 256], "fused_adam": True,
     },
 }  # fmt: skip
 # DQN (Atari): rl-baselines3-zoo hyperparams/dqn.yml atari entry (Nature DQN CNN).
@@ -434,11 +437,16 @@ class Job:
         hp = self.config.resolved_hyperparameters()
         env = self._env_fn(train=True)()
         kw: dict[str, Any] = {
-            k: v for k, v in hp.items() if k not in ("net_arch", "action_noise_std")
+            k: v for k, v in hp.items() if k not in ("net_arch", "action_noise_std", "fused_adam")
         }
         kw.setdefault("buffer_size", self.config.total_steps)
+        policy_kwargs: dict[str, Any] = {}
         if "net_arch" in hp:
-            kw["policy_kwargs"] = {"net_arch": list(hp["net_arch"])}
+            policy_kwargs["net_arch"] = list(hp["net_arch"])
+        if hp.get("fused_adam"):
+            policy_kwargs["optimizer_kwargs"] = {"fused": True}
+        if policy_kwargs:
+            kw["policy_kwargs"] = policy_kwargs
         if self.config.algorithm == "TD3":
             n = int(np.prod(env.action_space.shape))
             std = float(hp.get("action_noise_std", 0.1))
@@ -454,13 +462,13 @@ class Job:
             )
         return cls(policy, env, seed=self.config.seed, device="cpu", verbose=0, **kw)
 
-    def _load_model(self, ckpt: Path) -> Any:
+    def _load_model(self, ckpt: Path, *, buffer: bool = True) -> Any:
         import stable_baselines3 as sb3
 
         cls = getattr(sb3, self.config.algorithm)
         env = self._env_fn(train=True)()
         model = cls.load(ckpt / "model.zip", env=env, device="cpu")
-        if (ckpt / "replay_buffer.pkl").exists():
+        if buffer and (ckpt / "replay_buffer.pkl").exists():
             model.load_replay_buffer(ckpt / "replay_buffer.pkl")
         # Start a fresh episode in the new environment, seeded apart from the first segment's.
         model._last_obs = None
@@ -471,10 +479,20 @@ class Job:
 
     def start(self, *, resume: bool) -> None:
         """Create the run folder and model, or reload both from the last checkpoint."""
+        from pldt_bench.zoo import park as parking
+
         cfg_path, state_path = self.dir / "config.json", self.dir / "state.json"
+        parked = parking.parked_dir(self.config.run_name)
+        unpark = resume and not state_path.exists() and (parked / "state.json").exists()
+        if unpark:
+            parking.copy_parked(parked, self.dir)
+            self.log(f"unparked {self.config.run_name} from {parked}")
         if resume:
             if not state_path.exists():
-                raise DataError(f"no run to resume at {self.dir}; start it without --resume first")
+                raise DataError(
+                    f"no run to resume at {self.dir} (and none parked at {parked}); start it "
+                    "without --resume first"
+                )
             old = _read_json(cfg_path)
             mine = self._config_json()
             diff = sorted(k for k in mine if k not in _MUTABLE and k in old and old[k] != mine[k])
@@ -491,7 +509,13 @@ class Job:
             _write_json(cfg_path, mine)
             self._clean_partial_files()
             ckpt = self.dir / self.state["checkpoint"] if self.state.get("checkpoint") else None
-            if ckpt is None:
+            if unpark:
+                try:
+                    self._unpark()
+                except BaseException:
+                    shutil.rmtree(self.dir, ignore_errors=True)  # the parked copy stays intact
+                    raise
+            elif ckpt is None:
                 self.log("no checkpoint yet: restarting from step 0")
                 for stale in ("eval.csv", "medium-replay.npz"):
                     (self.dir / stale).unlink(missing_ok=True)
@@ -518,6 +542,51 @@ class Job:
             self.state["recording"] = bool(self.config.record_replay) and self._can_record()
             _write_json(state_path, self.state)
             self.log(f"started {self.config.run_name} in {self.dir}")
+
+    def _unpark(self) -> None:
+        """Rebuild the model from the parked checkpoint now in the run folder, refill its replay
+        buffer by acting (the buffer does not travel), then checkpoint locally."""
+        from pldt_bench.zoo import park as parking
+
+        self.model = self._new_model()
+        info = parking.restore_model(self.model, self.dir)
+        steps = int(self.model.num_timesteps)
+        self.model.env.seed(self.config.seed + steps)
+        self.model._last_obs = None
+        recording = bool(self.state.get("recording"))
+        if recording:
+            self.recorder.load_open(self.dir / "open_episode.npz")
+        (self.dir / "open_episode.npz").unlink(missing_ok=True)
+        refill = parking.REFILL_STEPS if hasattr(self.model, "replay_buffer") else 0
+        self.log(f"restored step {steps} (parked {info.get('parked_at')}); refilling the replay "
+                 f"buffer with {refill} steps of the run's own noisy actor")  # fmt: skip
+        self._segment_start = time.time()
+        self._wall_base = float(self.state.get("wall_time_s", 0.0))
+        parking.refill(self.model, refill, self.recorder.step if recording else None)
+        self.state.setdefault("unparked", []).append(
+            {"steps": steps, "refill_steps": refill, "parked_at": info.get("parked_at")}
+        )
+        self.state["evals_done_at"] = max(int(self.state.get("evals_done_at", 0)), steps)
+        self.checkpoint()
+
+    def park(self, out: Path | None = None) -> Path:
+        """Park this run's last local checkpoint (see :mod:`pldt_bench.zoo.park`)."""
+        from pldt_bench.zoo import park as parking
+
+        state_path = self.dir / "state.json"
+        if not state_path.exists():
+            raise DataError(f"no zoo run at {self.dir}; `pldt-bench policies list --runs`")
+        name = _read_json(state_path).get("checkpoint")
+        if not name:
+            raise DataError(f"{self.config.run_name} has no checkpoint yet; park it after one")
+        ckpt = self.dir / name
+        # The checkpoint's own copy of the state (older checkpoints: state.json, which may list
+        # evaluations made after the checkpoint).
+        self.state = _read_json(
+            ckpt / "state.json" if (ckpt / "state.json").exists() else state_path
+        )
+        self.model = self._load_model(ckpt, buffer=False)
+        return parking.park(self.dir, self.state, self.model, out)
 
     def _config_json(self) -> dict[str, Any]:
         return {**_jsonable_config(self.config), "zoo_env": asdict(self.zenv)}
@@ -550,11 +619,16 @@ class Job:
         if self.state.get("recording"):
             self.recorder.save_open(tmp / "open_episode.npz")
             self._flush_replay(steps)
+        wall = self.wall_time()
+        # The state as of this checkpoint (state.json runs ahead: evaluations are added to it
+        # between checkpoints); parking reads this copy so weights and progress agree.
+        _write_json(tmp / "state.json", {**self.state, "checkpoint": name, "steps": steps,
+                                         "wall_time_s": wall})  # fmt: skip
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
         old = self.state.get("checkpoint")
-        self.state.update(checkpoint=name, steps=steps, wall_time_s=self.wall_time())
+        self.state.update(checkpoint=name, steps=steps, wall_time_s=wall)
         _write_json(self.dir / "state.json", self.state)
         if old and old != name:
             shutil.rmtree(self.dir / old, ignore_errors=True)
@@ -875,6 +949,14 @@ every evaluation's snapshot under `$PLDT_BENCH_HOME/zoo/<run>/`):
     pldt-bench policies list --runs
     pldt-bench policies ship ~/.cache/pldt-bench/zoo/hopper-td3-s0/snapshots/SNAP.json NAME
     pldt-bench policies replay hopper-td3-s0 --out datasets/replay/hopper-medium-replay-v0.npz
+    pldt-bench policies park hopper-td3-s0     # before the machine goes: commit datasets/zoo-runs/
+
+A run's local checkpoint never leaves its machine (SB3 zip + replay-buffer pickle). `policies
+park` writes the run's networks, optimiser moments and progress as safetensors + JSON into
+`datasets/zoo-runs/<run>/` (≈ 3.5 MB for a TD3 MuJoCo run); committed, it lets a fresh clone
+continue the run with the same `train ... --resume` command. The replay buffer does not travel:
+the unparked run refills it with 10k steps of its own noisy actor before updates resume
+(`pldt_bench/zoo/park.py`).
 
 MuJoCo runs use TD3 (Fujimoto et al. 2018, the author's settings: 256-256, lr 3e-4, batch 256,
 25k random steps, exploration noise 0.1): on this machine it ran 1.6x more steps per second
@@ -957,6 +1039,21 @@ def config_from_args(args: argparse.Namespace) -> JobConfig:
     )  # fmt: skip
 
 
+def park_run(run_name: str, out: str | Path | None = None) -> Path:
+    """Park local zoo run `run_name` (its last checkpoint) into ``datasets/zoo-runs/<run>``."""
+    run = run_dir(run_name)
+    if not (run / "config.json").exists():
+        raise UnknownIdError(
+            "zoo run", run_name, sorted(p.parent.name for p in run.parent.glob("*/config.json")),
+            hint="`pldt-bench policies list --runs` lists them",
+        )  # fmt: skip
+    cfg_json = _read_json(run / "config.json")
+    known = {f.name for f in dataclasses.fields(JobConfig)}
+    cfg = JobConfig(**{k: v for k, v in cfg_json.items() if k in known})
+    zenv = ZooEnv(**cfg_json["zoo_env"]) if "zoo_env" in cfg_json else None
+    return Job(cfg, zenv=zenv).park(Path(out) if out is not None else None)
+
+
 def train_main(args: argparse.Namespace) -> int:
     """Run `policies train` with parsed arguments."""
     job = Job(config_from_args(args))
@@ -983,8 +1080,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 __all__ = [
     "EXPERT_MIN", "MEDIUM_MAX", "MEDIUM_MIN", "MEDIUM_SCORE", "Job", "JobConfig", "Recorder",
-    "ZooEnv", "evaluate", "export_replay", "main", "make_env", "normalised", "quality_of",
-    "run_dir", "ship", "zoo_env",
+    "ZooEnv", "evaluate", "export_replay", "main", "make_env", "normalised", "park_run",
+    "quality_of", "run_dir", "ship", "zoo_env",
 ]  # fmt: skip
 
 if __name__ == "__main__":
