@@ -143,22 +143,16 @@ def _list(args: argparse.Namespace) -> int:
         from pldt_bench.paths import home
         from pldt_bench.zoo.park import parked_dir
 
-        local = {p.parent.name for p in (home() / "zoo").glob("*/state.json")}
-        for state_path in sorted(parked_dir("x").parent.glob("*/state.json")):
-            if state_path.parent.name in local:
-                continue
+        local = sorted((home() / "zoo").glob("*/state.json"))
+        names = {p.parent.name for p in local}
+        parked = [p for p in sorted(parked_dir("x").parent.glob("*/state.json"))
+                  if p.parent.name not in names]  # fmt: skip
+        for state_path in local + parked:
             s = json.loads(state_path.read_text())
             best = s.get("best") or {}
+            status = "parked" if state_path in parked else s.get("status", "?")
             print(
-                f"run {state_path.parent.name:28s} parked   step {s['parked']['steps']:>9d}  "
-                f"best {best.get('return_mean', float('nan')):9.1f} (score "
-                f"{best.get('normalised')}); resume with `policies train ... --resume`"
-            )
-        for state_path in sorted((home() / "zoo").glob("*/state.json")):
-            s = json.loads(state_path.read_text())
-            best = s.get("best") or {}
-            print(
-                f"run {state_path.parent.name:28s} {s.get('status', '?'):8s} "
+                f"run {state_path.parent.name:28s} {status:8s} "
                 f"step {s.get('steps', 0):>9d}  best {best.get('return_mean', float('nan')):9.1f}"
                 f" (score {best.get('normalised')})  medium @ "
                 f"{(s.get('medium') or {}).get('steps', '-')}"
