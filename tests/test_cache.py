@@ -7,6 +7,8 @@ import argparse
 import dataclasses
 import json
 import os
+import re
+import shutil
 import zipfile
 from pathlib import Path
 from types import MappingProxyType
@@ -63,7 +65,8 @@ def calls(monkeypatch: pytest.MonkeyPatch) -> list[str]:
         cache, "task_spaces", lambda task: SPACES.get(task.env_name) or SPACES[task.family]
     )
     small = {
-        cid: dataclasses.replace(c, n_steps=1200 if c.recipe == "mixture" else 600)
+        # Fake data cannot have the real data's checksum: unpin (tests pin their own).
+        cid: dataclasses.replace(c, n_steps=1200 if c.recipe == "mixture" else 600, checksum=None)
         for cid, c in dataset_registry().cards.items()
     }
     monkeypatch.setattr(cache, "dataset_registry", lambda: DatasetRegistry(MappingProxyType(small)))
@@ -225,6 +228,58 @@ def test_checksum_mismatches(calls: list[str], monkeypatch: pytest.MonkeyPatch) 
     npz.write_bytes(bytes(raw))
     with pytest.raises(DataError, match="delete it and rebuild"):
         cache.load_dataset("hopper-medium-v0")
+
+
+def test_a_build_that_differs_from_the_card(
+    calls: list[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Another machine's floating point: refused with the likely cause and the ways out;
+    --accept-checksum keeps the data under its own checksum, and says so ever after."""
+    want = fake_set(600, 2001).checksum()
+    pinned = "sha256:" + "0" * 64
+    _pin(monkeypatch, "hopper-medium-v0", pinned)
+    with pytest.raises(DataError) as exc:
+        cache.build_dataset("hopper-medium-v0", progress=False)
+    msg = str(exc.value)
+    assert msg.startswith(f"dataset 'hopper-medium-v0' built here has checksum {want} but")
+    assert "most likely other MuJoCo/numpy/torch versions" in msg and "\n" not in msg
+    assert "--accept-checksum" in msg and "datasets verify hopper-medium-v0 --slice" in msg
+    ep = cache.build_dataset("hopper-medium-v0", progress=False, accept_checksum=True)
+    assert ep.metadata["accepted_mismatch"] is True and ep.metadata["card_checksum"] == pinned
+    report = cache.verify("hopper-medium-v0")
+    assert (report.checksum, report.pinned, report.matches_card) == (want, pinned, False)
+    assert cache.load_dataset("hopper-medium-v0").checksum() == want  # opens, as accepted
+    # A card pinning yet another checksum refuses the accepted copy.
+    _pin(monkeypatch, "hopper-medium-v0", "sha256:" + "1" * 64)
+    with pytest.raises(DataError, match="rebuild with `pldt-bench datasets build"):
+        cache.load_dataset("hopper-medium-v0")
+    build = cache.build_record("hopper-medium-v0")
+    assert build is not None and build["checksum"] == want and build["wall_s"] >= 0
+    assert build["cpu_count"] == os.cpu_count()
+
+
+def test_slices_regenerate_outside_the_cache(
+    calls: list[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cards = dict(cache.dataset_registry().cards)
+    unpinned = dataclasses.replace(cards["hopper-medium-v0"], slice_steps=0, slice_checksum=None)
+    monkeypatch.setattr(cache, "dataset_registry", lambda: DatasetRegistry(MappingProxyType(
+        {**cards, "hopper-medium-v0": unpinned})))  # fmt: skip
+    with pytest.raises(DataError, match="pins no slice checksum"):
+        cache.check_slice("hopper-medium-v0")
+    want = fake_set(300, 2001).checksum()
+    cards["hopper-medium-v0"] = dataclasses.replace(
+        cards["hopper-medium-v0"], slice_steps=300, slice_checksum=want
+    )
+    monkeypatch.setattr(cache, "dataset_registry", lambda: DatasetRegistry(MappingProxyType(cards)))
+    report = cache.check_slice("hopper-medium")
+    assert (report.checksum, report.n_steps) == (want, 300)
+    assert not cache.is_built("hopper-medium-v0") and calls == ["hopper-medium-v0"]
+    assert (
+        cache.regenerate_slice("hopper-medium-v0", seed=7).checksum() == fake_set(300, 7).checksum()
+    )
+    with pytest.raises(DataError, match="has no slice to regenerate"):
+        cache.regenerate_slice("hopper-medium-replay-v0", 100)
 
 
 def test_data_that_does_not_fit_the_task(calls: list[str], monkeypatch: pytest.MonkeyPatch) -> None:
@@ -407,7 +462,8 @@ def _cli(*argv: str) -> int:
 
 def test_cli(calls: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert _cli("build", "hopper-medium", "--quiet") == 0
-    assert "hopper-medium-v0: built: 600 steps, 12 episodes, sha256:" in capsys.readouterr().out
+    assert re.match(r"hopper-medium-v0: built in \d+ s: 600 steps, 12 episodes, sha256:",
+                    capsys.readouterr().out)  # fmt: skip
     assert _cli("build", "hopper-medium-v0", "--quiet") == 0
     assert "already in the cache" in capsys.readouterr().out and len(calls) == 1
     assert _cli("list", "--json") == 0
@@ -429,3 +485,42 @@ def test_cli(calls: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert "walker2d-medium-v0: imported 100 steps" in capsys.readouterr().out
     with pytest.raises(SystemExit):  # argparse: one source required
         _cli("import", "walker2d-medium")
+    assert _cli("build", "hopper-random", "--quiet", "--force") == 0
+    assert re.match(r"hopper-random-v0: built in \d+ s: 600 steps", capsys.readouterr().out)
+
+
+def test_cli_record_and_table(
+    calls: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    """`record --pin` measures a built dataset into builds.json and its card; `table --write`
+    renders the README from them (on a copy of the catalogue)."""
+    from pldt_bench.data import measured
+    from pldt_bench.data.cards import load_card_file
+    from pldt_bench.paths import catalog_dir
+
+    for name in ("datasets", "envs"):
+        shutil.copytree(catalog_dir(name), tmp_path / name)
+    monkeypatch.setenv("PLDT_BENCH_CATALOG", str(tmp_path))
+    with pytest.raises(DataError, match="is not in the cache"):
+        _cli("record", "hopper-medium-v0")
+    assert _cli("build", "hopper-medium", "--quiet") == 0
+    want = fake_set(600, 2001).checksum()
+    assert _cli("record", "hopper-medium", "--pin") == 0
+    out = capsys.readouterr().out
+    assert "hopper-medium-v0: 600 steps, 12 episodes, return" in out and want in out
+    rec = measured.read_builds()["hopper-medium-v0"]
+    # Complete: the 6 terminated episodes; the truncated ones end before the 1000-step limit.
+    fake = fake_set(600, 2001)
+    assert (rec["checksum"], rec["n_steps"], rec["complete_episodes"]) == (want, 600, 6)
+    assert rec["return_mean"] == round(float(fake.returns[fake.terminated].mean()), 1)
+    card = {c.id: c for c in load_card_file(tmp_path / "datasets" / "mujoco.toml")}
+    assert card["hopper-medium-v0"].checksum == want
+    assert card["hopper-medium-v0"].slice_checksum == fake_set(600, 2001).checksum()  # n <= 600
+    assert _cli("table", "--write") == 0
+    row = next(line for line in (tmp_path / "datasets" / "README.md").read_text().splitlines()
+               if line.startswith("| hopper-medium-v0 |"))  # fmt: skip
+    # The shipped card (read once per session) pins the real data, not this fake one.
+    assert "600 / 12" in row and "**(card pins another!)**" in row
+    with pytest.raises(DataError, match="regenerated \\(2000 steps\\) has checksum"):
+        _cli("verify", "hopper-medium-v0", "--slice")

@@ -31,7 +31,10 @@ def test_known_cards_hold_their_recipes() -> None:
     assert medium.d4rl_file == "hopper_medium-v2.hdf5"
     # [defaults] params merge key by key with the card's own.
     assert dict(medium.params) == {"n_envs": 8, "noise_std": 0.1}
-    assert medium.checksum is None and medium.card_file == "datasets/mujoco.toml"
+    assert medium.card_file == "datasets/mujoco.toml"
+    # Pinned by `pldt-bench datasets record --pin` (tests/test_regenerate.py regenerates it).
+    assert str(medium.checksum).startswith("sha256:") and medium.slice_steps == 2000
+    assert str(medium.slice_checksum).startswith("sha256:")
 
     me = get_dataset("walker2d-medium-expert-v0")
     assert me.recipe == "mixture"
@@ -122,6 +125,14 @@ def test_a_minimal_card_loads(tmp_path: Path) -> None:
         (('n_steps = 1000', 'n_steps = "many"'), CatalogError, "got 'many'"),
         (('recipe = "policy"', 'recipe = "policy"\ncomponents = ["hopper-expert-v0"]'),
          CatalogError, "field 'components' is required for recipe 'mixture'"),
+        (("seed = 1", "seed = 1\nslice_steps = 100"), CatalogError,
+         "fields 'slice_steps' and 'slice_checksum' go together"),
+        (("seed = 1", 'seed = 1\nslice_checksum = "sha256:x"'), CatalogError,
+         "field 'slice_checksum' must be 'sha256:' and 64 hex digits"),
+        (("seed = 1", f'seed = 1\nslice_steps = 2000\nslice_checksum = "sha256:{"0" * 64}"'),
+         CatalogError, "field 'slice_steps' must not exceed n_steps (1000)"),
+        (('recipe = "policy"', f'recipe = "replay"\nslice_steps = 10\nslice_checksum = "sha256:{"0" * 64}"'),
+         CatalogError, "recipe 'replay' has no slice check"),
     ],
 )  # fmt: skip
 def test_bad_card_fields_are_named(

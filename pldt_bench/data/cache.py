@@ -32,7 +32,8 @@ import os
 import secrets
 import shutil
 import subprocess
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -43,14 +44,16 @@ import numpy as np
 
 from pldt_bench.catalog import TaskSpec, get_task, registry
 from pldt_bench.data import minari_io, sources
-from pldt_bench.data.cards import DatasetSpec, dataset_registry
+from pldt_bench.data.cards import SLICE_RECIPES, DatasetSpec, dataset_registry
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import DataError, UnknownIdError
+from pldt_bench.io import atomic_write_text
 from pldt_bench.paths import home
 
 CACHE_FORMAT = 1
 EPISODES_FILE = "episodes.npz"
 MINARI_DIR = "data"
+BUILD_FILE = "build.json"  # how long the last build took, on what machine (not part of the data)
 # Recorded with every cached dataset, under the import names generate.versions() uses.
 _VERSION_PACKAGES = (
     "numpy", "gymnasium", "gymnasium_robotics", "mujoco", "minari", "h5py", "ale_py", "torch",
@@ -124,19 +127,26 @@ def load_dataset(
 
 
 def build_dataset(
-    task_or_dataset_id: str, force: bool = False, *, progress: bool = True
+    task_or_dataset_id: str,
+    force: bool = False,
+    *,
+    progress: bool = True,
+    accept_checksum: bool = False,
 ) -> EpisodeSet:
     """Build a dataset into the cache (no-op when present, unless `force`) and return it.
 
     Generated datasets run their recipe (``pldt_bench.data.generate``); 'minari' cards read the
     user's Minari store or D4RL file; 'd4rl_hdf5' and 'dqn_replay' cards read the files they
-    name. Never downloads."""
+    name. Never downloads. Data whose checksum is not the one the card pins is refused, unless
+    `accept_checksum`: then it is kept under its own checksum, the mismatch recorded in its
+    provenance (``accepted_mismatch``) and reported by :func:`verify`."""
     spec, _ = resolve(task_or_dataset_id)
     if not force:
         ep = _open(spec, progress=progress)
         if ep is not None:
             return ep
     task = get_task(spec.task)
+    started, load = time.perf_counter(), _loadavg()
     if spec.source == "generated":
         ep, origin = _generate(spec, task, progress), "card"
     elif spec.source == "minari":
@@ -154,7 +164,10 @@ def build_dataset(
         ep = sources.read_dqn_replay(folder, n_steps=spec.n_steps, seed=spec.seed,
                                      progress=progress)  # fmt: skip
         origin = "card"
-    return _install(spec, task, ep, origin=origin, force=force, progress=progress)
+    ep = _install(spec, task, ep, origin=origin, force=force, progress=progress,
+                  accept_checksum=accept_checksum)  # fmt: skip
+    _write_build_record(spec, ep, time.perf_counter() - started, load)
+    return ep
 
 
 def import_dataset(
@@ -220,6 +233,25 @@ class VerifyReport:
     """Transitions in the dataset."""
     n_episodes: int
     """Episodes in the dataset."""
+    matches_card: bool | None = None
+    """Whether the checksum is the card's (None: nothing pinned, or imported data); False only
+    for a build made with ``accept_checksum``."""
+
+
+@dataclass(frozen=True)
+class SliceReport:
+    """What :func:`check_slice` regenerated and compared (it raises DataError on a mismatch)."""
+
+    dataset_id: str
+    """The dataset whose recipe ran."""
+    n_steps: int
+    """Transitions regenerated (the card's ``slice_steps``)."""
+    checksum: str
+    """EpisodeSet checksum of the regenerated slice."""
+    pinned: str
+    """The card's ``slice_checksum`` (equal to ``checksum``, or check_slice raises)."""
+    wall_s: float
+    """Seconds the regeneration took."""
 
 
 def verify(task_or_dataset_id: str, *, progress: bool = False) -> VerifyReport:
@@ -252,9 +284,52 @@ def verify(task_or_dataset_id: str, *, progress: bool = False) -> VerifyReport:
     assert ep is not None
     checksum = ep.checksum()
     origin = str(ep.metadata.get("origin", "card"))
-    _check_pinned(spec, checksum, origin)
+    _check_pinned(spec, checksum, ep.metadata)
+    matches = None if spec.checksum is None or origin != "card" else checksum == spec.checksum
     return VerifyReport(spec.id, checksum, spec.checksum, origin, minari_ok, ep.n_steps,
-                        ep.n_episodes)  # fmt: skip
+                        ep.n_episodes, matches)  # fmt: skip
+
+
+def regenerate_slice(
+    task_or_dataset_id: str, n_steps: int | None = None, **changes: Any
+) -> EpisodeSet:
+    """Run a generated card's recipe for `n_steps` transitions (default: the card's
+    ``slice_steps``) outside the cache, in the form the cache stores (float32, flags set).
+
+    `changes` replace card fields (``seed=…``, ``params={…}``): what a test uses to show that
+    another seed or noise gives other data."""
+    spec, _ = resolve(task_or_dataset_id)
+    n = spec.slice_steps if n_steps is None else n_steps
+    if spec.recipe not in SLICE_RECIPES or n < 1:
+        raise DataError(
+            f"dataset {spec.id!r} has no slice to regenerate (recipe {spec.recipe!r}"
+            + ("" if spec.recipe in SLICE_RECIPES else f"; slices: {', '.join(SLICE_RECIPES)}")
+            + "); build it and `pldt-bench datasets verify` it whole"
+        )
+    small = dataclasses.replace(spec, n_steps=n, **changes)
+    return _normalise(_generate(small, get_task(spec.task), False))
+
+
+def check_slice(task_or_dataset_id: str) -> SliceReport:
+    """Regenerate the card's slice and compare it with the card's ``slice_checksum``."""
+    spec, _ = resolve(task_or_dataset_id)
+    if spec.recipe not in SLICE_RECIPES:
+        raise DataError(
+            f"dataset {spec.id!r} has no slice (recipe {spec.recipe!r}; slices: "
+            f"{', '.join(SLICE_RECIPES)}): `pldt-bench datasets build {spec.id}` then "
+            "`datasets verify` checks it whole against its card"
+        )
+    if spec.slice_checksum is None:
+        raise DataError(
+            f"dataset {spec.id!r} pins no slice checksum in its card ({spec.card_file}); "
+            f"`pldt-bench datasets record {spec.id} --pin` measures and writes one"
+        )
+    started = time.perf_counter()
+    checksum = regenerate_slice(spec.id).checksum()
+    wall = time.perf_counter() - started
+    if checksum != spec.slice_checksum:
+        raise DataError(mismatch_cause(spec, checksum, f"regenerated ({spec.slice_steps} steps)"))
+    return SliceReport(spec.id, spec.slice_steps, checksum, spec.slice_checksum, round(wall, 1))
 
 
 def entry_info(dataset_id: str) -> dict[str, Any] | None:
@@ -281,7 +356,51 @@ def entry_info(dataset_id: str) -> dict[str, Any] | None:
     return info
 
 
+def build_record(dataset_id: str) -> dict[str, Any] | None:
+    """What the last build of `dataset_id` in this cache took (``build.json``), or None."""
+    path = dataset_dir(dataset_id) / BUILD_FILE
+    try:
+        return dict(json.loads(path.read_text()))
+    except (OSError, ValueError):
+        return None
+
+
 # ---------------------------------------------------------------------------- internals
+def _loadavg() -> float | None:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:  # pragma: no cover - platforms without getloadavg
+        return None
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:  # pragma: no cover - no /proc
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
+def _write_build_record(spec: DatasetSpec, ep: EpisodeSet, wall_s: float, load: float | None):
+    """Record the end-to-end wall time of a build beside it (recipe, Minari copy and npz), and
+    the machine it ran on: the one-minute load average at the start says whether it shared the
+    CPUs."""
+    d = dataset_dir(spec.id)
+    if not d.is_dir():  # pragma: no cover - another process replaced it meanwhile
+        return
+    record = {
+        "format": "pldt-bench-build", "format_version": 1, "dataset_id": spec.id,
+        "checksum": ep.metadata.get("checksum") or ep.checksum(), "wall_s": round(wall_s, 1),
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "cpu": _cpu_model(), "cpu_count": os.cpu_count(), "loadavg_1min_at_start": load,
+    }  # fmt: skip
+    atomic_write_text(d / BUILD_FILE, json.dumps(record, indent=1) + "\n")
+
+
 def _open(spec: DatasetSpec, *, progress: bool) -> EpisodeSet | None:
     """The cached dataset, or None when absent; re-derives episodes.npz from the Minari copy."""
     d = dataset_dir(spec.id)
@@ -295,17 +414,34 @@ def _open(spec: DatasetSpec, *, progress: bool) -> EpisodeSet | None:
         return None
     # load_npz has verified the data against the checksum stored beside it.
     checksum = ep.metadata.get("checksum") or ep.checksum()
-    _check_pinned(spec, str(checksum), str(ep.metadata.get("origin", "card")))
+    _check_pinned(spec, str(checksum), ep.metadata)
     return ep
 
 
-def _check_pinned(spec: DatasetSpec, checksum: str, origin: str) -> None:
-    if spec.checksum and origin == "card" and checksum != spec.checksum:
-        raise DataError(
-            f"cached dataset {spec.id!r} has checksum {checksum} but its card "
-            f"({spec.card_file}) pins {spec.checksum}; rebuild with `pldt-bench datasets build "
-            f"{spec.id} --force`, or update the card if the recipe changed on purpose"
-        )
+def _check_pinned(spec: DatasetSpec, checksum: str, meta: Mapping[str, Any]) -> None:
+    """A cached copy must hold the data its card pins (unless its build accepted another)."""
+    if not spec.checksum or meta.get("origin", "card") != "card" or checksum == spec.checksum:
+        return
+    if meta.get("accepted_mismatch") and meta.get("card_checksum") == spec.checksum:
+        return  # built with --accept-checksum against this very pin
+    raise DataError(
+        f"cached dataset {spec.id!r} has checksum {checksum} but its card "
+        f"({spec.card_file}) pins {spec.checksum}; rebuild with `pldt-bench datasets build "
+        f"{spec.id} --force`, or update the card if the recipe changed on purpose"
+    )
+
+
+def mismatch_cause(spec: DatasetSpec, checksum: str, what: str = "built here") -> str:
+    """The one-line refusal of freshly generated data whose checksum is not the card's."""
+    return (
+        f"dataset {spec.id!r} {what} has checksum {checksum} but its card ({spec.card_file}) "
+        f"pins {spec.checksum if what == 'built here' else spec.slice_checksum}: this machine "
+        "generates other data, most likely other MuJoCo/numpy/torch versions (install "
+        "constraints/cpu.txt; datasets/builds.json lists the pinned build's) or another CPU's "
+        f"floating point; `pldt-bench datasets verify {spec.id} --slice` tells in seconds, "
+        "`datasets build --force --accept-checksum` keeps this data under its own checksum, and a "
+        f"recipe changed on purpose needs `pldt-bench datasets record {spec.id} --pin`"
+    )
 
 
 def _compress(ep: EpisodeSet) -> bool:
@@ -459,6 +595,7 @@ def _install(
     origin: str,
     force: bool,
     progress: bool,
+    accept_checksum: bool = False,
 ) -> EpisodeSet:
     """Check `ep`, write it (and for generated data its Minari copy) into a temporary folder,
     and rename that into place."""
@@ -468,9 +605,14 @@ def _install(
         ep.check_spaces(obs_space, act_space)
     except DataError as exc:
         raise DataError(f"dataset {spec.id!r} does not fit task {task.id!r}: {exc}") from None
-    if origin == "card":
-        _check_pinned(spec, ep.checksum(), origin)
-    ep = dataclasses.replace(ep, metadata=MappingProxyType(_provenance(spec, task, ep, origin)))
+    checksum = ep.checksum()
+    mismatch = origin == "card" and spec.checksum is not None and checksum != spec.checksum
+    if mismatch and not accept_checksum:
+        raise DataError(mismatch_cause(spec, checksum))
+    prov = _provenance(spec, task, ep, origin)
+    if origin == "card" and spec.checksum is not None:
+        prov.update(card_checksum=spec.checksum, accepted_mismatch=mismatch)
+    ep = dataclasses.replace(ep, metadata=MappingProxyType(prov))
     root = cache_root()
     root.mkdir(parents=True, exist_ok=True)
     _sweep_stale(root, spec.id)
@@ -503,14 +645,19 @@ def _install(
 
 __all__ = [
     "CACHE_FORMAT",
+    "SliceReport",
     "VerifyReport",
     "build_dataset",
+    "build_record",
     "cache_root",
+    "check_slice",
     "dataset_dir",
     "entry_info",
     "import_dataset",
     "is_built",
     "load_dataset",
+    "mismatch_cause",
+    "regenerate_slice",
     "resolve",
     "task_spaces",
     "verify",

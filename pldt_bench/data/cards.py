@@ -16,7 +16,6 @@ components must be cards of the same environment, and their sizes must add up.
 from __future__ import annotations
 
 import re
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -27,11 +26,6 @@ from typing import Any, ClassVar
 from pldt_bench.catalog import Fields, IdLookup, TaskRegistry, display_path, read_toml, registry
 from pldt_bench.errors import CatalogError, UnknownIdError
 from pldt_bench.paths import catalog_dir
-
-if sys.version_info >= (3, 11):
-    pass
-else:  # pragma: no cover - exercised on Python 3.10 only
-    pass
 
 SOURCES = ("generated", "minari", "d4rl_hdf5", "dqn_replay")
 RECIPES = ("random", "policy", "replay", "mixture", "waypoint", "dqn_mixture")
@@ -83,6 +77,10 @@ class DatasetSpec:
     """One line for `pldt-bench datasets list`."""
     differences: str
     """How it differs from D4RL's dataset of the same name (env version, size, budget)."""
+    slice_steps: int = 0
+    """Size of the quick determinism check: the recipe run for this many steps (0 = none)."""
+    slice_checksum: str | None = None
+    """EpisodeSet checksum of that slice (card's seed and params, n_steps = slice_steps)."""
     card_file: str = ""
     """Catalogue file the card came from (for error messages: where to change it)."""
 
@@ -94,8 +92,13 @@ class DatasetSpec:
 
 _CARD_FIELDS = {
     "id", "task", "source", "recipe", "policies", "components", "n_steps", "seed", "params",
-    "minari_id", "d4rl_file", "checksum", "description", "differences",
+    "minari_id", "d4rl_file", "checksum", "slice_steps", "slice_checksum", "description",
+    "differences",
 }  # fmt: skip
+# Recipes whose output depends only on the card (seed, params, shipped files): they can be
+# regenerated in a small slice. A replay file is checked whole (reading it takes a second), and a
+# mixture is as deterministic as its components.
+SLICE_RECIPES = ("random", "policy", "waypoint", "dqn_mixture")
 _FILE_FIELDS = {"family", "description", "defaults", "dataset"}
 
 
@@ -181,6 +184,25 @@ def _card(raw: Mapping[str, Any], where_file: str) -> DatasetSpec:
             f"{where}: field 'checksum' must be 'sha256:' and 64 hex digits (what "
             "`pldt-bench datasets show` prints), got {checksum!r}"
         )
+    slice_steps = _nonneg_int(f, "slice_steps", 0)
+    slice_checksum = f.opt_text("slice_checksum") or None
+    if slice_checksum is not None and not _CHECKSUM_RE.match(slice_checksum):
+        raise CatalogError(
+            f"{where}: field 'slice_checksum' must be 'sha256:' and 64 hex digits (what "
+            f"`pldt-bench datasets record --pin` writes), got {slice_checksum!r}"
+        )
+    if bool(slice_steps) != (slice_checksum is not None):
+        raise CatalogError(
+            f"{where}: fields 'slice_steps' and 'slice_checksum' go together (set both, or "
+            "neither); `pldt-bench datasets record ID --pin` writes them"
+        )
+    if slice_steps and recipe not in SLICE_RECIPES:
+        raise CatalogError(
+            f"{where}: recipe {recipe!r} has no slice check (only {', '.join(SLICE_RECIPES)}); "
+            "remove 'slice_steps' and 'slice_checksum'"
+        )
+    if slice_steps and slice_steps > n_steps:
+        raise CatalogError(f"{where}: field 'slice_steps' must not exceed n_steps ({n_steps})")
     description, differences = f.text("description"), f.text("differences")
     if not description.strip() or not differences.strip():
         raise CatalogError(f"{where}: fields 'description' and 'differences' must not be empty")
@@ -197,6 +219,8 @@ def _card(raw: Mapping[str, Any], where_file: str) -> DatasetSpec:
         minari_id=minari_id,
         d4rl_file=d4rl_file,
         checksum=checksum,
+        slice_steps=slice_steps,
+        slice_checksum=slice_checksum,
         description=description,
         differences=differences,
         card_file=where_file,

@@ -15,10 +15,12 @@ from typing import Any
 
 from pldt_bench.data import cache, sources
 from pldt_bench.data.cards import DatasetSpec, dataset_registry
+from pldt_bench.errors import BenchError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``datasets`` with ``list``, ``show ID``, ``build ID``, ``verify ID``, ``import ID``."""
+    """Add ``datasets`` with ``list``, ``show``, ``build``, ``verify``, ``record``, ``table``,
+    ``import``."""
     p = subparsers.add_parser(
         "datasets",
         help="list, show, build, verify and import offline datasets",
@@ -44,6 +46,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     q.add_argument("id", metavar="ID", help="dataset id or task id")
     q.add_argument("--force", action="store_true", help="rebuild even when it is in the cache")
+    q.add_argument(
+        "--accept-checksum", action="store_true",
+        help="keep data whose checksum is not the card's (another machine's floating point); "
+        "recorded in its provenance and reported by verify",
+    )  # fmt: skip
     q.add_argument("--quiet", action="store_true", help="no progress bars")
     q.set_defaults(func=_build)
 
@@ -54,8 +61,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "copy and the checksum its card pins.",
     )
     q.add_argument("id", metavar="ID", help="dataset id or task id")
+    q.add_argument(
+        "--slice", action="store_true",
+        help="instead, regenerate the card's slice (seconds, no cache) and compare it with the "
+        "card's slice_checksum: does this machine make the card's data?",
+    )  # fmt: skip
     q.add_argument("--json", action="store_true", help="print JSON instead of text")
     q.set_defaults(func=_verify)
+
+    q = sub.add_parser(
+        "record",
+        help="measure built datasets into datasets/builds.json (--pin: and their cards)",
+        description="Read datasets built in the cache and record, in datasets/builds.json, "
+        "their checksum, size, episode returns and normalised score, and their last build's "
+        "wall time and machine. --pin also writes the checksum, and the checksum of a "
+        "regenerated slice, into each card. Then `datasets table --write`.",
+    )
+    q.add_argument("ids", metavar="ID", nargs="*", help="dataset or task ids")
+    q.add_argument("--all-built", action="store_true", help="every dataset built from its card")
+    q.add_argument("--pin", action="store_true", help="write the checksums into the cards")
+    q.set_defaults(func=_record)
+
+    q = sub.add_parser(
+        "table",
+        help="print (--write: rewrite) datasets/README.md's per-dataset table",
+        description="Render the per-dataset table of datasets/README.md from the cards, "
+        "datasets/builds.json and the shipped policies' metadata.",
+    )
+    q.add_argument("--write", action="store_true", help="rewrite datasets/README.md's table")
+    q.set_defaults(func=_table)
 
     q = sub.add_parser(
         "import",
@@ -167,23 +201,78 @@ def _show(args: argparse.Namespace) -> int:
 def _build(args: argparse.Namespace) -> int:
     spec, _ = cache.resolve(args.id)
     present = cache.is_built(spec.id)
-    ep = cache.build_dataset(spec.id, force=args.force, progress=not args.quiet)
+    ep = cache.build_dataset(spec.id, force=args.force, progress=not args.quiet,
+                             accept_checksum=args.accept_checksum)  # fmt: skip
     verb = "already in the cache" if present and not args.force else "built"
-    print(f"{spec.id}: {verb}: {ep.n_steps:,} steps, {ep.n_episodes:,} episodes, "
-          f"{ep.metadata.get('checksum') or ep.checksum()}")  # fmt: skip
+    record = cache.build_record(spec.id) if verb == "built" else None
+    took = f" in {record['wall_s']:.0f} s" if record else ""
+    checksum = ep.metadata.get("checksum") or ep.checksum()
+    pinned = ""
+    if spec.checksum:
+        pinned = ", as the card pins" if checksum == spec.checksum else (
+            f", NOT the card's {spec.checksum} (accepted)")  # fmt: skip
+    print(f"{spec.id}: {verb}{took}: {ep.n_steps:,} steps, {ep.n_episodes:,} episodes, "
+          f"{checksum}{pinned}")  # fmt: skip
     return 0
 
 
 def _verify(args: argparse.Namespace) -> int:
+    if args.slice:
+        sl = cache.check_slice(args.id)
+        if args.json:
+            json.dump({**sl.__dict__, "ok": True}, sys.stdout, indent=1)
+            print()
+        else:
+            print(f"{sl.dataset_id}: ok, its recipe run for {sl.n_steps:,} steps (card's seed "
+                  f"and params) took {sl.wall_s:.1f} s and gave the card's slice checksum "
+                  f"({sl.checksum})")  # fmt: skip
+        return 0
     report = cache.verify(args.id)
     if args.json:
         json.dump({**report.__dict__, "ok": True}, sys.stdout, indent=1)
         print()
         return 0
     pinned = "matches the card" if report.pinned else "not pinned in the card yet"
+    if report.matches_card is False:
+        pinned = f"NOT the card's {report.pinned}: built with --accept-checksum"
     minari = ", Minari copy matches" if report.minari_checked else ""
     print(f"{report.dataset_id}: ok ({report.n_steps:,} steps, {report.n_episodes:,} episodes, "
           f"{report.checksum}, {pinned}{minari})")  # fmt: skip
+    return 0
+
+
+def _record(args: argparse.Namespace) -> int:
+    from pldt_bench.data import measured
+
+    ids = list(args.ids)
+    if args.all_built:
+        ids += [
+            s.id
+            for s in dataset_registry()
+            if s.generated
+            and cache.is_built(s.id)
+            and (cache.entry_info(s.id) or {}).get("metadata", {}).get("origin") == "card"
+        ]
+    if not ids:
+        raise BenchError("name the datasets to record (or --all-built)")
+    out = measured.record(dict.fromkeys(ids), pin=args.pin)
+    for did, rec in out.items():
+        wall = f", built in {rec['wall_s']:.0f} s" if rec.get("wall_s") is not None else ""
+        norm = f" ({rec['normalised_mean']:.1f})" if "normalised_mean" in rec else ""
+        print(f"{did}: {rec['n_steps']:,} steps, {rec['n_episodes']:,} episodes, return "
+              f"{rec['return_mean']:.1f} ± {rec['return_std']:.1f}{norm}{wall}, "
+              f"{rec['checksum']}{', pinned in its card' if args.pin else ''}")  # fmt: skip
+    print(f"recorded in {measured.builds_path()}")
+    return 0
+
+
+def _table(args: argparse.Namespace) -> int:
+    from pldt_bench.data import measured
+
+    if args.write:
+        print(f"rewrote the table of {measured.write_readme()}")
+    else:
+        print(measured.render())
     return 0
 
 
