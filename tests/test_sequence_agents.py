@@ -170,6 +170,54 @@ def test_inner_lstm_feature_is_the_last_sub_block_output() -> None:
     assert torch.allclose(ext(x)[0, 0], seq[0, -1])
 
 
+@pytest.mark.parametrize("layers", [1, 2])
+def test_inner_lstm_fast_path_equals_nn_lstm_in_values_and_gradients(layers: int) -> None:
+    # The folded sub-block embedding and the hand-written recurrence backward (pldt.py) against
+    # nn.LSTM on the same parameters, in float64 so that any formula slip shows.
+    with seeded(0):
+        ext = InnerLSTM((17,), PLDTConfig(n_embd=16, lstm_layers=layers)).double()
+    x = torch.randn(6, 3, 17, dtype=torch.float64)
+    ref = ext.lstm(ext.patch(ext.split(x.reshape(18, 17))))[0][:, -1]
+    fast = ext(x).reshape(18, -1)
+    assert torch.allclose(fast, ref, rtol=0, atol=1e-12)
+    w = torch.randn_like(ref)
+    params = list(ext.parameters())
+    g_ref = torch.autograd.grad((ref * w).sum(), params)
+    g_fast = torch.autograd.grad((fast * w).sum(), params)
+    for (name, _), a, b in zip(ext.named_parameters(), g_ref, g_fast, strict=True):
+        assert a.abs().max() > 0, name
+        assert torch.allclose(a, b, rtol=0, atol=1e-12), name
+
+
+@pytest.mark.parametrize("scope", ["global", "local"])
+def test_shared_prompt_rows_are_extracted_once_with_the_same_values_and_gradients(
+    scope: str,
+) -> None:
+    agent = make(PLDT, PLDTConfig, extractor_scope=scope)
+    net = agent.net.double()
+    batch = agent.make_sampler(toy_episodes(), np.random.default_rng(0)).sample(8).to_torch()
+    p = batch.prompts
+    p = replace(p, observations=p.observations.double()[[0, 1, 0, 2, 1, 0, 0, 2]])  # repeats
+    states = batch.segments.observations.double()
+    main, feat = net._extract(states, p)
+    ref_p = net.extractor(p.observations)
+    assert torch.allclose(feat, ref_p, rtol=0, atol=1e-12)
+    params = list(net.extractor.parameters())
+    w = torch.randn_like(ref_p)
+    if scope == "global":
+        ref_m = net.extractor(states)
+        assert torch.allclose(main, ref_m, rtol=0, atol=1e-12)
+        wm = torch.randn_like(ref_m)
+        g = torch.autograd.grad((feat * w).sum() + (main * wm).sum(), params)
+        g_ref = torch.autograd.grad((ref_p * w).sum() + (ref_m * wm).sum(), params)
+    else:
+        assert main is None
+        g = torch.autograd.grad((feat * w).sum(), params)
+        g_ref = torch.autograd.grad((ref_p * w).sum(), params)
+    for a, b in zip(g, g_ref, strict=True):
+        assert torch.allclose(a, b, rtol=0, atol=1e-12)
+
+
 def test_prompt_changes_the_output_and_the_no_prompt_switch_removes_it() -> None:
     ep = toy_episodes()
     agent = make(PLDT, PLDTConfig)

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from pldt_bench.algos.base import Agent, Policy, TaskInfo, seeded, to_tensor
 from pldt_bench.algos.dt import DTConfig
@@ -152,13 +153,111 @@ class InnerLSTM(nn.Module):
     def forward(self, states: torch.Tensor) -> torch.Tensor:
         """(B, K, *obs) → (B, K, C)."""
         B, K = states.shape[:2]
-        x = self.patch(self.split(states.reshape(B * K, *states.shape[2:])))  # (BK, N, C)
+        return self.features(states.reshape(B * K, *states.shape[2:])).view(B, K, -1)
+
+    def features(self, states: torch.Tensor) -> torch.Tensor:
+        """(N, *obs) → (N, C): one feature per state."""
+        x = self.split(states)  # (N, n_patches, patch_dim)
         if self.variant == "reference":
-            x = self.norm(torch.cat([self.cls.expand(B * K, -1, -1), x], dim=1))
-            feature = self.out(self.lstm(x)[0][:, 0])  # the CLS position
-        else:
-            feature = self.lstm(x)[0][:, -1]  # the last sub-block's output
-        return feature.view(B, K, -1)
+            x = self.norm(torch.cat([self.cls.expand(x.shape[0], -1, -1), self.patch(x)], dim=1))
+            return self.out(self.lstm(x)[0][:, 0])  # the CLS position
+        return self._last_output(x)  # the last sub-block's output
+
+    def _last_output(self, x: torch.Tensor) -> torch.Tensor:
+        """``self.lstm(self.patch(x))[0][:, -1]``, computed faster and equal up to rounding
+        (pinned by tests/test_sequence_agents.py), with nn.LSTM's parameters:
+
+        - the sub-block embedding and layer 0's input projection are one linear map
+          (W_ih (W_p x + b_p) + b_ih + b_hh = (W_ih W_p) x + …): a patch_dim → 4C GEMM instead
+          of patch_dim → C → 4C;
+        - the recurrence is one autograd Function with a hand-written backward
+          (:class:`_LSTMRecurrence`), which skips h_0 W_hh (h_0 = 0) and keeps elementwise
+          passes few, where autograd over nn.LSTM's ops costs about twice as much on a CPU."""
+        lstm, C = self.lstm, self.lstm.hidden_size
+        order = _gate_order(C, x.device)
+        h = x
+        for layer in range(lstm.num_layers):
+            w_ih, w_hh = getattr(lstm, f"weight_ih_l{layer}"), getattr(lstm, f"weight_hh_l{layer}")
+            bias = getattr(lstm, f"bias_ih_l{layer}") + getattr(lstm, f"bias_hh_l{layer}")
+            if layer == 0:  # fold the sub-block embedding into the input projection
+                bias = torch.addmv(bias, w_ih, self.patch.bias)
+                w_ih = w_ih @ self.patch.weight
+            gx = nn.functional.linear(h, w_ih[order], bias[order])  # (N, S, 4C)
+            h = _LSTMRecurrence.apply(gx, w_hh[order].t())  # (N, S, C)
+        return h[:, -1]
+
+
+def _gate_order(hidden: int, device: torch.device) -> torch.Tensor:
+    """Row permutation of nn.LSTM's (i, f, g, o) gate blocks into (i, f, o, g): the three
+    sigmoid gates contiguous, the tanh gate last."""
+    i = torch.arange(hidden, device=device)
+    return torch.cat([i, i + hidden, i + 3 * hidden, i + 2 * hidden])
+
+
+class _LSTMRecurrence(torch.autograd.Function):
+    """LSTM recurrence over pre-computed input projections, h_0 = c_0 = 0.
+
+    forward(gx (N, S, 4H) with gates ordered (i, f, o, g), w_hh_t (H, 4H)) → hs (N, S, H):
+    g_t = gx_t + h_{t-1} w_hh_t; i, f, o = σ(·); g = tanh(·); c_t = f c_{t-1} + i g;
+    h_t = o tanh(c_t) — nn.LSTM's equations. The backward is written out by hand (once
+    differentiable): the same gradients as autograd through those ops, in fewer passes."""
+
+    @staticmethod
+    def forward(ctx: Any, gx: torch.Tensor, w_hh_t: torch.Tensor) -> torch.Tensor:
+        N, S, G = gx.shape
+        H = G // 4
+        hs = gx.new_empty(N, S, H)
+        acts, tcs, cs = [], [], []
+        h = c = None
+        for t in range(S):
+            g = gx[:, t].clone() if h is None else torch.addmm(gx[:, t], h, w_hh_t)
+            g[:, : 3 * H].sigmoid_()
+            g[:, 3 * H :].tanh_()
+            i, f, o, gg = g[:, :H], g[:, H : 2 * H], g[:, 2 * H : 3 * H], g[:, 3 * H :]
+            c = i * gg if c is None else torch.addcmul(i * gg, f, c)
+            tc = torch.tanh(c)
+            h = torch.mul(o, tc, out=hs[:, t])
+            acts.append(g)
+            tcs.append(tc)
+            cs.append(c)
+        ctx.save_for_backward(w_hh_t, hs, *acts, *tcs, *cs)
+        ctx.steps = S
+        return hs
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, dhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        w_hh_t, hs, *rest = ctx.saved_tensors
+        S = ctx.steps
+        acts, tcs, cs = rest[:S], rest[S : 2 * S], rest[2 * S :]
+        N, _, H = hs.shape
+        dgx = dhs.new_empty(N, S, 4 * H)
+        dw = torch.zeros_like(w_hh_t)
+        dh: torch.Tensor | None = None
+        dc: torch.Tensor | None = None
+        for t in reversed(range(S)):
+            g, tc = acts[t], tcs[t]
+            i, f, o, gg = g[:, :H], g[:, H : 2 * H], g[:, 2 * H : 3 * H], g[:, 3 * H :]
+            dh_t = dhs[:, t] if dh is None else dhs[:, t] + dh
+            d = dgx[:, t]  # written gate by gate: d(activation), then × its derivative
+            torch.mul(dh_t, tc, out=d[:, 2 * H : 3 * H])  # ∂h/∂o
+            dct = dh_t * o * (1 - tc * tc)
+            if dc is not None:
+                dct += dc
+            torch.mul(dct, gg, out=d[:, :H])  # ∂c/∂i
+            if t > 0:
+                torch.mul(dct, cs[t - 1], out=d[:, H : 2 * H])  # ∂c/∂f
+            else:
+                d[:, H : 2 * H].zero_()  # c_0 = 0
+            torch.mul(dct, i, out=d[:, 3 * H :])  # ∂c/∂g
+            dc = dct * f
+            sg = g[:, : 3 * H]
+            d[:, : 3 * H].mul_(sg * (1 - sg))
+            d[:, 3 * H :].mul_(1 - gg * gg)
+            if t > 0:  # h_0 = 0: no recurrent term at the first step
+                dw.addmm_(hs[:, t - 1].t(), d)
+                dh = d @ w_hh_t.t()
+        return dgx, dw
 
 
 # ---------------------------------------------------------------------------- the network
@@ -183,6 +282,38 @@ class PLDTNet(nn.Module):
         )
         self.head = action_head(cfg.n_embd, task.action_dim, task.discrete)
 
+    def _extract(
+        self, states: torch.Tensor, prompt: PromptBatch | None
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """InnerLSTM features of the main states (global scope) and of the prompt states, or
+        None where the linear embedding is used instead.
+
+        One extractor call for both: identical prompt rows (training draws prompts from a few
+        trajectories — top_return: 5 — and evaluation expands one prompt to every environment)
+        are extracted once and gathered back; the feature of a state does not depend on the
+        other states of the batch, so this changes nothing but the work (gradients of a shared
+        row sum over its copies, as they would through separate copies)."""
+        if self.extractor is None:
+            return None, None
+        parts, n_main = [], 0
+        if self.cfg.extractor_scope == "global":
+            parts.append(states.reshape(-1, *states.shape[2:]))
+            n_main = parts[0].shape[0]
+        inverse = None
+        if prompt is not None:
+            B, Kp = prompt.observations.shape[:2]
+            rows = prompt.observations.reshape(B, -1)
+            unique, inverse = torch.unique(rows, dim=0, return_inverse=True)
+            parts.append(unique.reshape(-1, *prompt.observations.shape[2:]))
+        if not parts:
+            return None, None
+        feats = self.extractor.features(parts[0] if len(parts) == 1 else torch.cat(parts))
+        main_feat = feats[:n_main].view(*states.shape[:2], -1) if n_main else None
+        p_feat = None
+        if inverse is not None:
+            p_feat = feats[n_main:].view(-1, Kp, feats.shape[-1])[inverse]  # (B, K′, C)
+        return main_feat, p_feat
+
     def forward(
         self,
         states: torch.Tensor,  # (B, K, *obs)
@@ -194,16 +325,14 @@ class PLDTNet(nn.Module):
         last_only: bool = False,  # evaluation: only the newest step's action is needed
     ) -> torch.Tensor:
         cfg = self.cfg
-        main_feat = None
-        if self.extractor is not None and cfg.extractor_scope == "global":
-            main_feat = self.extractor(states)
+        if self.prompt_embed is not None and prompt is None:
+            raise BenchError("this PLDT uses prompts (use_prompt = true) but none was given")
+        main_feat, p_feat = self._extract(states, prompt if self.prompt_embed is not None else None)
         r, s, a = self.embed(returns_to_go, None if main_feat is not None else states, actions,
                              timesteps, state_emb=main_feat)  # fmt: skip
         tokens, full_mask = interleave(r, s, a), mask
         if self.prompt_embed is not None:
-            if prompt is None:
-                raise BenchError("this PLDT uses prompts (use_prompt = true) but none was given")
-            p_feat = self.extractor(prompt.observations) if self.extractor is not None else None
+            assert prompt is not None
             p_ret = prompt.returns_to_go if cfg.prompt_return == "rtg" else prompt.rewards
             pr, ps, pa = self.prompt_embed(
                 p_ret, None if p_feat is not None else prompt.observations, prompt.actions,
