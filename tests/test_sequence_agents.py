@@ -379,3 +379,33 @@ def test_last_only_equals_the_last_row_of_the_full_forward(agent: str) -> None:
     )
     assert last.shape == (3, 1, 2)
     assert torch.allclose(full[:, -1:], last, atol=1e-6)
+
+
+@pytest.mark.parametrize("agent", ["dt", "gdt", "pldt"])
+def test_policy_leaving_out_the_padding_columns_gives_the_same_actions(agent: str) -> None:
+    cls, cfg = {"dt": (DT, DTConfig), "gdt": (GDT, GDTConfig), "pldt": (PLDT, PLDTConfig)}[agent]
+    model = make(cls, cfg)
+    model.make_sampler(toy_episodes(), np.random.default_rng(0))  # PLDT: evaluation prompt
+    trimmed, full = model.policy(), model.policy()
+    full.trim_padding = False
+    seen = []
+    for pol in (trimmed, full):
+        pol.forward = _recording(pol.forward, seen)
+        pol.reset(3, 20.0)
+    rng = np.random.default_rng(1)
+    for step in range(SMALL["context"] + 2):  # younger than K, then a full sliding window
+        obs = rng.normal(size=(3, 5)).astype(np.float32)
+        reward = None if step == 0 else rng.normal(size=3).astype(np.float32)
+        a, b = trimmed.act(obs, reward), full.act(obs, reward)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    K = SMALL["context"]
+    assert seen[0::2] == [min(t + 1, K) for t in range(K + 2)]  # trimmed windows grow to K
+    assert seen[1::2] == [K] * (K + 2)
+
+
+def _recording(forward, seen):  # type: ignore[no-untyped-def]
+    def wrapped(states, *args, **kw):  # type: ignore[no-untyped-def]
+        seen.append(states.shape[1])
+        return forward(states, *args, **kw)
+
+    return wrapped

@@ -67,6 +67,7 @@ class SequencePolicy:
     ) -> None:
         self.forward, self.task, self.K, self.device = forward, task, context, device
         self.n = 0
+        self.trim_padding = True
 
     def reset(self, n_envs: int, target_return: float | np.ndarray) -> None:
         t, K = self.task, self.K
@@ -101,10 +102,17 @@ class SequencePolicy:
         self.timesteps[:, -1] = min(self.step, t.max_episode_steps - 1)
         self.mask[:, -1] = True
         self.step += 1
+        # Every environment of a wave started together, so the window's first K − step columns
+        # are padding everywhere: padded keys are masked and padded queries are never read, and
+        # no token's value depends on its position in the window (timestep embeddings only), so
+        # leaving those columns out gives the same action for a fraction of the work while the
+        # episodes are younger than K steps. ``trim_padding = False`` feeds the full window.
+        sl = slice(max(self.K - self.step, 0) if self.trim_padding else 0, None)
         d = self.device
         pred = self.forward(
-            to_tensor(self.obs, d), to_tensor(self.actions, d), to_tensor(self.rtg, d),
-            to_tensor(self.timesteps, d), to_tensor(self.mask, d), last_only=True,
+            to_tensor(self.obs[:, sl], d), to_tensor(self.actions[:, sl], d),
+            to_tensor(self.rtg[:, sl], d), to_tensor(self.timesteps[:, sl], d),
+            to_tensor(self.mask[:, sl], d), last_only=True,
         )[:, -1]  # fmt: skip
         if t.discrete:
             action = pred.argmax(-1).cpu().numpy()

@@ -6,9 +6,12 @@ Two policies:
 - a free policy (random actions, batched): measures what the evaluator itself costs. Target:
   >= 0.5x the raw rate — always asserted.
 - DT at K 20, 128-d, 3 layers (the DT code's MuJoCo model): target >= 0.5x the raw rate. On a
-  CPU the transformer's forward pass (≈0.7 GFLOP per batched step) costs far more than 10 Hopper
-  steps, so the target is asserted only on a GPU; the figures are recorded either way
-  (``benchmark.extra_info``) and printed with ``-s``.
+  CPU the transformer's forward pass costs far more than 10 Hopper steps: 0.53 GFLOP of matmuls
+  per batched step once the window is full (torch's FlopCounterMode), 8.5 ms of one core's time
+  (63 GFLOP/s) against 0.9 ms for the 10 env steps, so 0.5x would need about 600 GFLOP/s in
+  fp32 — over 3x this machine's best single-core GEMM rate (about 160 GFLOP/s). The target is
+  asserted only on a GPU; the figures are recorded either way (``benchmark.extra_info``) and
+  printed with ``-s``. ``benchmarks/sequence_speed.py`` prints the same ratios side by side.
 
 Run with ``python -m pytest tests/bench/test_bench_evaluator.py --benchmark-enable -s``.
 """
