@@ -2,7 +2,8 @@
 
 d3rlpy pins gymnasium==1.0.0, so it lives in its own virtual environment; compare_dt_speed.py
 runs this file with that venv's python and prints both timings side by side. Prints one JSON
-line: {"layers": L, "ms_per_step": ..., "ms_update_only": ...}.
+line: {"layers": L, "ms_per_step": ..., "ms_update_only": ..., "cpu_ms_per_step": ...}
+(``cpu_ms_per_step``: this thread's CPU time, sampling included, steadier on a loaded machine).
 """
 
 import argparse
@@ -49,13 +50,14 @@ def main() -> None:
 
     for _ in range(5):
         dt.update(batch())
-    total, update = [], []
+    total, update, cpu = [], [], []
     for _ in range(args.steps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         b = batch()
         t1 = time.perf_counter()
         dt.update(b)
         t2 = time.perf_counter()
+        cpu.append(time.thread_time() - c0)
         total.append(t2 - t0)
         update.append(t2 - t1)
     print(
@@ -64,6 +66,7 @@ def main() -> None:
                 "layers": args.layers,
                 "ms_per_step": 1000 * float(np.median(total)),
                 "ms_update_only": 1000 * float(np.median(update)),
+                "cpu_ms_per_step": 1000 * float(np.median(cpu)),
                 "d3rlpy": d3rlpy.__version__,
                 "params": int(sum(p.numel() for p in dt.impl.modules.transformer.parameters())),
             }

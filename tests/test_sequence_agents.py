@@ -143,6 +143,33 @@ def test_relation_aware_attention_equals_the_brute_force_formula() -> None:
     assert torch.allclose(out[0], att.proj(y), atol=1e-5)
 
 
+@pytest.mark.parametrize("n_head", [1, 2])
+def test_training_attention_equals_sdpa_with_the_same_dropout_draws(n_head: int) -> None:
+    # Training attention is written out (transformer.py); it must give SDPA's values and draw
+    # its dropout masks exactly as SDPA does, so seeded runs are unchanged.
+    torch.manual_seed(0)
+    att = SelfAttention(8, n_head, 0.3).train()
+    x = torch.randn(3, 6, 8)
+    mask = torch.tensor([[True] * 2, [False, True], [True] * 2])
+    allowed = attention_mask(mask, 3)
+    rows = torch.tensor([1, 4])
+    for r in (None, rows):
+        torch.manual_seed(1)
+        out = att(x, allowed, rows=r)
+        torch.manual_seed(1)
+        q, k, v = (
+            t.view(3, 6, n_head, 8 // n_head).transpose(1, 2) for t in att.qkv(x).split(8, 2)
+        )
+        if r is not None:
+            q, a = q[:, :, r], allowed[:, :, r]
+        else:
+            a = allowed
+        y = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=a, dropout_p=0.3)
+        ref = att.resid_drop(att.proj(y.transpose(1, 2).reshape(3, q.shape[2], 8)))
+        assert torch.allclose(out, ref, rtol=0, atol=1e-6)
+        assert (out == 0).any()  # dropout was on
+
+
 # ------------------------------------------------------------------ PLDT
 def test_inner_lstm_splits_states_into_sub_blocks() -> None:
     ext = InnerLSTM((17,), PLDTConfig(n_embd=16))
@@ -409,3 +436,38 @@ def _recording(forward, seen):  # type: ignore[no-untyped-def]
         return forward(states, *args, **kw)
 
     return wrapped
+
+
+@pytest.mark.parametrize("scope", ["global", "local"])
+def test_shared_prompt_prefix_gives_the_same_outputs_and_gradients(scope: str) -> None:
+    # Each distinct prompt through the transformer once (CausalTransformer's prefix) against
+    # [prompt ; main] row by row: evaluation (always shared) and training at dropout 0.
+    model = make(PLDT, PLDTConfig, n_layer=2, extractor_scope=scope)
+    net = model.net.double()
+    batch = model.make_sampler(toy_episodes(), np.random.default_rng(0)).sample(6).to_torch()
+    s = batch.segments
+    p = batch.prompts
+    pick = [0, 1, 0, 2, 1, 0]  # repeated prompts, as top_return draws them
+    p = type(p)(**{f: getattr(p, f)[pick] for f in p.__dataclass_fields__})
+    p = replace(p, observations=p.observations.double(), returns_to_go=p.returns_to_go.double(),
+                rewards=p.rewards.double(), actions=p.actions.double())  # fmt: skip
+    args = (s.observations.double(), s.actions.double(), s.returns_to_go.double(), s.timesteps,
+            s.mask, p)  # fmt: skip
+    net.eval()
+    for last_only in (False, True):
+        shared = net(*args, last_only=last_only)  # evaluation shares by default
+        rowwise = net(*args, last_only=last_only, share_prompt=False)
+        assert torch.allclose(shared, rowwise, rtol=0, atol=1e-12)
+    net.train()  # dropout 0 in SMALL
+    params = list(net.parameters())
+    g_shared = torch.autograd.grad(net(*args, share_prompt=True).square().sum(), params,
+                                   allow_unused=True)  # fmt: skip
+    g_rows = torch.autograd.grad(net(*args).square().sum(), params, allow_unused=True)
+    n = 0
+    for a, b in zip(g_shared, g_rows, strict=True):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert torch.allclose(a, b, rtol=0, atol=1e-12)
+            n += 1
+    assert n > 10
+    assert not model.config.share_prompt_prefix  # training default: row by row

@@ -92,6 +92,12 @@ class PLDTConfig(DTConfig):
     """Dataset id to draw prompts from ('' = the training set), e.g. 'hopper-expert-v0'."""
     prompt_return: str = "rtg"
     """What the prompt's R̂′ tokens carry: 'rtg' (Prompt-DT, the reference code) or 'reward' (r′)."""
+    share_prompt_prefix: bool = False
+    """Training: run each distinct prompt of a batch through the transformer once (the prompt
+    is a causal prefix; top_return draws from 5 trajectories, so 64 rows hold at most 5) and let
+    the rows read its keys and values. Same outputs and gradients at dropout 0; with dropout the
+    rows that share a prompt share its dropout masks, so it is off by default. Evaluation always
+    shares (no dropout: exactly the same actions)."""
 
     def __post_init__(self) -> None:
         for name, allowed in (
@@ -323,28 +329,64 @@ class PLDTNet(nn.Module):
         mask: torch.Tensor,  # (B, K) bool
         prompt: PromptBatch | None = None,  # tensors, K′ steps; required when use_prompt
         last_only: bool = False,  # evaluation: only the newest step's action is needed
+        share_prompt: bool | None = None,  # None: in evaluation, or with cfg.share_prompt_prefix
     ) -> torch.Tensor:
         cfg = self.cfg
-        if self.prompt_embed is not None and prompt is None:
+        use_prompt = self.prompt_embed is not None
+        if use_prompt and prompt is None:
             raise BenchError("this PLDT uses prompts (use_prompt = true) but none was given")
-        main_feat, p_feat = self._extract(states, prompt if self.prompt_embed is not None else None)
+        if share_prompt is None:
+            share_prompt = not self.training or cfg.share_prompt_prefix
+        share = use_prompt and share_prompt
+        index = None
+        if share:  # each distinct prompt once (CausalTransformer's prefix)
+            assert prompt is not None
+            first, index = _distinct_rows(prompt)
+            prompt = PromptBatch(**{f.name: getattr(prompt, f.name)[first] for f in fields(prompt)})
+        main_feat, p_feat = self._extract(states, prompt if use_prompt else None)
         r, s, a = self.embed(returns_to_go, None if main_feat is not None else states, actions,
                              timesteps, state_emb=main_feat)  # fmt: skip
-        tokens, full_mask = interleave(r, s, a), mask
-        if self.prompt_embed is not None:
-            assert prompt is not None
-            p_ret = prompt.returns_to_go if cfg.prompt_return == "rtg" else prompt.rewards
-            pr, ps, pa = self.prompt_embed(
-                p_ret, None if p_feat is not None else prompt.observations, prompt.actions,
-                prompt.timesteps, state_emb=p_feat,
-            )  # fmt: skip
-            tokens = torch.cat([interleave(pr, ps, pa), tokens], dim=1)  # (B, 3K′ + 3K, C)
-            full_mask = torch.cat([prompt.mask, mask], dim=1)
+        tokens = interleave(r, s, a)
         K = states.shape[1]
-        rows = token_rows(K, offset=1, start=tokens.shape[1] - 3 * K, device=tokens.device)
+        start = 3 * prompt.observations.shape[1] if use_prompt and not share else 0  # type: ignore[union-attr]
+        rows = token_rows(K, offset=1, start=start, device=tokens.device)
         rows = rows[-1:] if last_only else rows
-        h = self.transformer(self.embed_ln(tokens), attention_mask(full_mask, 3), out_rows=rows)
+        if not use_prompt:
+            h = self.transformer(self.embed_ln(tokens), attention_mask(mask, 3), out_rows=rows)
+            return self.head(h)  # outputs at the s_t tokens → (B, K, act)
+        assert prompt is not None
+        p_ret = prompt.returns_to_go if cfg.prompt_return == "rtg" else prompt.rewards
+        pr, ps, pa = self.prompt_embed(  # type: ignore[misc]
+            p_ret, None if p_feat is not None else prompt.observations, prompt.actions,
+            prompt.timesteps, state_emb=p_feat,
+        )  # fmt: skip
+        p_tokens = interleave(pr, ps, pa)  # (B or U, 3K′, C)
+        if index is None:  # [prompt ; main] row by row
+            tokens = torch.cat([p_tokens, tokens], dim=1)  # (B, 3K′ + 3K, C)
+            allowed = attention_mask(torch.cat([prompt.mask, mask], dim=1), 3)
+            h = self.transformer(self.embed_ln(tokens), allowed, out_rows=rows)
+        else:
+            P = p_tokens.shape[1]
+            allowed = attention_mask(torch.cat([prompt.mask[index], mask], dim=1), 3)[:, :, P:]
+            prefix = (self.embed_ln(p_tokens), attention_mask(prompt.mask, 3), index)
+            h = self.transformer(self.embed_ln(tokens), allowed, out_rows=rows, prefix=prefix)
         return self.head(h)  # outputs at the main s_t tokens → (B, K, act)
+
+
+def _distinct_rows(prompt: PromptBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    """(first (U,), inverse (B,)): one representative row of each distinct prompt (all fields
+    equal) and, per row, which one it is."""
+    codes = []
+    for f in fields(prompt):
+        t = getattr(prompt, f.name)
+        t = t.reshape(t.shape[0], -1)
+        codes.append(torch.unique(t.to(torch.uint8) if t.dtype == torch.bool else t, dim=0,
+                                  return_inverse=True)[1])  # fmt: skip
+    _, inverse = torch.unique(torch.stack(codes, dim=1), dim=0, return_inverse=True)
+    B = inverse.shape[0]
+    first = torch.full((int(inverse.max()) + 1,), B, dtype=torch.long, device=inverse.device)
+    first.scatter_reduce_(0, inverse, torch.arange(B, device=inverse.device), "amin")
+    return first, inverse
 
 
 # ---------------------------------------------------------------------------- batches

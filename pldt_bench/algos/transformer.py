@@ -71,25 +71,57 @@ class SelfAttention(nn.Module):
         allowed: torch.Tensor,
         relations: torch.Tensor | None = None,
         rows: torch.Tensor | None = None,
+        prefix_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """x (B, T, C); allowed (B or 1, 1, T, T) bool, True where query i may attend key j.
 
         ``rows`` (Tq,) selects the queries to compute (all T when None): the output is
-        (B, Tq, C). Keys and values always span all T tokens."""
+        (B, Tq, C). Keys and values always span all T tokens. ``prefix_kv``: keys and values
+        (B, H, P, D) of P tokens before x (a shared prefix, see CausalTransformer); ``allowed``
+        is then (B, 1, T, P + T)."""
         B, T, C = x.shape
+        H, D = self.n_head, C // self.n_head
         q, k, v = self.qkv(x).split(C, dim=2)
-        q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))
-        if self.relation is not None and relations is not None:
-            mask = self._relation_bias(q, k, relations).masked_fill(~allowed, float("-inf"))
+        q, k, v = (t.view(B, T, H, D).transpose(1, 2) for t in (q, k, v))
+        if prefix_kv is not None:
+            k, v = torch.cat([prefix_kv[0], k], dim=2), torch.cat([prefix_kv[1], v], dim=2)
+            T = k.shape[2]
+        relational = self.relation is not None and relations is not None
+        dropout = self.dropout if self.training else 0.0
+        if dropout == 0.0 and not relational:  # evaluation: SDPA's fused CPU / GPU kernels
+            if rows is not None:
+                q, allowed = q[:, :, rows], allowed[:, :, rows]
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)  # (B, H, Tq, D)
         else:
-            mask = allowed
-        if rows is not None:
-            q, mask = q[:, :, rows], mask[:, :, rows]
-        y = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
-        )  # (B, H, Tq, D)
+            # The math SDPA runs here on a CPU (attention dropout; a float bias), written out:
+            # mask → additive bias once, scale and bias fused into one batched GEMM (baddbmm),
+            # softmax, dropout drawn as SDPA draws it (at::dropout on the probabilities).
+            bias = torch.zeros(allowed.shape, dtype=q.dtype, device=q.device)
+            bias = bias.masked_fill_(~allowed, float("-inf"))
+            if relational:
+                bias = bias + self._relation_bias(q, k, relations)  # type: ignore[arg-type]
+            if rows is not None:
+                q, bias = q[:, :, rows], bias[:, :, rows]
+            Tq = q.shape[2]
+            att = torch.baddbmm(
+                bias.expand(B, H, Tq, T).reshape(B * H, Tq, T),
+                q.reshape(B * H, Tq, D),
+                k.reshape(B * H, T, D).transpose(1, 2),
+                alpha=1.0 / math.sqrt(D),
+            ).softmax(-1)
+            att = F.dropout(att.view(B, H, Tq, T), dropout, self.training)
+            y = torch.matmul(att, v)  # (B, H, Tq, D)
         y = y.transpose(1, 2).reshape(B, q.shape[2], C)
         return self.resid_drop(self.proj(y))
+
+    def keys_values(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, T, C) → the keys and values (B, H, T, D) that ``forward`` computes from it."""
+        B, T, C = x.shape
+        k, v = F.linear(x, self.qkv.weight[C:], self.qkv.bias[C:]).split(C, dim=2)
+        return (
+            k.view(B, T, self.n_head, C // self.n_head).transpose(1, 2),
+            v.view(B, T, self.n_head, C // self.n_head).transpose(1, 2),
+        )
 
 
 class Block(nn.Module):
@@ -104,7 +136,8 @@ class Block(nn.Module):
         self.ln_2 = nn.LayerNorm(n_embd)
         self.mlp = nn.Sequential(
             nn.Linear(n_embd, 4 * n_embd),
-            ACTIVATIONS[activation](),
+            # in place: the hidden layer's own buffer (its Linear's backward needs its input only)
+            nn.ReLU(inplace=True) if activation == "relu" else ACTIVATIONS[activation](),
             nn.Linear(4 * n_embd, n_embd),
             nn.Dropout(dropout),
         )
@@ -115,9 +148,11 @@ class Block(nn.Module):
         allowed: torch.Tensor,
         relations: torch.Tensor | None,
         rows: torch.Tensor | None = None,
+        prefix_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """(B, T, C) → (B, T, C), or (B, Tq, C) for the query ``rows`` only."""
-        h = self.attn(self.ln_1(x), allowed, relations, rows)
+        """(B, T, C) → (B, T, C), or (B, Tq, C) for the query ``rows`` only; ``prefix_kv``:
+        see SelfAttention."""
+        h = self.attn(self.ln_1(x), allowed, relations, rows, prefix_kv)
         x = (x if rows is None else x[:, rows]) + h
         return x + self.mlp(self.ln_2(x))
 
@@ -155,16 +190,34 @@ class CausalTransformer(nn.Module):
         allowed: torch.Tensor,
         relations: torch.Tensor | None = None,
         out_rows: torch.Tensor | None = None,
+        prefix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Tokens (B, T, C) → outputs (B, T, C), or (B, len(out_rows), C) at ``out_rows`` only.
 
         Only some tokens' outputs feed a head (DT: the state tokens), so the last block computes
         its queries, projection and MLP for those rows alone — the same numbers for those rows,
-        about a third of the last block's work."""
+        about a third of the last block's work.
+
+        ``prefix = (p, p_allowed, index)``: U distinct prefixes p (U, P, C) with their own
+        attention mask (U, 1, P, P), row b of x preceded by prefix ``index[b]`` (PLDT's prompt);
+        ``allowed`` is then (B, 1, T, P + T). A causal prefix does not depend on what follows
+        it, so each distinct one runs through the blocks once and rows read its keys and values
+        — the outputs of ``[p[index]; x]`` at x's tokens, without dropout (with dropout the
+        prefix's masks are shared by the rows that share it). The last block needs only the
+        prefix's keys and values."""
         x = self.drop(x)
+        if prefix is not None:
+            p, p_allowed, index = prefix
+            p = self.drop(p)
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            x = block(x, allowed, relations, out_rows if i == last else None)
+            kv = None
+            if prefix is not None:
+                k, v = block.attn.keys_values(block.ln_1(p))
+                kv = (k[index], v[index])
+                if i < last:
+                    p = block(p, p_allowed, None)
+            x = block(x, allowed, relations, out_rows if i == last else None, kv)
         return self.ln_f(x)
 
 
