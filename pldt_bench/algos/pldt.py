@@ -247,7 +247,7 @@ class _LSTMRecurrence(torch.autograd.Function):
             dh_t = dhs[:, t] if dh is None else dhs[:, t] + dh
             d = dgx[:, t]  # written gate by gate: d(activation), then × its derivative
             torch.mul(dh_t, tc, out=d[:, 2 * H : 3 * H])  # ∂h/∂o
-            dct = dh_t * o * (1 - tc * tc)
+            dct = torch.ops.aten.tanh_backward(dh_t * o, tc)  # ∂h/∂c: one fused pass
             if dc is not None:
                 dct += dc
             torch.mul(dct, gg, out=d[:, :H])  # ∂c/∂i
@@ -257,9 +257,10 @@ class _LSTMRecurrence(torch.autograd.Function):
                 d[:, H : 2 * H].zero_()  # c_0 = 0
             torch.mul(dct, i, out=d[:, 3 * H :])  # ∂c/∂g
             dc = dct * f
-            sg = g[:, : 3 * H]
-            d[:, : 3 * H].mul_(sg * (1 - sg))
-            d[:, 3 * H :].mul_(1 - gg * gg)
+            # × σ' and tanh' in place, with autograd's own fused kernels
+            sig = d[:, : 3 * H]
+            torch.ops.aten.sigmoid_backward.grad_input(sig, g[:, : 3 * H], grad_input=sig)
+            torch.ops.aten.tanh_backward.grad_input(d[:, 3 * H :], gg, grad_input=d[:, 3 * H :])
             if t > 0:  # h_0 = 0: no recurrent term at the first step
                 dw.addmm_(hs[:, t - 1].t(), d)
                 dh = d @ w_hh_t.t()
