@@ -7,8 +7,8 @@ Configuration as the issue's: K = 20, 128-d, batch 64, 1 head, one torch thread,
 HalfCheetah-sized data (obs 17, act 6, 100 episodes of 1000 steps). It prints
 
 - ms per update step (sampling excluded) of DT with 1 and 3 layers and PLDT (3 layers, K′ = 5,
-  InnerLSTM on prompt and main states) — wall time and this thread's CPU time — and the
-  PLDT / DT-3 ratio (target ≤ 1.3);
+  InnerLSTM on prompt and main states; row by row, and with ``share_prompt_prefix``) — wall
+  time and this thread's CPU time — and the PLDT / DT-3 ratios (target ≤ 1.3);
 - evaluation of 10 Hopper episodes (60 steps each) at once: env steps/s of ``evaluate`` over raw
   stepping of the same 10 envs with random actions (target ≥ 0.5), with a free (random) policy
   and with DT-3, with and without leaving out the window's padding columns.
@@ -22,56 +22,19 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from pldt_bench.algos.base import TaskInfo
-from pldt_bench.algos.dt import DT, DTConfig
-from pldt_bench.algos.pldt import PLDT, PLDTConfig
-from pldt_bench.data.episodes import EpisodeSet
-
-
-def episodes() -> EpisodeSet:
-    rng = np.random.default_rng(0)
-    eps = [dict(observations=rng.normal(size=(1001, 17)).astype(np.float32),
-                actions=rng.uniform(-1, 1, (1000, 6)).astype(np.float32),
-                rewards=rng.normal(size=1000).astype(np.float32), terminated=False, truncated=True)
-           for _ in range(100)]  # fmt: skip
-    return EpisodeSet.from_episodes(eps)
-
-
-TASK = TaskInfo("bench", (17,), 6, False, 1000, 1000.0, (12000.0,))
-
-
-def agents() -> dict[str, object]:
-    return {
-        "dt-1": DT(TASK, DTConfig(n_layer=1), 0),
-        "dt-3": DT(TASK, DTConfig(n_layer=3), 0),
-        "pldt": PLDT(TASK, PLDTConfig(), 0),
-    }
-
-
-def time_updates(agent, sampler, steps: int) -> tuple[float, float]:  # type: ignore[no-untyped-def]
-    """Median (wall ms, CPU ms) of ``steps`` updates after 2 warm-up updates."""
-    for i in range(2):
-        agent.update(sampler.sample(64), i)
-    wall, cpu = [], []
-    for i in range(steps):
-        batch = sampler.sample(64)
-        w, c = time.perf_counter(), time.thread_time()
-        agent.update(batch, i)
-        cpu.append(time.thread_time() - c)
-        wall.append(time.perf_counter() - w)
-    return 1000 * float(np.median(wall)), 1000 * float(np.median(cpu))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "bench"))
+from test_bench_agents import AGENTS, episodes, time_updates
 
 
 def updates(rounds: int, steps: int) -> None:
     ep = episodes()
-    ags = agents()
-    samplers = {k: a.make_sampler(ep, np.random.default_rng(0)) for k, a in ags.items()}  # type: ignore[attr-defined]
+    ags = {k: make() for k, make in AGENTS.items()}
+    samplers = {k: a.make_sampler(ep, np.random.default_rng(0)) for k, a in ags.items()}
     wall: dict[str, list[float]] = {k: [] for k in ags}
     cpu: dict[str, list[float]] = {k: [] for k in ags}
     for _ in range(rounds):
@@ -80,14 +43,14 @@ def updates(rounds: int, steps: int) -> None:
             wall[k].append(w)
             cpu[k].append(c)
     for k in ags:
-        print(f"{k:5s} update: {np.median(wall[k]):6.1f} ms wall, {np.median(cpu[k]):6.1f} ms CPU")
-    rw = np.median(np.array(wall["pldt"]) / np.array(wall["dt-3"]))
-    rc = np.median(np.array(cpu["pldt"]) / np.array(cpu["dt-3"]))
-    print(f"PLDT / DT-3: {rw:.2f} wall, {rc:.2f} CPU (target <= 1.3)", flush=True)
+        print(f"{k:18s} update: {np.median(wall[k]):6.1f} ms wall, {np.median(cpu[k]):6.1f} ms CPU")
+    for k in ("pldt", "pldt-shared-prompt"):
+        rw = np.median(np.array(wall[k]) / np.array(wall["dt-3"]))
+        rc = np.median(np.array(cpu[k]) / np.array(cpu["dt-3"]))
+        print(f"{k} / dt-3: {rw:.2f} wall, {rc:.2f} CPU (target <= 1.3)", flush=True)
 
 
 def evaluation(rounds: int) -> None:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "bench"))
     from test_bench_evaluator import MAX_STEPS, N_ENVS, RandomPolicy, raw_rate
     from test_bench_evaluator import TASK as HOPPER
 
