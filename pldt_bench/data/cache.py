@@ -385,7 +385,9 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def _write_build_record(spec: DatasetSpec, ep: EpisodeSet, wall_s: float, load: float | None):
+def _write_build_record(
+    spec: DatasetSpec, ep: EpisodeSet, wall_s: float, load: float | None
+) -> None:
     """Record the end-to-end wall time of a build beside it (recipe, Minari copy and npz), and
     the machine it ran on: the one-minute load average at the start says whether it shared the
     CPUs."""

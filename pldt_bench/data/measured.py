@@ -155,7 +155,9 @@ def record(
     return out
 
 
-def pin_card(spec: DatasetSpec, checksum: str, slice_steps: int, slice_checksum: str | None):
+def pin_card(
+    spec: DatasetSpec, checksum: str, slice_steps: int, slice_checksum: str | None
+) -> None:
     """Write ``checksum`` (and the slice fields) into the card's own ``[[dataset]]`` entry of
     its TOML file, keeping the file's comments and layout; existing values are replaced."""
     path = catalog_dir("datasets") / Path(spec.card_file).name
@@ -245,7 +247,8 @@ def _level(task: TaskSpec, spec: DatasetSpec, pol_norm: list[float | None],
     if spec.recipe == "mixture":
         return "concatenation of the components above"
     if spec.recipe == "waypoint":
-        return "scripted waypoint controller (no policy level)"
+        return ("scripted controller chasing random goals: no policy level; the score is its "
+                "episodes' relabelled reward against the task's fixed target")  # fmt: skip
     return quality
 
 
