@@ -471,3 +471,22 @@ def test_shared_prompt_prefix_gives_the_same_outputs_and_gradients(scope: str) -
             n += 1
     assert n > 10
     assert not model.config.share_prompt_prefix  # training default: row by row
+
+
+def test_fused_adamw_gives_the_same_weights_as_the_per_parameter_loop() -> None:
+    a, b = make(DT, DTConfig), make(DT, DTConfig)
+    assert a.opt.defaults["fused"]
+    groups = [{k: v for k, v in g.items() if k == "params" or k == "weight_decay"}
+              for g in b.opt.param_groups]  # fmt: skip
+    b.opt = torch.optim.AdamW(groups, lr=b.config.lr, fused=False)
+    sampler_a = a.make_sampler(toy_episodes(), np.random.default_rng(0))
+    sampler_b = b.make_sampler(toy_episodes(), np.random.default_rng(0))
+    for i in range(5):
+        a.update(sampler_a.sample(8), i)
+        b.update(sampler_b.sample(8), i)
+    pa, pb = dict(a.net.named_parameters()), dict(b.net.named_parameters())
+    moved = 0
+    for name, p in pa.items():
+        assert torch.allclose(p, pb[name], rtol=0, atol=1e-6), name
+        moved += int(not torch.equal(p, make(DT, DTConfig).net.state_dict()[name]))
+    assert moved > 10
