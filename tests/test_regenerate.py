@@ -87,11 +87,18 @@ def test_readme_table_is_up_to_date() -> None:
 
 
 def test_readme_says_when_a_level_is_not_reached() -> None:
-    spec = get_dataset("hopper-expert-v0")
-    builds = {spec.id: {**measured.read_builds()[spec.id], "normalised_mean": 61.0}}
-    table = measured.render(builds)
-    row = next(line for line in table.splitlines() if line.startswith("| hopper-expert-v0 |"))
-    assert "**data below expert**: its episodes score 61.0, not >= 90" in row
+    def row(dataset_id: str, data_score: float) -> str:
+        builds = {dataset_id: {**measured.read_builds()[dataset_id], "normalised_mean": data_score}}
+        table = measured.render(builds)
+        return next(ln for ln in table.splitlines() if ln.startswith(f"| {dataset_id} |"))
+
+    # hopper-expert's policy is below 90 (86.1 over 100 episodes): named "not expert" whatever
+    # its data scores; hopper-medium's policy is medium, so low data is called out on its own.
+    assert "**not expert**: policy 86.1, data 95.0, not >= 90" in row("hopper-expert-v0", 95.0)
+    assert "**data below medium**: its episodes score 20.0, not in [25, 65]" in row(
+        "hopper-medium-v0", 20.0
+    )
+    assert "medium (in [25, 65]): policy and data both are" in row("hopper-medium-v0", 35.0)
 
 
 def test_pin_card_rewrites_only_its_entry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

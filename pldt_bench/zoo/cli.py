@@ -94,7 +94,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     sp.add_argument("snapshot", help="path to a snapshot .json under a zoo run's snapshots/")
     sp.add_argument("name", help="shipped name, e.g. hopper-medium or hopper-td3-300k")
-    sp.add_argument("--episodes", type=int, default=20)
+    sp.add_argument("--episodes", type=int, default=100)
     sp.add_argument("--float32", action="store_true", help="keep float32 weights")
     sp.add_argument("--out", default=None, help="target folder (default: datasets/policies)")
     sp.set_defaults(func=_ship)

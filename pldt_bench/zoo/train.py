@@ -869,14 +869,15 @@ def ship(
     name: str,
     *,
     out_dir: str | Path | None = None,
-    episodes: int = 20,
+    episodes: int = 100,
     first_seed: int = 0,
     half: bool = True,
     quality: str | None = None,
 ) -> Path:
     """Copy a run snapshot into the shipped policies (`datasets/policies/<name>`), re-measured.
 
-    Re-evaluates over `episodes` seeded episodes (float32 and, if `half`, float16 weights: float16
+    Re-evaluates over `episodes` seeded episodes (100 by default: hopper's first expert
+    candidate measured 90.5 over 20 episodes and 86.1 over 100) (float32 and, if `half`, float16 weights: float16
     is kept only when its mean return is within 1% of the reference range — or of |R| without
     references — of float32's). Refuses an 'expert'/'medium' name (or `quality`) that the measured
     score does not reach."""
