@@ -57,8 +57,9 @@ def home(tmp_path_factory: pytest.TempPathFactory) -> Path:
             ("hopper-medium-v0", 1000, "card"), ("hopper-random-v0", 25, "import:bench"),
         ):  # fmt: skip
             spec = get_dataset(dataset_id)
+            # synthetic arrays, not the card's data: accepted under their own checksum
             cache._install(spec, get_task(spec.task), _hopper_sized(length), origin=origin,
-                           force=True, progress=False)  # fmt: skip
+                           force=True, progress=False, accept_checksum=True)  # fmt: skip
     finally:
         mp.undo()
     return root
