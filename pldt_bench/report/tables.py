@@ -70,7 +70,7 @@ def score_table(res: SuiteResults, which: str = "final", fmt: str = "md") -> str
             c = res.cell(a, t)
             if a not in vals:
                 partial = c is not None and c.curves
-                cells.append("(running)" if partial else "—")
+                cells.append("(incomplete)" if partial else "—")
                 continue
             m, s, n = vals[a]
             text = f"{_num(m)} ± {_num(s)}" if n > 1 else _num(m)
@@ -258,7 +258,7 @@ def variant_table(
         for i, (_, lab) in enumerate(columns):
             c = res.cell(a, lab)
             if c is None or not c.n:
-                cells.append("(running)" if c is not None and c.curves else "—")
+                cells.append("(incomplete)" if c is not None and c.curves else "—")
                 continue
             m, sd = c.stats(which) or (0.0, 0.0)
             text = f"{_num(m)} ± {_num(sd)}" if c.n > 1 else _num(m)
