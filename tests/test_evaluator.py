@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from pldt_bench.algos.base import Agent, TaskInfo
 from pldt_bench.algos.cards import make_agent
@@ -18,14 +17,6 @@ from pldt_bench.errors import BenchError
 from pldt_bench.evaluation import EvalResult, evaluate
 
 HOPPER = get_task("hopper-medium")
-
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> object:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 class Scripted:

@@ -9,19 +9,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 
 from pldt_bench.data.episodes import EpisodeSet
 
 CARD = Path(__file__).resolve().parents[1] / "examples" / "my_agent" / "my_agent.toml"
-
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> object:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def cli_main():  # type: ignore[no-untyped-def]

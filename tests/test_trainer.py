@@ -41,15 +41,6 @@ def hopper_episodes(n: int = 4, steps: int = 30, seed: int = 0) -> EpisodeSet:
     return EpisodeSet.from_episodes(eps)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> object:
-    """Tiny models on a shared machine: more threads only contend (and slow tests 10x)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def episodes() -> EpisodeSet:
     return hopper_episodes()

@@ -22,7 +22,6 @@ import time
 
 import numpy as np
 import pytest
-import torch
 
 from pldt_bench.algos.base import TaskInfo
 from pldt_bench.algos.dt import DT, DTConfig
@@ -64,14 +63,6 @@ def time_updates(agent, sampler, steps: int) -> tuple[float, float]:  # type: ig
 @pytest.fixture(scope="module")
 def data() -> EpisodeSet:
     return episodes()
-
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> object:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.mark.parametrize("name", list(AGENTS))

@@ -63,14 +63,6 @@ def raw_rate(n_steps: int = 3000) -> float:
     return rate
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> object:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_evaluator_overhead(benchmark) -> None:  # type: ignore[no-untyped-def]
     raw = raw_rate()
     result = benchmark(
