@@ -41,7 +41,6 @@ pads otherwise is refused.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import MappingProxyType
@@ -52,6 +51,7 @@ import numpy as np
 from pldt_bench.data import collect as _collect
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import DataError, UnknownIdError
+from pldt_bench.io import jsonable, sha256_file
 from pldt_bench.paths import catalog_dir
 
 if TYPE_CHECKING:
@@ -114,7 +114,7 @@ def generate(spec: DatasetSpec, task: TaskSpec, *, progress: bool = True) -> Epi
         "recipe": recipe,
         "seed": int(spec.seed),
         "n_steps": ds.n_steps,
-        "params": _jsonable(params),
+        "params": jsonable(params),
         "params_used": sorted(set(params) & _PARAMS[recipe]),
         "policies": [_policy_record(name) for name in spec.policies],
         "n_envs": extra.pop("n_envs", ds.metadata.get("n_envs")),
@@ -178,8 +178,8 @@ def _replay(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any
         )
     return ds, {
         "file": file,
-        "file_sha256": _sha256(path),
-        "source_metadata": _jsonable(dict(ds.metadata)),
+        "file_sha256": sha256_file(path),
+        "source_metadata": jsonable(dict(ds.metadata)),
         "n_envs": None,
     }
 
@@ -334,17 +334,9 @@ def _policy_record(name: str) -> dict[str, Any]:
     path = resolve_policy(name)
     return {
         "name": name,
-        "json_sha256": _sha256(path),
+        "json_sha256": sha256_file(path),
         "weights_sha256": read_metadata(path).get("weights", {}).get("sha256", ""),
     }
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return "sha256:" + h.hexdigest()
 
 
 def versions() -> dict[str, str]:
@@ -353,18 +345,6 @@ def versions() -> dict[str, str]:
     from pldt_bench.data.policy import package_versions
 
     return {"pldt_bench": __version__, **package_versions()}
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return x
 
 
 __all__ = ["DQN_EPSILON", "RECIPES", "generate", "versions"]

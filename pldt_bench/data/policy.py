@@ -28,7 +28,6 @@ machine and any torch build.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import platform
@@ -43,6 +42,7 @@ import torch
 from torch import nn
 
 from pldt_bench.errors import DataError, UnknownIdError
+from pldt_bench.io import jsonable, sha256_file
 from pldt_bench.paths import catalog_dir
 
 FORMAT = "pldt-bench-policy"
@@ -306,8 +306,8 @@ class BehaviourPolicy(nn.Module):
             "name": self.name,
             "kind": self.spec.kind,
             "spec": spec,
-            "provenance": _jsonable(asdict(self.provenance)) if self.provenance else None,
-            "evaluation": _jsonable(asdict(self.evaluation)) if self.evaluation else None,
+            "provenance": jsonable(asdict(self.provenance)) if self.provenance else None,
+            "evaluation": jsonable(asdict(self.evaluation)) if self.evaluation else None,
             "notes": self.notes,
             "weights": {"file": "", "dtype": weights_dtype, "sha256": sha256},
         }
@@ -329,7 +329,7 @@ class BehaviourPolicy(nn.Module):
         try:
             save_file(tensors, str(tmp_w), metadata={"format": FORMAT})
             os.chmod(tmp_w, 0o644)  # safetensors creates 0600 files; these are shared data
-            digest = _sha256(tmp_w)
+            digest = sha256_file(tmp_w)
             meta = self.metadata("float16" if half else "float32", digest)
             meta["name"] = stem.name  # a policy is called by its file name
             meta["weights"]["file"] = weights.name
@@ -427,7 +427,7 @@ def load_policy(path_or_name: str | Path) -> BehaviourPolicy:
     if not weights.exists():
         raise DataError(f"policy weights {weights} are missing; {fix}")
     want = meta.get("weights", {}).get("sha256", "")
-    got = _sha256(weights)
+    got = sha256_file(weights)
     if want != got:
         raise DataError(
             f"{weights}: sha256 mismatch with {meta_path.name} (file corrupt, edited or from "
@@ -549,24 +549,6 @@ def from_sb3(
 # -------------------------------------------------------------------- helpers
 def _stem(path: Path) -> Path:
     return path.with_suffix("") if path.suffix in (".json", ".safetensors") else path
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return "sha256:" + h.hexdigest()
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
 
 
 def _spec_from_json(d: Mapping[str, Any]) -> PolicySpec:

@@ -24,7 +24,6 @@ uninterrupted run, and ``state.json`` records every unpark (``unparked``).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -36,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from pldt_bench.errors import DataError
+from pldt_bench.io import jsonable, sha256_file
 from pldt_bench.paths import catalog_dir
 
 FORMAT = "pldt-bench-parked-run"
@@ -61,7 +61,7 @@ def _flatten(params: Mapping[str, Mapping[str, Any]]) -> tuple[dict[str, Any], d
                 for slot, value in slots.items():
                     t = value if torch.is_tensor(value) else torch.tensor(value)
                     tensors[f"{name}/state/{int(idx)}/{slot}"] = t.detach().clone().contiguous()
-            meta[name] = {"kind": "optimizer", "param_groups": _jsonable(sd["param_groups"])}
+            meta[name] = {"kind": "optimizer", "param_groups": jsonable(sd["param_groups"])}
         else:
             for key, value in sd.items():
                 tensors[f"{name}/{key}"] = value.detach().clone().contiguous()
@@ -87,24 +87,6 @@ def _unflatten(tensors: Mapping[str, Any], meta: Mapping[str, Any]) -> dict[str,
                 g["betas"] = tuple(g["betas"])
         out[name] = {"state": state, "param_groups": groups}
     return out
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if hasattr(x, "item") and callable(x.item):
-        return x.item()
-    return x
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # Counters SB3 keeps outside the state dicts; restoring them keeps TD3's policy delay and the
@@ -145,7 +127,7 @@ def restore_model(model: Any, directory: Path) -> dict[str, Any]:
     weights = directory / "checkpoint.safetensors"
     if info.get("format") != FORMAT:
         raise DataError(f"{directory}/checkpoint.json is not a parked zoo run; park it again")
-    if _sha256(weights) != info.get("sha256"):
+    if sha256_file(weights) != info.get("sha256"):
         raise DataError(
             f"{weights} does not match the sha256 in checkpoint.json (truncated or edited?); "
             "restore it with `git checkout -- datasets/zoo-runs` or park the run again"
@@ -179,7 +161,7 @@ def park(run: Path, state: Mapping[str, Any], model: Any, out: Path | None = Non
     (tmp / "snapshots").mkdir(parents=True)
     tensors, info = model_payload(model)
     save_file(tensors, str(tmp / "checkpoint.safetensors"))
-    info["sha256"] = _sha256(tmp / "checkpoint.safetensors")
+    info["sha256"] = sha256_file(tmp / "checkpoint.safetensors")
     info["parked_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     (tmp / "checkpoint.json").write_text(json.dumps(info, indent=2) + "\n")
     shutil.copyfile(run / "config.json", tmp / "config.json")
@@ -208,7 +190,7 @@ def park(run: Path, state: Mapping[str, Any], model: Any, out: Path | None = Non
         "parked": {"steps": steps, "snapshots": kept,
                    "at": info["parked_at"]},
     }  # fmt: skip
-    (tmp / "state.json").write_text(json.dumps(_jsonable(parked_state), indent=2) + "\n")
+    (tmp / "state.json").write_text(json.dumps(jsonable(parked_state), indent=2) + "\n")
     if out.exists():
         old = out.with_name(f".{out.name}.old-{os.getpid()}")
         os.replace(out, old)
