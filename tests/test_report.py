@@ -189,6 +189,15 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
                  "Hopper-v5", "gymnasium 1.4.0", "2500"):  # fmt: skip
         assert part in text, part
     assert "gdt on hopper-medium: no results yet" in text
+    # The Data table reads each behaviour policy's measured score from its own metadata, so a
+    # medium-expert task whose "expert" half is below expert level says so.
+    from pldt_bench.data.policy import read_metadata
+
+    hopper_expert = read_metadata("hopper-td3-320k")["evaluation"]["normalised_score"]
+    assert (
+        f"hopper-medium {read_metadata('hopper-medium')['evaluation']['normalised_score']:.1f}; "
+        f"hopper-td3-320k {hopper_expert:.1f} |" in text
+    )
     out = tmp_path / "leaderboard.md"
     assert main(["leaderboard", "--results", str(st.root), "--out", str(out), "--reps", "200"]) == 0
     assert out.read_text() == text  # rebuilt from the store alone: the same file

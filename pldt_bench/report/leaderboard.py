@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from pldt_bench.report import budget_table, render_markdown
 from pldt_bench.report.summary import SuiteResults, aggregates, collect, verdict
@@ -51,8 +52,33 @@ def datasets_table(res: SuiteResults) -> str:
         if card.components:
             how += f" ({' + '.join(card.components)})"
         short = [c.split(":")[-1][:12] for c in checksums]
-        rows.append([t.id, card.id, how, f"{card.n_steps:,} steps", ", ".join(short) or "—"])
-    return md_table(["task", "dataset", "made by", "size", "checksum (sha256, first 12)"], rows)
+        behaviour = "; ".join(_behaviour(cards, card.id)) or "—"
+        rows.append(
+            [t.id, card.id, how, behaviour, f"{card.n_steps:,} steps", ", ".join(short) or "—"]
+        )
+    header = ["task", "dataset", "made by", "behaviour policy: measured normalised score",
+              "size", "checksum (sha256, first 12)"]  # fmt: skip
+    return md_table(header, rows)
+
+
+def _behaviour(cards: dict[str, Any], dataset_id: str) -> list[str]:
+    """``name score`` for every shipped policy behind a dataset (through mixtures), from the
+    policy's own metadata, so a below-expert "expert" half is visible on the board."""
+    from pldt_bench.data.policy import read_metadata
+    from pldt_bench.errors import BenchError
+
+    card = cards[dataset_id]
+    out: list[str] = []
+    for comp in card.components:
+        out += [b for b in _behaviour(cards, comp) if b not in out]
+    for name in card.policies:
+        try:
+            score = read_metadata(name)["evaluation"]["normalised_score"]
+        except (BenchError, KeyError):  # not shipped (yet) or never evaluated: say so
+            out.append(f"{name} (no measured score)")
+            continue
+        out.append(f"{name} {score:.1f}")
+    return out
 
 
 def environment_lines(res: SuiteResults) -> list[str]:
