@@ -12,7 +12,8 @@ from setuptools import setup
 from setuptools.command.build_py import build_py
 
 CATALOG_DIRS = ("envs", "agents", "datasets", "suites")
-CATALOG_SUFFIXES = {".toml", ".json", ".safetensors", ".md"}
+# .npz: the medium-replay buffers (datasets/replay/), which no policy can regenerate.
+CATALOG_SUFFIXES = {".toml", ".json", ".safetensors", ".md", ".npz"}
 # Parked zoo training runs (checkpoints for resuming on another machine) stay in the repository.
 EXCLUDED = ("datasets/zoo-runs",)
 

@@ -26,6 +26,7 @@ def test_wheel_ships_catalogues_and_registry_loads_outside_the_checkout(tmp_path
     for family in ("mujoco", "cheetah_dir", "maze2d", "adroit", "atari"):
         assert f"pldt_bench/_catalog/envs/{family}.toml" in names
     assert "pldt_bench/_catalog/datasets/policies/hopper-medium.safetensors" in names
+    assert "pldt_bench/_catalog/datasets/replay/hopper-medium-replay-v0.npz" in names
     assert not [n for n in names if "zoo-runs" in n]  # parked training runs stay in the repo
 
     target = tmp_path / "site"
