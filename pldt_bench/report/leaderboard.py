@@ -10,7 +10,7 @@ same file).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -61,7 +61,7 @@ def datasets_table(res: SuiteResults) -> str:
     return md_table(header, rows)
 
 
-def _behaviour(cards: dict[str, Any], dataset_id: str) -> list[str]:
+def _behaviour(cards: Mapping[str, Any], dataset_id: str) -> list[str]:
     """``name score`` for every shipped policy behind a dataset (through mixtures), from the
     policy's own metadata, so a below-expert "expert" half is visible on the board."""
     from pldt_bench.data.policy import read_metadata
