@@ -15,6 +15,7 @@ from pldt_bench.runner.suite import (
     agent_entry,
     estimate_seconds,
     expand,
+    hashed_config,
     list_suites,
     load_suite,
     with_reward_interval,
@@ -103,6 +104,37 @@ def test_config_hash_covers_results_not_bookkeeping(tmp_path: Path) -> None:
     assert base != h("steps = 11") and base != h("steps = 10\neval_episodes = 3")
     other = load_suite(write(tmp_path, MIN + "set = { lr = 1e-3 }\n"))
     assert expand(other)[0].config_hash != base
+
+
+def test_a_field_added_with_omit_at_default_keeps_stored_hashes() -> None:
+    import dataclasses
+
+    from pldt_bench.runner.suite import HASH_OMIT_AT_DEFAULT, config_hash
+
+    @dataclasses.dataclass
+    class Old:
+        lr: float = 1e-3
+
+    @dataclasses.dataclass
+    class New(Old):  # a later release adds two fields whose defaults keep the old behaviour
+        tidy: bool = dataclasses.field(default=False, metadata={"hash": HASH_OMIT_AT_DEFAULT})
+        extra: tuple = dataclasses.field(
+            default_factory=tuple, metadata={"hash": HASH_OMIT_AT_DEFAULT}
+        )
+
+    @dataclasses.dataclass
+    class Unmarked(Old):
+        tidy: bool = False
+
+    train = expand(load_suite("quick"))[0].train
+
+    def h(cfg: object) -> str:
+        return config_hash("m:A", hashed_config(cfg), "hopper-medium", None, 0, train, "d")
+
+    assert h(New()) == h(Old())  # results stored by the old release stay valid
+    assert h(New(tidy=True)) != h(Old()) and h(New(extra=(1,))) != h(Old())
+    assert h(Unmarked()) != h(Old())  # unmarked: every stored result reads as another config
+    assert hashed_config(New(lr=2.0)) == {"lr": 2.0}
 
 
 @pytest.mark.parametrize(

@@ -263,6 +263,35 @@ def with_reward_interval(task: TaskSpec, interval: int | None) -> TaskSpec:
     )
 
 
+HASH_OMIT_AT_DEFAULT = "omit_at_default"
+"""Agent Config field metadata ``{"hash": HASH_OMIT_AT_DEFAULT}``: the field is left out of the
+config hash while it holds its default. Mark a field with it when you *add* it with a default
+that keeps the old behaviour, so results stored before it existed stay valid (an unmarked new
+field changes every hash and the runner retrains those runs). Never mark an existing field:
+its value is already in stored hashes. Changing a marked field's default is a behaviour change
+the hash cannot see: give the new behaviour a new value instead."""
+
+
+def hashed_config(config: Any) -> dict[str, Any]:
+    """An agent Config (dataclass) as the mapping its hash covers: every field, except fields
+    marked ``HASH_OMIT_AT_DEFAULT`` that hold their default."""
+    out = dataclasses.asdict(config)
+    for f in dataclasses.fields(config):
+        if f.metadata.get("hash") != HASH_OMIT_AT_DEFAULT:
+            continue
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            raise TypeError(
+                f"{type(config).__name__}.{f.name}: {HASH_OMIT_AT_DEFAULT} needs a default"
+            )
+        if out[f.name] == default:
+            del out[f.name]
+    return out
+
+
 def config_hash(
     agent_class: str, config: Mapping[str, Any], task_id: str, reward_interval: int | None,
     seed: int, train: TrainConfig, dataset: str,
@@ -588,7 +617,7 @@ def expand(suite: Suite) -> list[RunSpec]:
                             task_id=entry.id, reward_interval=interval, seed=seed, train=train,
                             dataset_file=entry.dataset_file,
                             config_hash=config_hash(
-                                cls_path, config, entry.id, interval, seed, train,
+                                cls_path, hashed_config(cfg_obj), entry.id, interval, seed, train,
                                 Path(dataset).name if entry.dataset_file else dataset,
                             ),
                         )
