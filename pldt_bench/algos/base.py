@@ -20,7 +20,7 @@ from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, cast, runtime_checkable
 
 import numpy as np
 import torch
@@ -79,19 +79,25 @@ class TaskInfo:
             obs_space, act_space = env.observation_space, env.action_space
         finally:
             env.close()
+        # Observations are a Box (vectors, or frame-stacked images): their shape is never None.
+        obs_shape = cast("tuple[int, ...]", obs_space.shape)
         discrete = isinstance(act_space, gym.spaces.Discrete)
         mean = std = None
-        if normalize and episodes is not None and len(obs_space.shape) == 1:
+        if normalize and episodes is not None and len(obs_shape) == 1:
             from pldt_bench.data.transforms import observation_stats
 
             mean, std = observation_stats(episodes)
         low = high = 0.0
-        if not discrete:
-            low, high = float(np.min(act_space.low)), float(np.max(act_space.high))
+        if isinstance(act_space, gym.spaces.Discrete):
+            action_dim = int(act_space.n)
+        else:
+            box = cast("gym.spaces.Box", act_space)  # continuous actions
+            low, high = float(np.min(box.low)), float(np.max(box.high))
+            action_dim = int(np.prod(box.shape))
         return cls(
             task_id=task.id,
-            obs_shape=tuple(obs_space.shape),
-            action_dim=int(act_space.n) if discrete else int(np.prod(act_space.shape)),
+            obs_shape=tuple(obs_shape),
+            action_dim=action_dim,
             discrete=discrete,
             max_episode_steps=task.max_episode_steps,
             rtg_scale=task.rtg_scale,

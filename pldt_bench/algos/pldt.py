@@ -30,8 +30,9 @@ reference code normalises main tokens only); the reference code's seed is never 
 from __future__ import annotations
 
 import math
+from collections.abc import Hashable
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Generic
 
 import numpy as np
 import torch
@@ -52,7 +53,13 @@ from pldt_bench.algos.transformer import (
     token_rows,
 )
 from pldt_bench.data.episodes import EpisodeSet
-from pldt_bench.data.samplers import PromptBatch, PromptSampler, SegmentBatch, SegmentSampler
+from pldt_bench.data.samplers import (
+    ArrayT,
+    PromptBatch,
+    PromptSampler,
+    SegmentBatch,
+    SegmentSampler,
+)
 from pldt_bench.errors import BenchError
 
 SELECTIONS = ("top_return", "random", "lowest_return")
@@ -290,7 +297,7 @@ class PLDTNet(nn.Module):
         self.head = action_head(cfg.n_embd, task.action_dim, task.discrete)
 
     def _extract(
-        self, states: torch.Tensor, prompt: PromptBatch | None
+        self, states: torch.Tensor, prompt: PromptBatch[torch.Tensor] | None
     ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """InnerLSTM features of the main states (global scope) and of the prompt states, or
         None where the linear embedding is used instead.
@@ -328,7 +335,7 @@ class PLDTNet(nn.Module):
         returns_to_go: torch.Tensor,  # (B, K)
         timesteps: torch.Tensor,  # (B, K)
         mask: torch.Tensor,  # (B, K) bool
-        prompt: PromptBatch | None = None,  # tensors, K′ steps; required when use_prompt
+        prompt: PromptBatch[torch.Tensor] | None = None,  # K′ steps; required when use_prompt
         last_only: bool = False,  # evaluation: only the newest step's action is needed
         share_prompt: bool | None = None,  # None: in evaluation, or with cfg.share_prompt_prefix
     ) -> torch.Tensor:
@@ -374,7 +381,7 @@ class PLDTNet(nn.Module):
         return self.head(h)  # outputs at the main s_t tokens → (B, K, act)
 
 
-def _distinct_rows(prompt: PromptBatch) -> tuple[torch.Tensor, torch.Tensor]:
+def _distinct_rows(prompt: PromptBatch[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
     """(first (U,), inverse (B,)): one representative row of each distinct prompt (all fields
     equal) and, per row, which one it is."""
     codes = []
@@ -392,13 +399,13 @@ def _distinct_rows(prompt: PromptBatch) -> tuple[torch.Tensor, torch.Tensor]:
 
 # ---------------------------------------------------------------------------- batches
 @dataclass(frozen=True)
-class PromptedBatch:
+class PromptedBatch(Generic[ArrayT]):
     """A segment batch and, row for row, the prompt of its task."""
 
-    segments: SegmentBatch
-    prompts: PromptBatch | None
+    segments: SegmentBatch[ArrayT]
+    prompts: PromptBatch[ArrayT] | None
 
-    def to_torch(self, device: Any = "cpu") -> PromptedBatch:
+    def to_torch(self, device: Any = "cpu") -> PromptedBatch[torch.Tensor]:
         p = None if self.prompts is None else self.prompts.to_torch(device)
         return PromptedBatch(self.segments.to_torch(device), p)
 
@@ -411,7 +418,7 @@ def _task_keys(episodes: EpisodeSet) -> np.ndarray | None:
     return None
 
 
-def _split_by_task(episodes: EpisodeSet) -> dict[str, EpisodeSet] | EpisodeSet:
+def _split_by_task(episodes: EpisodeSet) -> dict[Hashable, EpisodeSet] | EpisodeSet:
     keys = _task_keys(episodes)
     if keys is None:
         return episodes
@@ -427,7 +434,7 @@ class PromptedSampler:
     ) -> None:
         self.segments, self.prompts, self.keys = segments, prompts, keys
 
-    def sample(self, batch_size: int) -> PromptedBatch:
+    def sample(self, batch_size: int) -> PromptedBatch[np.ndarray]:
         seg = self.segments.sample(batch_size)
         if self.prompts is None:
             return PromptedBatch(seg, None)
@@ -467,7 +474,7 @@ class PLDT(Agent):
         self.opt = adamw([self.net], config.lr, config.weight_decay)
         # Evaluation prompts (one per task key), fixed when the sampler is built and saved with
         # the weights, so a checkpoint evaluates the same without its dataset.
-        self.eval_prompts: dict[str, PromptBatch] = {}
+        self.eval_prompts: dict[str, PromptBatch[np.ndarray]] = {}
 
     def modules(self) -> dict[str, nn.Module]:
         return {"net": self.net}
@@ -500,7 +507,7 @@ class PLDT(Agent):
         }
         return PromptedSampler(segments, prompts, _task_keys(episodes))
 
-    def update(self, batch: PromptedBatch, step: int) -> dict[str, float]:
+    def update(self, batch: PromptedBatch[np.ndarray], step: int) -> dict[str, float]:
         b = batch.to_torch(self.device)
         s = b.segments
         with autocast(self.config.precision):

@@ -26,7 +26,8 @@ def adamw(
     torch's fused kernel where the parameters' device has one (CPU, CUDA): the same update up
     to float rounding, one pass instead of a loop of small ops per parameter (on one CPU core
     0.75 ms instead of 3 ms per DT step)."""
-    decay, no_decay = [], []
+    decay: list[nn.Parameter] = []
+    no_decay: list[nn.Parameter] = []
     for m in modules:
         for name, p in m.named_parameters():
             if not p.requires_grad:

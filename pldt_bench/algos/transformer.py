@@ -17,6 +17,7 @@ only, so no row is empty); timestep base 0.
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -209,7 +210,8 @@ class CausalTransformer(nn.Module):
             p, p_allowed, index = prefix
             p = self.drop(p)
         last = len(self.blocks) - 1
-        for i, block in enumerate(self.blocks):
+        for i, module in enumerate(self.blocks):
+            block = cast(Block, module)  # nn.ModuleList is typed as holding plain Modules
             kv = None
             if prefix is not None:
                 k, v = block.attn.keys_values(block.ln_1(p))

@@ -88,7 +88,8 @@ class EpisodeSet:
         eps = list(episodes)
         if not eps:
             raise DataError("empty dataset: no episodes given; collect or load at least one")
-        obs, fin, act, rew, extras = [], [], [], [], {}
+        obs, fin, act, rew = [], [], [], []
+        extras: dict[str, list[np.ndarray]] = {}
         for i, ep in enumerate(eps):
             o = np.asarray(ep["observations"])
             t = len(ep["rewards"])
@@ -313,7 +314,7 @@ class EpisodeSet:
         for name, arr in named:
             arr = np.ascontiguousarray(arr)
             h.update(f"{name}:{arr.dtype.str}:{arr.shape}".encode())
-            h.update(memoryview(arr).cast("B"))
+            h.update(arr.data.cast("B"))  # arr.data is memoryview(arr)
         h.update(f"frame_stack:{self.frame_stack}".encode())
         return "sha256:" + h.hexdigest()
 

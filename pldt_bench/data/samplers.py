@@ -27,13 +27,16 @@ from __future__ import annotations
 
 from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import numpy as np
 
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.data.transforms import normalize, returns_to_go
 from pldt_bench.errors import DataError, UnknownIdError
+
+if TYPE_CHECKING:
+    import torch
 
 PAD_SIDES = ("left", "right")
 SAMPLE_BY = ("length", "episode")
@@ -42,10 +45,13 @@ WINDOWS = ("last", "random")
 
 
 # ---------------------------------------------------------------------------- batches
+ArrayT = TypeVar("ArrayT", np.ndarray, "torch.Tensor")
+"""What a batch's fields hold: numpy arrays as sampled, torch tensors after ``to_torch``."""
+
+
 class _ToTorch:
-    def to_torch(self, device: Any = "cpu") -> Any:
-        """The same batch with every field a torch tensor on ``device`` (bool, int64, float32
-        and uint8 kept; images stay uint8 so the host→device copy is 4× smaller)."""
+    def _to_torch(self, device: Any) -> Any:
+        """``type(self)`` with every field ``torch.as_tensor(field, device=device)``."""
         import torch
 
         names = [f.name for f in fields(self)]  # type: ignore[arg-type]
@@ -53,30 +59,35 @@ class _ToTorch:
 
 
 @dataclass(frozen=True)
-class SegmentBatch(_ToTorch):
+class SegmentBatch(_ToTorch, Generic[ArrayT]):
     """B windows of K consecutive steps of one episode each (see the module docstring)."""
 
-    observations: np.ndarray
+    observations: ArrayT
     """(B, K, *obs) float32, or (B, K, frame_stack, H, W) uint8 frames for image tasks."""
-    actions: np.ndarray
+    actions: ArrayT
     """(B, K, act_dim) float32, or (B, K) int64 for discrete actions."""
-    rewards: np.ndarray
+    rewards: ArrayT
     """(B, K) float32 per-step rewards."""
-    returns_to_go: np.ndarray
+    returns_to_go: ArrayT
     """(B, K) float32 return-to-go divided by rtg_scale."""
-    timesteps: np.ndarray
+    timesteps: ArrayT
     """(B, K) int64 0-based step within the episode."""
-    mask: np.ndarray
+    mask: ArrayT
     """(B, K) bool, True on real steps, False on padding."""
-    indices: np.ndarray
+    indices: ArrayT
     """(B, K) int64 flat step index into the EpisodeSet (for its extras), -1 on padding."""
 
     def __len__(self) -> int:
         return int(self.mask.shape[0])
 
+    def to_torch(self, device: Any = "cpu") -> SegmentBatch[torch.Tensor]:
+        """The same batch with every field a torch tensor on ``device`` (bool, int64, float32
+        and uint8 kept; images stay uint8 so the host→device copy is 4× smaller)."""
+        return self._to_torch(device)
+
 
 @dataclass(frozen=True)
-class PromptBatch(SegmentBatch):
+class PromptBatch(SegmentBatch[ArrayT]):
     """B prompts of K′ steps (same fields as SegmentBatch, K′ in place of K).
 
     Prompts carry both the per-step rewards r′ (the PLDT paper's prompt tokens) and the scaled
@@ -84,24 +95,32 @@ class PromptBatch(SegmentBatch):
     short trajectories are skipped), so ``mask`` is all True; it is kept so that the prompt and
     main masks concatenate."""
 
+    def to_torch(self, device: Any = "cpu") -> PromptBatch[torch.Tensor]:
+        """The same prompts with every field a torch tensor on ``device``."""
+        return self._to_torch(device)
+
 
 @dataclass(frozen=True)
-class TransitionBatch(_ToTorch):
+class TransitionBatch(_ToTorch, Generic[ArrayT]):
     """B transitions drawn uniformly over all steps of the dataset."""
 
-    observations: np.ndarray
+    observations: ArrayT
     """(B, *obs) float32, or (B, frame_stack, H, W) uint8."""
-    actions: np.ndarray
+    actions: ArrayT
     """(B, act_dim) float32, or (B,) int64."""
-    rewards: np.ndarray
+    rewards: ArrayT
     """(B,) float32."""
-    next_observations: np.ndarray
+    next_observations: ArrayT
     """(B, *obs): the next step's observation; an episode's final_observation at its last step."""
-    terminated: np.ndarray
+    terminated: ArrayT
     """(B,) bool: True only on the last step of a terminated episode (never at truncation)."""
 
     def __len__(self) -> int:
         return int(self.rewards.shape[0])
+
+    def to_torch(self, device: Any = "cpu") -> TransitionBatch[torch.Tensor]:
+        """The same batch with every field a torch tensor on ``device`` (dtypes kept)."""
+        return self._to_torch(device)
 
 
 # ---------------------------------------------------------------------------- helpers

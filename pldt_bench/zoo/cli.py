@@ -144,9 +144,9 @@ def _list(args: argparse.Namespace) -> int:
         from pldt_bench.zoo.park import parked_dir
 
         local = sorted((home() / "zoo").glob("*/state.json"))
-        names = {p.parent.name for p in local}
+        local_names = {p.parent.name for p in local}
         parked = [p for p in sorted(parked_dir("x").parent.glob("*/state.json"))
-                  if p.parent.name not in names]  # fmt: skip
+                  if p.parent.name not in local_names]  # fmt: skip
         for state_path in local + parked:
             s = json.loads(state_path.read_text())
             best = s.get("best") or {}
