@@ -10,15 +10,18 @@ same file).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from pldt_bench.report import budget_table, render_markdown
 from pldt_bench.report.summary import SuiteResults, aggregates, collect, verdict
 from pldt_bench.report.tables import md_table
 from pldt_bench.results import ResultsStore
 from pldt_bench.runner.suite import list_suites, load_suite
+
+if TYPE_CHECKING:
+    from pldt_bench.data.cards import DatasetRegistry
 
 MAIN = "cpu-leaderboard"
 
@@ -61,7 +64,7 @@ def datasets_table(res: SuiteResults) -> str:
     return md_table(header, rows)
 
 
-def _behaviour(cards: Mapping[str, Any], dataset_id: str) -> list[str]:
+def _behaviour(cards: DatasetRegistry, dataset_id: str) -> list[str]:
     """``name score`` for every shipped policy behind a dataset (through mixtures), from the
     policy's own metadata, so a below-expert "expert" half is visible on the board."""
     from pldt_bench.data.policy import read_metadata
