@@ -270,3 +270,66 @@ def test_park_then_resume_on_a_machine_without_the_run(tmp_path, monkeypatch):
     with pytest.raises(DataError, match="sha256"):
         Job(cfg2, zenv=TOY, log=lambda m: None).start(resume=True)
     assert not (tmp_path / "home" / "zoo" / "toy").exists()  # no half-made local run
+
+
+# ---------------------------------------------------------------- reference scores
+def _still_cheetah(tmp_path, env_kwargs: dict) -> object:
+    """A deterministic policy that always outputs zero torque on Cheetah-dir: no control cost,
+    so it beats uniform random actions (which pay 0.05·|a|² every step)."""
+    from pldt_bench.data.policy import BehaviourPolicy, PolicySpec, Provenance
+
+    spec = PolicySpec(
+        kind="deterministic", obs_shape=(17,), n_actions=6, hidden=(4,),
+        action_low=(-1.0,) * 6, action_high=(1.0,) * 6,
+    )  # fmt: skip
+    policy = BehaviourPolicy(
+        spec, name="still",
+        provenance=Provenance("scripted", "pldt_bench/CheetahDir-v0", env_kwargs=env_kwargs),
+    )  # fmt: skip
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.zero_()
+    return policy.save(tmp_path / "still")
+
+
+def test_reference_measures_random_and_expert_and_writes_only_its_table(tmp_path, monkeypatch):
+    import difflib
+    import shutil
+
+    from pldt_bench.catalog import get_task, registry
+    from pldt_bench.cli import main
+    from pldt_bench.errors import DataError
+    from pldt_bench.paths import catalog_dir
+    from pldt_bench.zoo.reference import measure, write_reference
+
+    still = _still_cheetah(tmp_path, {"direction": 1.0})
+    ref = measure("cheetah_dir_forward", still, episodes=3)
+    assert ref.ref_min < -5.0 < ref.ref_max <= 1.0  # random pays ~0.1 per step in torques
+    assert measure("cheetah_dir_forward", still, episodes=3) == ref  # seeded: same numbers
+
+    with pytest.raises(DataError, match="not on cheetah_dir_backward"):
+        measure("cheetah_dir_backward", still, episodes=1)
+    assert main(["policies", "reference", "cheetah_dir_fwd", "--expert", str(still)]) == 2
+
+    catalog = tmp_path / "catalog"
+    shutil.copytree(catalog_dir("envs"), catalog / "envs")
+    monkeypatch.setenv("PLDT_BENCH_CATALOG", str(catalog))
+    registry.cache_clear()
+    try:
+        before = (catalog / "envs" / "cheetah_dir.toml").read_text()
+        path = write_reference(ref)
+        after = path.read_text()
+        diff = list(difflib.ndiff(before.splitlines(), after.splitlines()))
+        removed = [x[2:] for x in diff if x.startswith("- ")]
+        added = [x[2:] for x in diff if x.startswith("+ ")]
+        assert len(removed) == 2 and all(x.startswith("ref_") for x in removed)  # status, source
+        assert [x.split(" =")[0] for x in added] == list(
+            ("ref_min", "ref_max", "ref_status", "ref_source")
+        )
+        reference = get_task("cheetah-dir-forward-expert").reference
+        assert reference.ready and reference.status == "measured"
+        assert (reference.min, reference.max) == (round(ref.ref_min, 6), round(ref.ref_max, 6))
+        assert "placeholder" in str(get_task("cheetah-dir-backward-expert").reference.status)
+        assert write_reference(ref).read_text() == after  # idempotent: the lines are replaced
+    finally:
+        registry.cache_clear()

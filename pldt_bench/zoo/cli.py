@@ -110,6 +110,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pk.add_argument("--out", default=None, help="target folder (default datasets/zoo-runs/RUN)")
     pk.set_defaults(func=_park)
 
+    rf = sub.add_parser(
+        "reference",
+        help="measure an environment's reference scores (uniform random vs our expert)",
+        description="REF_MIN = mean return of uniform-random actions, REF_MAX = mean return of "
+        "the expert policy, over the same seeded episodes; for tasks with no published reference "
+        "(Cheetah-dir). Example: pldt-bench policies reference cheetah_dir_forward --expert "
+        "cheetah-dir-forward-expert --write",
+    )
+    rf.add_argument("env", help="catalogue env name, e.g. cheetah_dir_forward")
+    rf.add_argument("--expert", required=True, help="shipped policy name or path to its .json")
+    rf.add_argument("--episodes", type=int, default=100, help="episodes seeded 0..N-1 (100)")
+    rf.add_argument("--write", action="store_true", help="write the ref_* lines into envs/*.toml")
+    rf.set_defaults(func=_reference)
+
     rp = sub.add_parser(
         "replay", help="export a zoo run's medium-replay episodes (EpisodeSet npz) to a file"
     )
@@ -188,6 +202,22 @@ def _evaluate(args: argparse.Namespace) -> int:
         f"{policy.name}: return {ev.return_mean:.1f} ± {ev.return_std:.1f} over {ev.episodes} "
         f"episodes (seeds {ev.first_seed}..{ev.first_seed + ev.episodes - 1}), normalised {score}"
     )
+    return 0
+
+
+def _reference(args: argparse.Namespace) -> int:
+    from pldt_bench.zoo.reference import measure, write_reference
+
+    ref = measure(args.env, args.expert, episodes=args.episodes)
+    print(
+        f"{ref.env}: uniform random {ref.ref_min:.1f} ± {ref.random_std:.1f}, {ref.expert} "
+        f"{ref.ref_max:.1f} ± {ref.expert_std:.1f} over {ref.episodes} episodes"
+    )
+    if args.write:
+        print(f"wrote the references of [env.{ref.env}] into {write_reference(ref)}")
+    else:
+        print(f"[env.{ref.env}] lines (--write puts them in the catalogue):")
+        print("\n".join(ref.toml_lines()))
     return 0
 
 
