@@ -255,3 +255,66 @@ def test_kill_9_mid_suite_loses_and_duplicates_nothing(tmp_path: Path) -> None:
               progress=False)  # fmt: skip
     got = list(ResultsStore(tmp_path / "results").iter_evals("killme"))
     assert content(got) == content(list(ResultsStore(tmp_path / "ref").iter_evals("killme")))
+
+
+def _pool_workers(pid: int) -> list[int]:
+    """The driver's process-pool workers (its spawn children, not the resource tracker)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        for child in (task / "children").read_text().split():
+            try:
+                cmd = Path(f"/proc/{child}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"spawn_main" in cmd:
+                out.append(int(child))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads /proc (Linux)")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_a_stopped_driver_takes_its_workers_with_it(tmp_path: Path, sig: int) -> None:
+    """SIGTERM stops the driver like Ctrl-C, workers included; after a SIGKILL of the driver
+    alone the workers notice and exit. Either way nothing trains on unseen, so a rerun never
+    trains a run twice, and what was stored stays."""
+    suite = tiny_suite(tmp_path / "s", name="stopme", steps=4000, every=20)
+    cmd = [sys.executable, "-m", "pldt_bench.cli", "run", str(suite), "--workers", "2",
+           "--results", str(tmp_path / "results"), "--runs-dir", str(tmp_path / "runs"),
+           "--no-progress"]  # fmt: skip
+    env = {**os.environ, "PLDT_BENCH_HOME": str(tmp_path / "home")}
+    proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    workers: list[int] = []
+    try:
+        deadline = time.time() + 120
+        while _count(tmp_path / "results")[0] < 2 or len(_pool_workers(proc.pid)) < 2:
+            assert proc.poll() is None, "the suite ended before it could be stopped"
+            assert time.time() < deadline, "no results within 120 s"
+            time.sleep(0.05)
+        workers = _pool_workers(proc.pid)
+        os.kill(proc.pid, sig)
+        proc.wait(timeout=30)
+        deadline = time.time() + 15
+        while any(_alive(w) for w in workers) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not [w for w in workers if _alive(w)], "a worker outlived its driver"
+        stored = _count(tmp_path / "results")
+        time.sleep(1.0)
+        assert _count(tmp_path / "results") == stored  # nobody trains on
+        assert stored[0] == stored[1] >= 2
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        for w in workers:  # orphans of a failed check must not run on
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)

@@ -35,6 +35,7 @@ _EVENTS: Any = None  # the worker process's event queue (set by _init_worker)
 def _init_worker(queue: Any, threads: int | None) -> None:
     global _EVENTS
     _EVENTS = queue
+    _exit_with_parent()
     if threads:
         import torch
 
@@ -43,6 +44,23 @@ def _init_worker(queue: Any, threads: int | None) -> None:
             torch.set_num_interop_threads(1)
         except RuntimeError:  # already set in this process
             pass
+
+
+def _exit_with_parent(poll_s: float = 0.5) -> None:
+    """A worker ends when the driver that started it is gone (killed, even with SIGKILL): an
+    orphan would go on training its run, and a rerun of the suite would then train the same run
+    twice. Its run resumes from the last checkpoint like any interrupted run."""
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _pool_run(spec: RunSpec, results_root: str, runs_root: str) -> dict[str, Any]:
@@ -102,9 +120,12 @@ def run_local(
                                    "written": 0, "records": [],
                                    "error": f"worker process died ({exc}); run the suite again to resume"}  # fmt: skip
                     on_outcome(outcome)
-        except BaseException:
+        except BaseException:  # Ctrl-C or SIGTERM: stop the workers too, do not wait for runs
             for f in pending:
                 f.cancel()
+            workers_now = getattr(pool, "_processes", None) or {}  # pid -> Process (CPython)
+            for proc in list(workers_now.values()):
+                proc.terminate()
             raise
         finally:
             _drain(queue, on_event)

@@ -128,6 +128,17 @@ def _suite(args: argparse.Namespace) -> Any:
     return suite
 
 
+def _sigterm_interrupts() -> None:
+    """SIGTERM (``kill``, a scheduler's stop) ends a suite like Ctrl-C: the workers are stopped
+    with the driver, what they stored stays, and the same command resumes."""
+    import signal
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
+
+
 def _run(args: argparse.Namespace) -> int:
     from pldt_bench.runner.driver import default_results_root, default_runs_root, run_suite
     from pldt_bench.runner.suite import list_suites, load_suite
@@ -153,6 +164,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.dry_run:
         return _dry_run(suite, results, runs_dir, args.workers)
     print(f"suite {suite.name}: results in {results / suite.name}", file=sys.stderr)
+    _sigterm_interrupts()
     out = run_suite(
         suite, backend=args.backend, workers=args.workers, address=args.address,
         results_root=results, runs_root=runs_dir, progress=not args.no_progress,
