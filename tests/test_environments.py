@@ -415,3 +415,17 @@ def test_package_import_registered_the_tasks():
     env = make_task_env("hopper-medium-delayed")
     assert isinstance(env, DelayedReward) and isinstance(env.env, TimeLimit)
     env.close()
+
+
+def test_the_known_mujoco_deprecation_warning_is_kept_off_stderr(capfd) -> None:
+    import mujoco
+
+    from pldt_bench.environments.registration import make_task_env
+
+    env = make_task_env("halfcheetah-medium")  # half_cheetah.xml uses `settotalmass`
+    env.reset(seed=0)
+    env.close()
+    mujoco.get_mju_user_warning()("some other MuJoCo warning")
+    err = capfd.readouterr().err
+    assert "settotalmass" not in err
+    assert "WARNING: some other MuJoCo warning" in err  # every other warning still shows

@@ -26,6 +26,7 @@ ever releasing its reward.
 from __future__ import annotations
 
 import importlib
+import sys
 from typing import Any
 
 import gymnasium as gym
@@ -64,6 +65,31 @@ def register_all() -> None:
         # No max_episode_steps here: make_task_env puts the TimeLimit where it belongs (see the
         # module docstring), and that TimeLimit still reports it as env.spec.max_episode_steps.
         _register(spec.gym_id, _TASK_ENTRY, kwargs={"task": spec.id})
+
+
+# MuJoCo warnings known to be harmless here, kept off stderr. MuJoCo 4 deprecates the
+# `settotalmass` compiler attribute that Gymnasium's half_cheetah.xml (HalfCheetah-v5 and our
+# Cheetah-dir) uses; the model still compiles to the same masses, and the warning was printed on
+# every environment creation (dozens of lines per suite run).
+KNOWN_MUJOCO_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
+
+
+def quiet_known_mujoco_warnings() -> None:
+    """Install a MuJoCo warning handler that drops :data:`KNOWN_MUJOCO_WARNINGS` and prints
+    every other warning as MuJoCo does (``WARNING: <text>`` on stderr). Leaves a handler the
+    user installed alone; does nothing without MuJoCo. Idempotent."""
+    try:
+        import mujoco
+    except ImportError:
+        return
+    if mujoco.get_mju_user_warning() is not None:
+        return
+
+    def warn(message: str) -> None:
+        if not any(known in message for known in KNOWN_MUJOCO_WARNINGS):
+            sys.stderr.write(f"WARNING: {message}\n")
+
+    mujoco.set_mju_user_warning(warn)
 
 
 def _ensure_env_registered(env_id: str) -> None:
@@ -113,6 +139,7 @@ def make_task_env(task: TaskSpec | str, **overrides: Any) -> gym.Env:
         )
 
     _ensure_env_registered(spec.env_id)
+    quiet_known_mujoco_warnings()
     kwargs = {**spec.env_kwargs, **overrides}
     env = gym.make(spec.env_id, max_episode_steps=-1, **kwargs)
     try:

@@ -155,6 +155,9 @@ def make_env(
     import gymnasium as gym
 
     import pldt_bench  # noqa: F401 - registers pldt_bench/* environments (Cheetah-dir)
+    from pldt_bench.environments.registration import quiet_known_mujoco_warnings
+
+    quiet_known_mujoco_warnings()
 
     kwargs = dict(env_kwargs or {})
     if env_id.startswith("ALE/"):
