@@ -198,9 +198,22 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
         f"hopper-medium {read_metadata('hopper-medium')['evaluation']['normalised_score']:.1f}; "
         f"hopper-td3-320k {hopper_expert:.1f} |" in text
     )
-    out = tmp_path / "leaderboard.md"
-    assert main(["leaderboard", "--results", str(st.root), "--out", str(out), "--reps", "200"]) == 0
+    out = tmp_path / "board" / "leaderboard.md"
+    out.parent.mkdir()
+    args = ["leaderboard", "--results", str(st.root), "--out", str(out), "--reps", "200"]
+    assert main([*args, "--no-plots"]) == 0
     assert out.read_text() == text  # rebuilt from the store alone: the same file
+    assert main(args) == 0  # with its figures, drawn beside it and linked
+    figures = sorted(p.name for p in (out.parent / "docs" / "leaderboard").glob("*.png"))
+    assert figures == [f"cpu-leaderboard-{n}.png"
+                       for n in ("aggregates", "learning_curves", "performance_profile")]  # fmt: skip
+    board = out.read_text()
+    assert board.startswith(text.split("### Notes")[0])
+    for name in figures:
+        assert (
+            f"](docs/leaderboard/{name})" in board
+            and (out.parent / "docs/leaderboard" / name).stat().st_size > 1000
+        )
 
 
 def _fill_labels(store: ResultsStore, suite_path: Path, final: dict) -> None:

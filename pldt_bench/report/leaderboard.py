@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pldt_bench.report import budget_table, render_markdown
 from pldt_bench.report.summary import SuiteResults, aggregates, collect, verdict
@@ -111,10 +111,20 @@ def environment_lines(res: SuiteResults) -> list[str]:
     return out
 
 
+PLOTS = (
+    ("learning_curves", "Learning curves (mean ± std over seeds, per task)"),
+    ("aggregates", "Aggregate normalised score over all tasks and seeds: IQM and mean, 95 % CIs"),
+    ("performance_profile", "Performance profiles: fraction of runs above each score"),
+)
+"""The main board's figures: file stem under the plots folder, and the caption."""
+
+
 def render_leaderboard(
-    store: ResultsStore, *, reps: int = 2000, results_label: str = "results/"
-) -> str:
-    """The whole leaderboard.md text."""
+    store: ResultsStore, *, reps: int = 2000, results_label: str = "results/",
+    plots_dir: Path | None = None, plots_link: str = "",
+) -> str:  # fmt: skip
+    """The whole leaderboard.md text. With ``plots_dir``, the main board's figures are drawn
+    there as PNG and linked as ``plots_link`` + file name."""
     suites = [s for s in store.suites() if s in list_suites()]
     others = [s for s in store.suites() if s not in list_suites()]
     ordered = ([MAIN] if MAIN in suites else []) + [s for s in suites if s != MAIN]
@@ -148,6 +158,8 @@ def render_leaderboard(
             # The per-suite report without its title and budget (given above).
             body = body.split("### Final evaluation", 1)[-1]
             lines += ["### Final evaluation" + body.rstrip(), ""]
+            if plots_dir is not None:
+                lines += _figures(res, agg, plots_dir, plots_link)
         else:
             lines += [render_markdown(res, agg, heading=2).rstrip(), ""]
         if i < len(ordered) - 1:
@@ -158,6 +170,23 @@ def render_leaderboard(
             "",
         ]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _figures(res: SuiteResults, agg: Any, folder: Path, link: str) -> list[str]:
+    from pldt_bench.report.plots import aggregate_plot, learning_curves, profile_plot
+
+    draw = {
+        "learning_curves": lambda p: learning_curves(res, p),
+        "aggregates": lambda p: aggregate_plot(agg, p),
+        "performance_profile": lambda p: profile_plot(res, agg, p),
+    }
+    folder.mkdir(parents=True, exist_ok=True)
+    lines = ["### Figures", ""]
+    for stem, caption in PLOTS:
+        path = draw[stem](folder / f"{MAIN}-{stem}.png")
+        if path is not None:
+            lines += [f"{caption}:", "", f"![{caption}]({link}{path.name})", ""]
+    return lines if len(lines) > 2 else []
 
 
 def _pldt_vs_dt(res: SuiteResults, agg: object) -> str | None:
@@ -178,13 +207,23 @@ def _pldt_vs_dt(res: SuiteResults, agg: object) -> str | None:
 
 
 def write_leaderboard(
-    store: ResultsStore, path: str | Path, *, reps: int = 2000, results_label: str = "results/"
-) -> Path:
+    store: ResultsStore, path: str | Path, *, reps: int = 2000, results_label: str = "results/",
+    plots: bool = True,
+) -> Path:  # fmt: skip
+    """Write leaderboard.md; with ``plots``, its figures go to ``docs/leaderboard/`` beside it."""
     from pldt_bench.io import atomic_write_text
 
-    return atomic_write_text(
-        path, render_leaderboard(store, reps=reps, results_label=results_label)
-    )
+    path = Path(path)
+    folder = path.parent / PLOTS_DIR if plots else None
+    text = render_leaderboard(
+        store, reps=reps, results_label=results_label, plots_dir=folder,
+        plots_link=f"{PLOTS_DIR}/",
+    )  # fmt: skip
+    return atomic_write_text(path, text)
+
+
+PLOTS_DIR = "docs/leaderboard"
+"""Where ``pldt-bench leaderboard`` draws the board's figures, relative to leaderboard.md."""
 
 
 __all__: Sequence[str] = ["render_leaderboard", "write_leaderboard"]

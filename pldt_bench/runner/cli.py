@@ -99,6 +99,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--out", help="file to write (default: leaderboard.md next to the results root)"
     )
     lb.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    lb.add_argument(
+        "--no-plots", action="store_true", help="skip the figures (docs/leaderboard/*.png)"
+    )
     lb.set_defaults(func=_leaderboard)
 
     q = subparsers.add_parser(
@@ -260,7 +263,9 @@ def _leaderboard(args: argparse.Namespace) -> int:
     results = Path(args.results) if args.results else default_results_root()
     out = Path(args.out) if args.out else results.resolve().parent / "leaderboard.md"
     label = f"{results.name}/"
-    path = write_leaderboard(ResultsStore(results), out, reps=args.reps, results_label=label)
+    path = write_leaderboard(
+        ResultsStore(results), out, reps=args.reps, results_label=label, plots=not args.no_plots
+    )
     print(f"wrote {path}")
     return 0
 
