@@ -268,3 +268,26 @@ def test_score_vs_interval_and_dense_vs_delayed(tmp_path: Path) -> None:
     rep.write_text(SUITE)
     text = render_markdown(collect(load_suite(rep), st), None)
     assert "reward-release interval" not in text and "Dense vs delayed" not in text
+
+
+def test_learning_curves_legend_names_every_agent(tmp_path: Path, monkeypatch) -> None:
+    """An agent missing from the first panel still gets its legend entry."""
+    from matplotlib.figure import Figure
+
+    from pldt_bench.report.plots import learning_curves
+    from pldt_bench.report.summary import collect
+
+    path = tmp_path / "rep.toml"
+    path.write_text(SUITE)
+    st = ResultsStore(tmp_path / "results")
+    fill(st, path, {k: v for k, v in FINAL.items() if k != ("bc", "hopper-medium")})
+    legends: list[list[str]] = []
+    original = Figure.legend
+
+    def record(self, handles, labels, **kw):  # type: ignore[no-untyped-def]
+        legends.append(list(labels))
+        return original(self, handles, labels, **kw)
+
+    monkeypatch.setattr(Figure, "legend", record)
+    assert learning_curves(collect(load_suite(path), st), tmp_path / "c.png") is not None
+    assert legends == [["pldt", "dt", "bc"]]

@@ -62,8 +62,13 @@ def learning_curves(res: SuiteResults, path: Path) -> Path | None:
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(tasks) :]:
         ax.axis("off")
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), frameon=False)
+    seen: dict[str, object] = {}  # every agent drawn anywhere, not only in the first panel
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            seen.setdefault(label, handle)
+    labels = [a for a in res.agents if a in seen]
+    fig.legend([seen[a] for a in labels], labels, loc="lower center",
+               ncol=min(len(labels), 6), frameon=False)  # fmt: skip
     fig.suptitle(f"{res.suite.name}: learning curves (mean ± std over seeds)", fontsize=11)
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
     fig.savefig(path, dpi=110)
