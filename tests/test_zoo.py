@@ -333,3 +333,47 @@ def test_reference_measures_random_and_expert_and_writes_only_its_table(tmp_path
         assert write_reference(ref).read_text() == after  # idempotent: the lines are replaced
     finally:
         registry.cache_clear()
+
+
+# ---------------------------------------------------------------- fine-tuning from a parked run
+def test_init_from_a_parked_run_starts_from_its_networks(tmp_path, monkeypatch):
+    """--init-from: the new run's networks and optimiser moments are the parked run's, its
+    steps start at 0 with a refill of the inherited actor, and the provenance says so."""
+    from pldt_bench.errors import UnknownIdError
+    from pldt_bench.zoo import park as parking
+
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("PLDT_BENCH_CATALOG", str(tmp_path / "catalog"))
+    monkeypatch.setattr(parking, "REFILL_STEPS", 40)
+    source = Job(_config(total_steps=200, medium_score=1e9), zenv=TOY, log=lambda m: None)
+    source.start(resume=False)
+    source.run()
+    source.park()
+    parked_actor = {k: v.clone() for k, v in source.model.actor.state_dict().items()}
+    adam = source.model.critic.optimizer.state_dict()["state"][0]["exp_avg"].clone()
+
+    cfg = _config(run="tuned", total_steps=200, init_from="toy", medium_score=1e9)
+    job = Job(cfg, zenv=TOY, log=lambda m: None)
+    job.start(resume=False)
+    for k, v in job.model.actor.state_dict().items():
+        torch.testing.assert_close(v, parked_actor[k], rtol=0, atol=0)  # refilling learns nothing
+    torch.testing.assert_close(
+        job.model.critic.optimizer.state_dict()["state"][0]["exp_avg"], adam, rtol=0, atol=0
+    )
+    assert job.model.num_timesteps == 40 and job.model._n_updates == 0
+    assert job.model.replay_buffer.size() == 40 and job.model.learning_starts == 40
+    assert job.state["init_from"]["run"] == "toy" and job.state["init_from"]["steps"] == 200
+    state = job.run()
+    assert state["status"] == "finished"
+    assert [e["steps"] for e in state["evaluations"]] == [100, 200]
+    assert job.model._n_updates > 0  # it trained after the refill
+    hp = job.provenance().hyperparameters
+    assert hp["init_from"] == {"run": "toy", "steps": 200, "env_id": TOY_ID}
+
+    with pytest.raises(UnknownIdError, match="park it first"):
+        Job(_config(run="x", init_from="nope"), zenv=TOY, log=lambda m: None).start(resume=False)
+    with pytest.raises(BenchError, match="pass --algo TD3"):
+        Job(_config(run="y", algorithm="SAC", init_from="toy"), zenv=TOY,
+            log=lambda m: None).start(resume=False)  # fmt: skip
+    assert not (tmp_path / "home" / "zoo" / "x").exists()
+    assert not (tmp_path / "home" / "zoo" / "y").exists()

@@ -52,6 +52,11 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--run", default="", help="run folder name (default <env>-<algo>-s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument(
+        "--init-from", default="", metavar="PARKED_RUN",
+        help="start from a parked run's networks and optimisers (same spaces): fine-tune on a "
+        "related environment, e.g. --init-from halfcheetah-td3-s0 for cheetah_dir_forward",
+    )  # fmt: skip
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -284,6 +284,11 @@ class JobConfig:
     """Overrides of the algorithm defaults (CONTINUOUS_DEFAULTS / DQN_DEFAULTS)."""
     run: str = ""
     """Run folder name under $PLDT_BENCH_HOME/zoo ('' → '<env>-<algo>-s<seed>')."""
+    init_from: str = ""
+    """A parked run (``datasets/zoo-runs/<run>``) whose networks and optimiser state start this
+    run: fine-tuning on a related environment with the same spaces (HalfCheetah-v5 → Cheetah-dir
+    forward). The step count starts at 0; the replay buffer is filled with REFILL_STEPS steps of
+    the inherited actor (with its exploration noise) before the updates begin."""
 
     @property
     def run_name(self) -> str:
@@ -539,12 +544,55 @@ class Job:
                     "to continue it, or --run NAME / --seed to start another"
                 )
             self.model = self._new_model()  # first, so bad settings leave no run folder
+            inherited = self._inherit() if self.config.init_from else None
             self.dir.mkdir(parents=True, exist_ok=True)
             _write_json(cfg_path, self._config_json())
             self.state = _initial_state()
             self.state["recording"] = bool(self.config.record_replay) and self._can_record()
+            if inherited is not None:
+                self.state["init_from"] = inherited
             _write_json(state_path, self.state)
             self.log(f"started {self.config.run_name} in {self.dir}")
+            if inherited is not None:
+                self._refill_inherited()
+
+    def _inherit(self) -> dict[str, Any]:
+        """Load the networks and optimisers of the parked run ``init_from`` into the new model
+        (same algorithm and sizes; checked) and reset its counters: this run's steps start at 0."""
+        from pldt_bench.zoo import park as parking
+
+        name = self.config.init_from
+        source = parking.parked_dir(name)
+        if not (source / "checkpoint.json").exists():
+            parked = sorted(p.parent.name for p in source.parent.glob("*/checkpoint.json"))
+            raise UnknownIdError("parked zoo run", name, parked,
+                                 hint="park it first: `pldt-bench policies park RUN`")  # fmt: skip
+        theirs = _read_json(source / "config.json")
+        if theirs.get("algorithm") != self.config.algorithm:
+            raise BenchError(
+                f"--init-from {name}: that run is {theirs.get('algorithm')}, this one "
+                f"{self.config.algorithm}; pass --algo {theirs.get('algorithm')}"
+            )
+        info = parking.restore_model(self.model, source)
+        steps = int(info["counters"].get("num_timesteps", 0))
+        for counter in info["counters"]:
+            setattr(self.model, counter, 0)
+        self.model.learning_starts = parking.REFILL_STEPS  # the buffer refill comes first
+        return {"run": name, "steps": steps, "parked_at": info.get("parked_at"),
+                "env_id": (theirs.get("zoo_env") or {}).get("env_id", ""),
+                "refill_steps": parking.REFILL_STEPS}  # fmt: skip
+
+    def _refill_inherited(self) -> None:
+        from pldt_bench.zoo import park as parking
+
+        n = parking.REFILL_STEPS
+        self.log(f"initialised from {self.config.init_from} ({self.state['init_from']['steps']} "
+                 f"steps); filling the replay buffer with {n} steps of its noisy actor")  # fmt: skip
+        self._segment_start = time.time()
+        self._wall_base = 0.0
+        recording = bool(self.state.get("recording"))
+        parking.refill(self.model, n, self.recorder.step if recording else None)
+        self.checkpoint()
 
     def _unpark(self) -> None:
         """Rebuild the model from the parked checkpoint now in the run folder, refill its replay
@@ -553,6 +601,8 @@ class Job:
 
         self.model = self._new_model()
         info = parking.restore_model(self.model, self.dir)
+        if self.state.get("init_from"):  # a fine-tuning run keeps its short start (see _inherit)
+            self.model.learning_starts = int(self.state["init_from"]["refill_steps"])
         steps = int(self.model.num_timesteps)
         self.model.env.seed(self.config.seed + steps)
         self.model._last_obs = None
@@ -653,9 +703,19 @@ class Job:
             algorithm=self.config.algorithm, env_id=self.zenv.env_id,
             env_kwargs=dict(self.zenv.env_kwargs), total_steps=int(self.model.num_timesteps),
             seed=self.config.seed, wall_time_s=round(self.wall_time(), 3),
-            hyperparameters=self.config.resolved_hyperparameters(), versions=package_versions(),
+            hyperparameters=self._provenance_hyperparameters(), versions=package_versions(),
             run=self.config.run_name,
         )  # fmt: skip
+
+    def _provenance_hyperparameters(self) -> dict[str, Any]:
+        hp = self.config.resolved_hyperparameters()
+        inherited = self.state.get("init_from") if self.state else None
+        if inherited:  # where the networks started; total_steps counts this run's steps only
+            hp["init_from"] = {
+                k: inherited[k] for k in ("run", "steps", "env_id") if k in inherited
+            }
+            hp["learning_starts"] = inherited.get("refill_steps", hp.get("learning_starts"))
+        return hp
 
     def evaluate_and_snapshot(self) -> dict[str, Any]:
         """Evaluate the current actor, export it to snapshots/, log it, update medium/best."""
@@ -1040,7 +1100,7 @@ def config_from_args(args: argparse.Namespace) -> JobConfig:
         env=zenv.name, algorithm=algo, total_steps=args.steps, seed=args.seed,
         quality=args.quality, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
         checkpoint_every_s=args.checkpoint_every, record_replay=not args.no_replay,
-        hyperparameters=hp, run=args.run,
+        hyperparameters=hp, run=args.run, init_from=getattr(args, "init_from", "") or "",
     )  # fmt: skip
 
 
