@@ -1014,6 +1014,7 @@ every evaluation's snapshot under `$PLDT_BENCH_HOME/zoo/<run>/`):
     pldt-bench policies ship ~/.cache/pldt-bench/zoo/hopper-td3-s0/snapshots/SNAP.json NAME
     pldt-bench policies replay hopper-td3-s0 --out datasets/replay/hopper-medium-replay-v0.npz
     pldt-bench policies park hopper-td3-s0     # before the machine goes: commit datasets/zoo-runs/
+    pldt-bench policies train cheetah_dir_forward --init-from halfcheetah-td3-s0   # fine-tune a parked run
     pldt-bench policies reference cheetah_dir_forward --expert NAME --write   # REF_MIN/MAX where none is published
 
 A run's local checkpoint never leaves its machine (SB3 zip + replay-buffer pickle). `policies
