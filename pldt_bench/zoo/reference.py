@@ -142,9 +142,7 @@ def write_reference(ref: Reference) -> Path:
     else:
         raise DataError(f"no [env.{ref.env}] table in {catalog_dir('envs')}/*.toml")
     start = starts[0] + 1
-    end = next(
-        (i for i in range(start, len(lines)) if lines[i].lstrip().startswith("[")), len(lines)
-    )
+    end = next((i for i in range(start, len(lines)) if lines[i].startswith("[")), len(lines))
     ref_line = re.compile(rf"^\s*({'|'.join(REF_KEYS)})\s*=")
     old = [i for i in range(start, end) if ref_line.match(lines[i])]
     at = old[0] if old else end
