@@ -377,3 +377,52 @@ def test_init_from_a_parked_run_starts_from_its_networks(tmp_path, monkeypatch):
             log=lambda m: None).start(resume=False)  # fmt: skip
     assert not (tmp_path / "home" / "zoo" / "x").exists()
     assert not (tmp_path / "home" / "zoo" / "y").exists()
+
+
+def test_an_init_from_run_resumes_parks_and_survives_an_interrupted_refill(tmp_path, monkeypatch):
+    """A fine-tuning run resumes (locally and unparked) without repeating --init-from; a run
+    stopped during its refill inherits again instead of restarting from scratch; a refused
+    unpark leaves no local folder behind."""
+    import shutil
+
+    from pldt_bench.zoo import park as parking
+
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("PLDT_BENCH_CATALOG", str(tmp_path / "catalog"))
+    monkeypatch.setattr(parking, "REFILL_STEPS", 40)
+    source = Job(_config(total_steps=200, medium_score=1e9), zenv=TOY, log=lambda m: None)
+    source.start(resume=False)
+    source.run()
+    source.park()
+
+    # stopped during the refill: the resume inherits again
+    real_refill = parking.refill
+
+    def stop(*a, **kw):  # type: ignore[no-untyped-def]
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(parking, "refill", stop)
+    tuned = _config(run="tuned", total_steps=200, init_from="toy", medium_score=1e9)
+    with pytest.raises(KeyboardInterrupt):
+        Job(tuned, zenv=TOY, log=lambda m: None).start(resume=False)
+    monkeypatch.setattr(parking, "refill", real_refill)
+    again = Job(_config(run="tuned", total_steps=200, medium_score=1e9), zenv=TOY,
+                log=lambda m: None)  # fmt: skip
+    again.start(resume=True)  # without --init-from: taken from the run's config
+    assert again.state["init_from"]["run"] == "toy" and again.model.learning_starts == 40
+    assert again.model.num_timesteps == 40 and again.model._n_updates == 0
+    again.run()
+    again.park()
+
+    # a new machine: unparked without --init-from, it continues where it was parked
+    shutil.rmtree(tmp_path / "home")
+    wrong = _config(run="tuned", total_steps=300, medium_score=1e9, seed=4)
+    with pytest.raises(BenchError, match="different settings"):
+        Job(wrong, zenv=TOY, log=lambda m: None).start(resume=True)
+    assert not (tmp_path / "home" / "zoo" / "tuned").exists()  # nothing half-unparked
+    back = Job(_config(run="tuned", total_steps=300, medium_score=1e9), zenv=TOY,
+               log=lambda m: None)  # fmt: skip
+    back.start(resume=True)
+    assert back.model.num_timesteps == 240 and back.model.learning_starts == 40
+    assert back.config.init_from == "toy" and back.state["init_from"]["steps"] == 200
+    assert back.run()["steps"] == 300

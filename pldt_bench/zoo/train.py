@@ -492,23 +492,28 @@ class Job:
         cfg_path, state_path = self.dir / "config.json", self.dir / "state.json"
         parked = parking.parked_dir(self.config.run_name)
         unpark = resume and not state_path.exists() and (parked / "state.json").exists()
-        if unpark:
-            parking.copy_parked(parked, self.dir)
-            self.log(f"unparked {self.config.run_name} from {parked}")
         if resume:
-            if not state_path.exists():
+            if not state_path.exists() and not unpark:
                 raise DataError(
                     f"no run to resume at {self.dir} (and none parked at {parked}); start it "
                     "without --resume first"
                 )
-            old = _read_json(cfg_path)
+            # Checked before anything is copied: a refused unpark leaves no local folder.
+            old_path = cfg_path if state_path.exists() else parked / "config.json"
+            old = _read_json(old_path)
+            if not self.config.init_from and old.get("init_from"):
+                # Where the networks came from is the run's history, not a setting to repeat.
+                self.config = dataclasses.replace(self.config, init_from=old["init_from"])
             mine = self._config_json()
             diff = sorted(k for k in mine if k not in _MUTABLE and k in old and old[k] != mine[k])
             if diff:
                 raise BenchError(
-                    f"--resume with different settings ({', '.join(diff)}) than {cfg_path}; "
+                    f"--resume with different settings ({', '.join(diff)}) than {old_path}; "
                     "use the original arguments or another --run name"
                 )
+            if unpark:
+                parking.copy_parked(parked, self.dir)
+                self.log(f"unparked {self.config.run_name} from {parked}")
             self.state = _read_json(state_path)
             if old.get("total_steps") != self.config.total_steps:
                 self.log(
@@ -530,8 +535,13 @@ class Job:
                 shutil.rmtree(self.dir / "snapshots", ignore_errors=True)
                 shutil.rmtree(self.dir / "replay", ignore_errors=True)
                 self.model = self._new_model()
+                inherited = self._inherit() if self.config.init_from else None
                 self.state = _initial_state()
                 self.state["recording"] = bool(self.config.record_replay) and self._can_record()
+                if inherited is not None:  # stopped during its refill: inherit again
+                    self.state["init_from"] = inherited
+                    _write_json(state_path, self.state)
+                    self._refill_inherited()
             else:
                 self.model = self._load_model(ckpt)
                 if self.state.get("recording", False):
@@ -573,7 +583,16 @@ class Job:
                 f"--init-from {name}: that run is {theirs.get('algorithm')}, this one "
                 f"{self.config.algorithm}; pass --algo {theirs.get('algorithm')}"
             )
-        info = parking.restore_model(self.model, source)
+        try:
+            info = parking.restore_model(self.model, source)
+        except DataError as exc:
+            if "do not fit" not in str(exc):
+                raise  # a damaged parked copy: its own message names the fix
+            raise DataError(
+                f"--init-from {name}: its networks do not fit this run ({str(exc).split(' (')[0]});"
+                f" use a source with the same observation/action spaces and the --hp sizes of "
+                f"{source / 'config.json'}"
+            ) from None
         steps = int(info["counters"].get("num_timesteps", 0))
         for counter in info["counters"]:
             setattr(self.model, counter, 0)
