@@ -291,3 +291,17 @@ def test_learning_curves_legend_names_every_agent(tmp_path: Path, monkeypatch) -
     monkeypatch.setattr(Figure, "legend", record)
     assert learning_curves(collect(load_suite(path), st), tmp_path / "c.png") is not None
     assert legends == [["pldt", "dt", "bc"]]
+
+
+def test_data_table_says_when_a_behaviour_policy_has_no_score(monkeypatch) -> None:
+    from pldt_bench.data import policy as policy_mod
+    from pldt_bench.data.cards import dataset_registry
+    from pldt_bench.report import leaderboard
+
+    real = policy_mod.read_metadata
+    unscored = {"hopper-medium": {"evaluation": None},
+                "hopper-td3-320k": {"evaluation": {"normalised_score": None}}}  # fmt: skip
+    monkeypatch.setattr(policy_mod, "read_metadata",
+                        lambda name: unscored.get(str(name)) or real(name))  # fmt: skip
+    got = leaderboard._behaviour(dataset_registry(), "hopper-medium-expert-v0")
+    assert got == ["hopper-medium (no measured score)", "hopper-td3-320k (no measured score)"]

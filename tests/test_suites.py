@@ -136,6 +136,16 @@ def test_a_field_added_with_omit_at_default_keeps_stored_hashes() -> None:
     assert h(Unmarked()) != h(Old())  # unmarked: every stored result reads as another config
     assert hashed_config(New(lr=2.0)) == {"lr": 2.0}
 
+    @dataclasses.dataclass
+    class Sub:
+        k: int = 1
+
+    @dataclasses.dataclass
+    class Nested(Old):
+        sub: Sub = dataclasses.field(default_factory=Sub, metadata={"hash": HASH_OMIT_AT_DEFAULT})
+
+    assert h(Nested()) == h(Old()) and h(Nested(sub=Sub(2))) != h(Old())
+
 
 @pytest.mark.parametrize(
     ("text", "match"),

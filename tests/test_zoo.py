@@ -331,6 +331,14 @@ def test_reference_measures_random_and_expert_and_writes_only_its_table(tmp_path
         assert (reference.min, reference.max) == (round(ref.ref_min, 6), round(ref.ref_max, 6))
         assert "placeholder" in str(get_task("cheetah-dir-backward-expert").reference.status)
         assert write_reference(ref).read_text() == after  # idempotent: the lines are replaced
+        # a layout the line rewrite cannot handle is refused, naming the real file, unchanged
+        odd = after.replace("[env.cheetah_dir_backward]", "  [env.cheetah_dir_backward]")
+        path.write_text(odd)
+        with pytest.raises(
+            DataError, match=r"could not rewrite \[env.cheetah_dir_forward\] in .*cheetah_dir.toml"
+        ):
+            write_reference(ref)
+        assert path.read_text() == odd
     finally:
         registry.cache_clear()
 

@@ -76,8 +76,9 @@ KNOWN_MUJOCO_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
 
 def quiet_known_mujoco_warnings() -> None:
     """Install a MuJoCo warning handler that drops :data:`KNOWN_MUJOCO_WARNINGS` and prints
-    every other warning as MuJoCo does (``WARNING: <text>`` on stderr). Leaves a handler the
-    user installed alone; does nothing without MuJoCo. Idempotent."""
+    every other warning to stderr as MuJoCo does (``WARNING: <text>``) — but, unlike MuJoCo's
+    default handler, does not also append it to ``MUJOCO_LOG.TXT`` in the working directory.
+    Leaves a handler the user installed alone; does nothing without MuJoCo. Idempotent."""
     try:
         import mujoco
     except ImportError:

@@ -76,11 +76,11 @@ def _behaviour(cards: DatasetRegistry, dataset_id: str) -> list[str]:
         out += [b for b in _behaviour(cards, comp) if b not in out]
     for name in card.policies:
         try:
-            score = read_metadata(name)["evaluation"]["normalised_score"]
-        except (BenchError, KeyError):  # not shipped (yet) or never evaluated: say so
-            out.append(f"{name} (no measured score)")
-            continue
-        out.append(f"{name} {score:.1f}")
+            evaluation = read_metadata(name).get("evaluation") or {}
+        except BenchError:  # not shipped (yet)
+            evaluation = {}
+        score = evaluation.get("normalised_score")  # None where the task has no references
+        out.append(f"{name} (no measured score)" if score is None else f"{name} {score:.1f}")
     return out
 
 

@@ -32,10 +32,10 @@ BACKENDS = ("local", "ray")
 _EVENTS: Any = None  # the worker process's event queue (set by _init_worker)
 
 
-def _init_worker(queue: Any, threads: int | None) -> None:
+def _init_worker(queue: Any, threads: int | None, driver: int) -> None:
     global _EVENTS
     _EVENTS = queue
-    _exit_with_parent()
+    _exit_with_parent(driver)
     if threads:
         import torch
 
@@ -46,17 +46,16 @@ def _init_worker(queue: Any, threads: int | None) -> None:
             pass
 
 
-def _exit_with_parent(poll_s: float = 0.5) -> None:
-    """A worker ends when the driver that started it is gone (killed, even with SIGKILL): an
-    orphan would go on training its run, and a rerun of the suite would then train the same run
-    twice. Its run resumes from the last checkpoint like any interrupted run."""
+def _exit_with_parent(driver: int, poll_s: float = 0.5) -> None:
+    """A worker ends when the driver that started it (pid ``driver``, passed in rather than read
+    here, so a driver that died before this ran is noticed too) is gone, even after a SIGKILL:
+    an orphan would go on training its run, and a rerun of the suite would then train the same
+    run twice. Its run resumes from the last checkpoint like any interrupted run."""
     import threading
     import time
 
-    parent = os.getppid()
-
     def watch() -> None:
-        while os.getppid() == parent:
+        while os.getppid() == driver:
             time.sleep(poll_s)
         os._exit(1)
 
@@ -103,7 +102,10 @@ def run_local(
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     with ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(queue, threads)
+        max_workers=workers,
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(queue, threads, os.getpid()),
     ) as pool:
         futures = {pool.submit(_pool_run, s, results_root, runs_root): s for s in specs}
         pending = set(futures)
@@ -121,11 +123,17 @@ def run_local(
                                    "error": f"worker process died ({exc}); run the suite again to resume"}  # fmt: skip
                     on_outcome(outcome)
         except BaseException:  # Ctrl-C or SIGTERM: stop the workers too, do not wait for runs
-            for f in pending:
-                f.cancel()
-            workers_now = getattr(pool, "_processes", None) or {}  # pid -> Process (CPython)
-            for proc in list(workers_now.values()):
-                proc.terminate()
+            import signal
+
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+            try:  # a second Ctrl-C must not cut the clean-up short
+                for f in pending:
+                    f.cancel()
+                workers_now = getattr(pool, "_processes", None) or {}  # pid -> Process (CPython)
+                for proc in list(workers_now.values()):
+                    proc.terminate()
+            finally:
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
             raise
         finally:
             _drain(queue, on_event)

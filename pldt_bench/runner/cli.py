@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import shutil
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -131,15 +133,26 @@ def _suite(args: argparse.Namespace) -> Any:
     return suite
 
 
-def _sigterm_interrupts() -> None:
+@contextmanager
+def _sigterm_interrupts() -> Iterator[None]:
     """SIGTERM (``kill``, a scheduler's stop) ends a suite like Ctrl-C: the workers are stopped
-    with the driver, what they stored stays, and the same command resumes."""
+    with the driver, what they stored stays, and the same command resumes. The previous handler
+    is put back afterwards; off the main thread (an embedding app) nothing changes."""
     import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
 
     def interrupt(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, interrupt)
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -167,12 +180,12 @@ def _run(args: argparse.Namespace) -> int:
     if args.dry_run:
         return _dry_run(suite, results, runs_dir, args.workers)
     print(f"suite {suite.name}: results in {results / suite.name}", file=sys.stderr)
-    _sigterm_interrupts()
-    out = run_suite(
-        suite, backend=args.backend, workers=args.workers, address=args.address,
-        results_root=results, runs_root=runs_dir, progress=not args.no_progress,
-        threads=args.threads,
-    )  # fmt: skip
+    with _sigterm_interrupts():
+        out = run_suite(
+            suite, backend=args.backend, workers=args.workers, address=args.address,
+            results_root=results, runs_root=runs_dir, progress=not args.no_progress,
+            threads=args.threads,
+        )  # fmt: skip
     print(
         f"suite {suite.name}: {out.already_complete + len(out.done)}/{out.total} runs complete "
         f"({out.already_complete} before, {len(out.done)} now), {len(out.failed)} failed; "

@@ -287,7 +287,9 @@ def hashed_config(config: Any) -> dict[str, Any]:
             raise TypeError(
                 f"{type(config).__name__}.{f.name}: {HASH_OMIT_AT_DEFAULT} needs a default"
             )
-        if out[f.name] == default:
+        if (
+            getattr(config, f.name) == default
+        ):  # the value itself: asdict turns dataclasses into dicts
             del out[f.name]
     return out
 

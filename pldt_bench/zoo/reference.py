@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomllib
 
 from pldt_bench.errors import BenchError, DataError
 
@@ -118,7 +119,7 @@ def measure(env: str, expert: str | Path, *, episodes: int = DEFAULT_EPISODES) -
     if not high.return_mean > low.return_mean:
         raise DataError(
             f"{policy.name or expert}: mean return {high.return_mean:.1f} is not above uniform "
-            f"random's {low.return_mean:.1f} on {zenv.name}; it cannot be the expert reference"
+            f"random's {low.return_mean:.1f} on {zenv.name}; pass a trained policy with --expert"
         )
     return Reference(
         env=zenv.name, ref_min=low.return_mean, ref_max=high.return_mean,
@@ -140,7 +141,10 @@ def write_reference(ref: Reference) -> Path:
         if starts:
             break
     else:
-        raise DataError(f"no [env.{ref.env}] table in {catalog_dir('envs')}/*.toml")
+        raise DataError(
+            f"no [env.{ref.env}] table in {catalog_dir('envs')}/*.toml; add it to the family's "
+            "file (`pldt-bench tasks` lists the envs)"
+        )
     start = starts[0] + 1
     end = next((i for i in range(start, len(lines)) if lines[i].startswith("[")), len(lines))
     ref_line = re.compile(rf"^\s*({'|'.join(REF_KEYS)})\s*=")
@@ -150,6 +154,11 @@ def write_reference(ref: Reference) -> Path:
         at -= 1  # a table with no ref lines: append them before its trailing blank lines
     kept = [line for i, line in enumerate(lines) if i not in set(old)]  # `at` stays valid
     text = "".join(kept[:at] + [line + "\n" for line in ref.toml_lines()] + kept[at:])
+    if not _only_refs_changed(path.read_text(), text, ref):
+        raise DataError(
+            f"could not rewrite [env.{ref.env}] in {path} line by line (an unusual layout); "
+            f"put these lines in that table by hand: {'; '.join(ref.toml_lines())}"
+        )
     with tempfile.TemporaryDirectory() as tmp:  # the file must still load as a catalogue
         check = Path(tmp) / path.name
         check.write_text(text)
@@ -157,6 +166,25 @@ def write_reference(ref: Reference) -> Path:
     atomic_write_text(path, text)
     registry.cache_clear()
     return path
+
+
+def _only_refs_changed(before: str, after: str, ref: Reference) -> bool:
+    """True when `after` parses and differs from `before` only in [env.<env>]'s ref_* keys,
+    which hold the measured values."""
+    try:
+        old, new = tomllib.loads(before), tomllib.loads(after)
+    except tomllib.TOMLDecodeError:
+        return False
+    old_env = dict(old.get("env", {}).get(ref.env, {}))
+    new_env = dict(new.get("env", {}).get(ref.env, {}))
+    for key in REF_KEYS:
+        old_env.pop(key, None)
+    expected = {"ref_min": round(ref.ref_min, 6), "ref_max": round(ref.ref_max, 6),
+                "ref_status": "measured", "ref_source": ref.source}  # fmt: skip
+    got = {key: new_env.pop(key, None) for key in REF_KEYS}
+    old["env"] = {k: v for k, v in old.get("env", {}).items() if k != ref.env}
+    new["env"] = {k: v for k, v in new.get("env", {}).items() if k != ref.env}
+    return got == expected and old_env == new_env and old == new
 
 
 def _toml_string(s: str) -> str:
