@@ -300,7 +300,7 @@ def test_reference_measures_random_and_expert_and_writes_only_its_table(tmp_path
     from pldt_bench.cli import main
     from pldt_bench.errors import DataError
     from pldt_bench.paths import catalog_dir
-    from pldt_bench.zoo.reference import measure, write_reference
+    from pldt_bench.zoo.reference import Reference, average, measure, write_reference
 
     still = _still_cheetah(tmp_path, {"direction": 1.0})
     ref = measure("cheetah_dir_forward", still, episodes=3)
@@ -331,6 +331,19 @@ def test_reference_measures_random_and_expert_and_writes_only_its_table(tmp_path
         assert (reference.min, reference.max) == (round(ref.ref_min, 6), round(ref.ref_max, 6))
         assert "placeholder" in str(get_task("cheetah-dir-backward-expert").reference.status)
         assert write_reference(ref).read_text() == after  # idempotent: the lines are replaced
+        # the multi-direction env: the mean of the two directions' measured references
+        with pytest.raises(DataError, match="cheetah_dir_backward has no measured references"):
+            average("cheetah_dir_multi", ["cheetah_dir_forward", "cheetah_dir_backward"])
+        back = Reference("cheetah_dir_backward", -12.0, 900.0, 30.0, 20.0, "b", 100)
+        write_reference(back)
+        assert main(["policies", "reference", "cheetah_dir_multi", "--average-of",
+                     "cheetah_dir_forward", "cheetah_dir_backward", "--write"]) == 0  # fmt: skip
+        multi = get_task("cheetah-dir-expert").reference
+        assert multi.ready and multi.min == pytest.approx(
+            (ref.ref_min + back.ref_min) / 2, abs=1e-6
+        )
+        assert multi.max == pytest.approx((ref.ref_max + back.ref_max) / 2, abs=1e-6)
+        after = path.read_text()
         # a layout the line rewrite cannot handle is refused, naming the real file, unchanged
         odd = after.replace("[env.cheetah_dir_backward]", "  [env.cheetah_dir_backward]")
         path.write_text(odd)

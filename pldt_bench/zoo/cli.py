@@ -124,7 +124,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "cheetah-dir-forward-expert --write",
     )
     rf.add_argument("env", help="catalogue env name, e.g. cheetah_dir_forward")
-    rf.add_argument("--expert", required=True, help="shipped policy name or path to its .json")
+    how = rf.add_mutually_exclusive_group(required=True)
+    how.add_argument("--expert", help="shipped policy name or path to its .json")
+    how.add_argument(
+        "--average-of", nargs="+", metavar="ENV",
+        help="a multi-direction env: the mean of these envs' measured references, e.g. "
+        "cheetah_dir_forward cheetah_dir_backward",
+    )  # fmt: skip
     rf.add_argument("--episodes", type=int, default=100, help="episodes seeded 0..N-1 (100)")
     rf.add_argument("--write", action="store_true", help="write the ref_* lines into envs/*.toml")
     rf.set_defaults(func=_reference)
@@ -211,13 +217,17 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _reference(args: argparse.Namespace) -> int:
-    from pldt_bench.zoo.reference import measure, write_reference
+    from pldt_bench.zoo.reference import average, measure, write_reference
 
-    ref = measure(args.env, args.expert, episodes=args.episodes)
-    print(
-        f"{ref.env}: uniform random {ref.ref_min:.1f} ± {ref.random_std:.1f}, {ref.expert} "
-        f"{ref.ref_max:.1f} ± {ref.expert_std:.1f} over {ref.episodes} episodes"
-    )
+    if args.average_of:
+        ref = average(args.env, args.average_of)
+        print(f"{ref.env}: REF_MIN {ref.ref_min:.1f}, REF_MAX {ref.ref_max:.1f} ({ref.source})")
+    else:
+        ref = measure(args.env, args.expert, episodes=args.episodes)
+        print(
+            f"{ref.env}: uniform random {ref.ref_min:.1f} ± {ref.random_std:.1f}, {ref.expert} "
+            f"{ref.ref_max:.1f} ± {ref.expert_std:.1f} over {ref.episodes} episodes"
+        )
     if args.write:
         print(f"wrote the references of [env.{ref.env}] into {write_reference(ref)}")
     else:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import re
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import date
 from pathlib import Path
@@ -69,9 +70,13 @@ class Reference:
     expert_std: float
     expert: str
     episodes: int
+    note: str = ""
+    """The whole ref_source text, when the pair was not measured by playing (an average)."""
 
     @property
     def source(self) -> str:
+        if self.note:
+            return self.note
         return (
             f"measured {date.today().isoformat()} by `pldt-bench policies reference {self.env} "
             f"--expert {self.expert} --episodes {self.episodes}`: REF_MIN = mean return of "
@@ -125,6 +130,35 @@ def measure(env: str, expert: str | Path, *, episodes: int = DEFAULT_EPISODES) -
         env=zenv.name, ref_min=low.return_mean, ref_max=high.return_mean,
         random_std=low.return_std, expert_std=high.return_std,
         expert=policy.name or str(expert), episodes=episodes,
+    )  # fmt: skip
+
+
+def average(env: str, parts: Sequence[str]) -> Reference:
+    """The references of a multi-direction env (``cheetah_dir_multi``): the means of its
+    single-direction envs' measured references, as the registry documents."""
+    from pldt_bench.zoo.train import zoo_env
+
+    if len(parts) < 2:
+        raise BenchError("--average-of needs at least two envs, e.g. the two directions")
+    zenvs = [zoo_env(name) for name in parts]
+    missing = [z.name for z in zenvs if z.ref_min is None or z.ref_max is None]
+    if missing:
+        raise DataError(
+            f"{', '.join(missing)} has no measured references yet; measure it first with "
+            "`pldt-bench policies reference ENV --expert POLICY --write`"
+        )
+    lows = [float(z.ref_min) for z in zenvs]  # type: ignore[arg-type]
+    highs = [float(z.ref_max) for z in zenvs]  # type: ignore[arg-type]
+    names = ", ".join(z.name for z in zenvs)
+    note = (
+        f"measured {date.today().isoformat()} by `pldt-bench policies reference {env} "
+        f"--average-of {' '.join(z.name for z in zenvs)}`: the mean of the measured references of "
+        f"{names} (REF_MIN {', '.join(f'{x:.1f}' for x in lows)}; REF_MAX "
+        f"{', '.join(f'{x:.1f}' for x in highs)}; see their ref_source)"
+    )
+    return Reference(
+        env=zoo_env(env).name, ref_min=float(np.mean(lows)), ref_max=float(np.mean(highs)),
+        random_std=float("nan"), expert_std=float("nan"), expert="", episodes=0, note=note,
     )  # fmt: skip
 
 
