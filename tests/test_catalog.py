@@ -66,7 +66,9 @@ def test_conventions_from_the_papers() -> None:
     assert get_task("breakout-mixed").rtg_targets[0] == 120.0  # seed paper Table 4
     assert get_task("pen-human").max_episode_steps == 100  # D4RL's pen horizon
     cheetah = get_task("cheetah-dir-forward-expert")
-    assert cheetah.max_episode_steps == 200 and cheetah.reference.status == "placeholder"
+    assert cheetah.max_episode_steps == 200
+    assert "uniform-random" in cheetah.reference.source  # our procedure: no published reference
+    assert cheetah.reference.status in ("placeholder", "measured")
     assert get_task("cheetah-dir-expert").directions == (1.0, -1.0)
 
 

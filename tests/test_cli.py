@@ -22,7 +22,7 @@ def test_tasks_table_lists_every_task(capsys: pytest.CaptureFixture[str]) -> Non
     assert main(["tasks"]) == 0
     out = capsys.readouterr().out
     assert "hopper-medium-expert" in out and "maze2d-large-dense" in out and "72 tasks" in out
-    assert "D4RL d4rl/infos.py" in out and "placeholder" in out
+    assert "D4RL d4rl/infos.py" in out and ("placeholder" in out or "measured" in out)
 
 
 def test_tasks_json_round_trips(capsys: pytest.CaptureFixture[str]) -> None:

@@ -139,7 +139,9 @@ def test_cheetah_dir_evaluates_both_directions() -> None:
     ]
     np.testing.assert_allclose(fwd.returns + bwd.returns, 2 * np.array(ctrl), atol=1e-6)
     np.testing.assert_array_equal(r.returns, np.concatenate([fwd.returns, bwd.returns]))
-    assert r.normalized is None and r.env_steps == 80  # references are still placeholders
+    assert r.env_steps == 80
+    ready = get_task("cheetah-dir-expert").reference.ready  # measured by the zoo, or not yet
+    assert (r.normalized is None) == (not ready)
     back = EvalResult.from_json(json.loads(json.dumps(r.to_json())))
     np.testing.assert_array_equal(back.per_direction[-1.0].returns, bwd.returns)
     assert back.to_json() == r.to_json()

@@ -34,7 +34,12 @@ def test_std_is_scaled_not_shifted() -> None:
 
 
 def test_placeholder_reference_refuses_to_score() -> None:
-    task = registry()["cheetah-dir-forward-expert"]
+    import dataclasses
+
+    task = dataclasses.replace(
+        registry()["cheetah-dir-forward-expert"],
+        reference=Reference(min=None, max=None, source="to be measured", status="placeholder"),
+    )
     with pytest.raises(BenchError, match="no reference scores yet"):
         scoring.normalized_score(100.0, task)
 

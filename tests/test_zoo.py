@@ -292,6 +292,18 @@ def _still_cheetah(tmp_path, env_kwargs: dict) -> object:
     return policy.save(tmp_path / "still")
 
 
+def _as_placeholders(path) -> None:
+    """Turn every env table's measured references in `path` back into placeholders."""
+    import re
+
+    text = re.sub(r"^ref_(min|max) = .*\n", "", path.read_text(), flags=re.M)
+    text = re.sub(r'^ref_status = "measured"$', 'ref_status = "placeholder"', text, flags=re.M)
+    text = re.sub(
+        r'^ref_source = "measured .*"$', 'ref_source = "to be measured"', text, flags=re.M
+    )
+    path.write_text(text)
+
+
 def test_reference_measures_random_and_expert_and_writes_only_its_table(tmp_path, monkeypatch):
     import difflib
     import shutil
@@ -313,6 +325,7 @@ def test_reference_measures_random_and_expert_and_writes_only_its_table(tmp_path
 
     catalog = tmp_path / "catalog"
     shutil.copytree(catalog_dir("envs"), catalog / "envs")
+    _as_placeholders(catalog / "envs" / "cheetah_dir.toml")  # as before the zoo measured them
     monkeypatch.setenv("PLDT_BENCH_CATALOG", str(catalog))
     registry.cache_clear()
     try:
