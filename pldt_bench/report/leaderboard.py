@@ -183,9 +183,12 @@ def _figures(res: SuiteResults, agg: Any, folder: Path, link: str) -> list[str]:
     folder.mkdir(parents=True, exist_ok=True)
     lines = ["### Figures", ""]
     for stem, caption in PLOTS:
-        path = draw[stem](folder / f"{MAIN}-{stem}.png")
+        target = folder / f"{MAIN}-{stem}.png"
+        path = draw[stem](target)
         if path is not None:
             lines += [f"{caption}:", "", f"![{caption}]({link}{path.name})", ""]
+        else:
+            target.unlink(missing_ok=True)  # not drawable from these results: no stale figure
     return lines if len(lines) > 2 else []
 
 

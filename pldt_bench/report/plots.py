@@ -9,7 +9,9 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -24,6 +26,16 @@ def _plt():  # type: ignore[no-untyped-def]
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save(fig: Any, path: Path) -> None:
+    """PNG into a temporary file, then renamed over `path`: a reader never sees half a figure."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _colors(agents: list[str]) -> dict[str, object]:
@@ -71,7 +83,7 @@ def learning_curves(res: SuiteResults, path: Path) -> Path | None:
                ncol=min(len(labels), 6), frameon=False)  # fmt: skip
     fig.suptitle(f"{res.suite.name}: learning curves (mean ± std over seeds)", fontsize=11)
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 
@@ -96,7 +108,7 @@ def aggregate_plot(agg: Aggregates, path: Path) -> Path | None:
         f"95 % stratified-bootstrap CIs over {len(agg.tasks)} tasks (rliable)", fontsize=10
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
 
@@ -119,6 +131,6 @@ def profile_plot(res: SuiteResults, agg: Aggregates, path: Path) -> Path | None:
     ax.grid(alpha=0.3)
     ax.legend(frameon=False, fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return path
