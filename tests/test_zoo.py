@@ -370,10 +370,9 @@ def test_reference_measures_random_and_expert_and_writes_only_its_table(tmp_path
 
 
 # ---------------------------------------------------------------- fine-tuning from a parked run
-def test_init_from_a_parked_run_starts_from_its_networks(tmp_path, monkeypatch):
-    """--init-from: the new run's networks and optimiser moments are the parked run's, its
-    steps start at 0 with a refill of the inherited actor, and the provenance says so."""
-    from pldt_bench.errors import UnknownIdError
+@pytest.fixture()
+def parked_toy(tmp_path, monkeypatch) -> Job:
+    """A 200-step toy run, parked; its home and catalogue in tmp_path; a 40-step refill."""
     from pldt_bench.zoo import park as parking
 
     monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path / "home"))
@@ -383,6 +382,15 @@ def test_init_from_a_parked_run_starts_from_its_networks(tmp_path, monkeypatch):
     source.start(resume=False)
     source.run()
     source.park()
+    return source
+
+
+def test_init_from_a_parked_run_starts_from_its_networks(tmp_path, parked_toy):
+    """--init-from: the new run's networks and optimiser moments are the parked run's, its
+    steps start at 0 with a refill of the inherited actor, and the provenance says so."""
+    from pldt_bench.errors import UnknownIdError
+
+    source = parked_toy
     parked_actor = {k: v.clone() for k, v in source.model.actor.state_dict().items()}
     adam = source.model.critic.optimizer.state_dict()["state"][0]["exp_avg"].clone()
 
@@ -413,21 +421,15 @@ def test_init_from_a_parked_run_starts_from_its_networks(tmp_path, monkeypatch):
     assert not (tmp_path / "home" / "zoo" / "y").exists()
 
 
-def test_an_init_from_run_resumes_parks_and_survives_an_interrupted_refill(tmp_path, monkeypatch):
+def test_an_init_from_run_resumes_parks_and_survives_an_interrupted_refill(
+    tmp_path, monkeypatch, parked_toy
+):
     """A fine-tuning run resumes (locally and unparked) without repeating --init-from; a run
     stopped during its refill inherits again instead of restarting from scratch; a refused
     unpark leaves no local folder behind."""
     import shutil
 
     from pldt_bench.zoo import park as parking
-
-    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path / "home"))
-    monkeypatch.setenv("PLDT_BENCH_CATALOG", str(tmp_path / "catalog"))
-    monkeypatch.setattr(parking, "REFILL_STEPS", 40)
-    source = Job(_config(total_steps=200, medium_score=1e9), zenv=TOY, log=lambda m: None)
-    source.start(resume=False)
-    source.run()
-    source.park()
 
     # stopped during the refill: the resume inherits again
     real_refill = parking.refill
