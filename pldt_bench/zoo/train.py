@@ -534,12 +534,8 @@ class Job:
                     (self.dir / stale).unlink(missing_ok=True)
                 shutil.rmtree(self.dir / "snapshots", ignore_errors=True)
                 shutil.rmtree(self.dir / "replay", ignore_errors=True)
-                self.model = self._new_model()
-                inherited = self._inherit() if self.config.init_from else None
-                self.state = _initial_state()
-                self.state["recording"] = bool(self.config.record_replay) and self._can_record()
-                if inherited is not None:  # stopped during its refill: inherit again
-                    self.state["init_from"] = inherited
+                self._fresh_model_and_state()  # stopped during an --init-from refill: again
+                if self.state.get("init_from"):
                     _write_json(state_path, self.state)
                     self._refill_inherited()
             else:
@@ -553,18 +549,22 @@ class Job:
                     f"run {self.config.run_name!r} already exists at {self.dir}; pass --resume "
                     "to continue it, or --run NAME / --seed to start another"
                 )
-            self.model = self._new_model()  # first, so bad settings leave no run folder
-            inherited = self._inherit() if self.config.init_from else None
+            self._fresh_model_and_state()  # first, so bad settings leave no run folder
             self.dir.mkdir(parents=True, exist_ok=True)
             _write_json(cfg_path, self._config_json())
-            self.state = _initial_state()
-            self.state["recording"] = bool(self.config.record_replay) and self._can_record()
-            if inherited is not None:
-                self.state["init_from"] = inherited
             _write_json(state_path, self.state)
             self.log(f"started {self.config.run_name} in {self.dir}")
-            if inherited is not None:
+            if self.state.get("init_from"):
                 self._refill_inherited()
+
+    def _fresh_model_and_state(self) -> None:
+        """A new model and a step-0 state; with ``init_from``, the parked run's networks."""
+        self.model = self._new_model()
+        inherited = self._inherit() if self.config.init_from else None
+        self.state = _initial_state()
+        self.state["recording"] = bool(self.config.record_replay) and self._can_record()
+        if inherited is not None:
+            self.state["init_from"] = inherited
 
     def _inherit(self) -> dict[str, Any]:
         """Load the networks and optimisers of the parked run ``init_from`` into the new model
