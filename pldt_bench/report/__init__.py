@@ -230,14 +230,9 @@ def write_report(
     written: dict[str, Path] = {}
     pngs: list[str] = []
     if plots:
-        from pldt_bench.report.plots import aggregate_plot, learning_curves, profile_plot
+        from pldt_bench.report.plots import draw_figures
 
-        for name, fn in (
-            ("learning_curves", lambda p: learning_curves(res, p)),
-            ("aggregates", lambda p: aggregate_plot(agg, p)),
-            ("performance_profile", lambda p: profile_plot(res, agg, p)),
-        ):
-            p = fn(out / f"{name}.png")
+        for name, p in draw_figures(res, agg, out).items():
             if p is not None:
                 written[name] = p
                 pngs.append(str(p))

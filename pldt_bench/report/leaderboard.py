@@ -173,22 +173,17 @@ def render_leaderboard(
 
 
 def _figures(res: SuiteResults, agg: Any, folder: Path, link: str) -> list[str]:
-    from pldt_bench.report.plots import aggregate_plot, learning_curves, profile_plot
+    from pldt_bench.report.plots import draw_figures
 
-    draw = {
-        "learning_curves": lambda p: learning_curves(res, p),
-        "aggregates": lambda p: aggregate_plot(agg, p),
-        "performance_profile": lambda p: profile_plot(res, agg, p),
-    }
     folder.mkdir(parents=True, exist_ok=True)
+    drawn = draw_figures(res, agg, folder, prefix=f"{MAIN}-")
     lines = ["### Figures", ""]
     for stem, caption in PLOTS:
-        target = folder / f"{MAIN}-{stem}.png"
-        path = draw[stem](target)
+        path = drawn[stem]
         if path is not None:
             lines += [f"{caption}:", "", f"![{caption}]({link}{path.name})", ""]
-        else:
-            target.unlink(missing_ok=True)  # not drawable from these results: no stale figure
+        else:  # not drawable from these results: no stale figure
+            (folder / f"{MAIN}-{stem}.png").unlink(missing_ok=True)
     return lines if len(lines) > 2 else []
 
 

@@ -134,3 +134,20 @@ def profile_plot(res: SuiteResults, agg: Aggregates, path: Path) -> Path | None:
     _save(fig, path)
     plt.close(fig)
     return path
+
+
+FIGURES = ("learning_curves", "aggregates", "performance_profile")
+"""The figures of a suite's results, by file stem."""
+
+
+def draw_figures(
+    res: SuiteResults, agg: Aggregates, folder: Path, prefix: str = ""
+) -> dict[str, Path | None]:
+    """Every figure of :data:`FIGURES` as ``folder/<prefix><stem>.png``; None for a figure the
+    results cannot draw (no curves, no intervals)."""
+    draw = {
+        "learning_curves": lambda p: learning_curves(res, p),
+        "aggregates": lambda p: aggregate_plot(agg, p),
+        "performance_profile": lambda p: profile_plot(res, agg, p),
+    }
+    return {stem: draw[stem](folder / f"{prefix}{stem}.png") for stem in FIGURES}
