@@ -22,6 +22,8 @@ from pldt_bench.zoo.train import (
     quality_of,
     reexport_replay,
     ship,
+    ship_stages,
+    stage_snapshots,
 )
 
 torch.set_num_threads(1)
@@ -462,3 +464,66 @@ def test_an_init_from_run_resumes_parks_and_survives_an_interrupted_refill(
     assert back.model.num_timesteps == 240 and back.model.learning_starts == 40
     assert back.config.init_from == "toy" and back.state["init_from"]["steps"] == 200
     assert back.run()["steps"] == 300
+
+
+# ---------------------------------------------------------------- Atari stages, DQN networks
+def test_stage_snapshots_spread_from_early_to_final_in_training_order():
+    from pldt_bench.errors import DataError
+
+    evals = [{"steps": s, "snapshot": f"s{s}"} for s in range(100, 1001, 100)]
+    picked = stage_snapshots(list(reversed(evals)), 5)  # any order in, training order out
+    assert [e["steps"] for e in picked] == [200, 400, 600, 800, 1000]
+    # crowded early snapshots: still distinct, ordered, and the last one is the final play
+    crowded = [{"steps": s} for s in (10, 20, 30, 40, 1000)]
+    assert [e["steps"] for e in stage_snapshots(crowded, 3)] == [30, 40, 1000]
+    assert [e["steps"] for e in stage_snapshots(crowded, 5)] == [10, 20, 30, 40, 1000]
+    with pytest.raises(DataError, match="fewer than --stages 6"):
+        stage_snapshots(crowded, 6)
+    with pytest.raises(BenchError, match="--stages must be >= 1"):
+        stage_snapshots(crowded, 0)
+
+
+@pytest.mark.slow
+def test_ship_stages_ships_one_run_as_numbered_policies(tmp_path, monkeypatch):
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
+    job = Job(_config(total_steps=400, medium_score=1e9), zenv=TOY, log=lambda m: None)
+    job.start(resume=False)
+    job.run()
+    out = tmp_path / "ship"
+    with pytest.raises(BenchError, match="--episodes must be >= 10"):
+        ship_stages("toy", "toy-stage", stages=2, episodes=5, out_dir=out)
+    paths = ship_stages("toy", "toy-stage", stages=2, episodes=10, out_dir=out)
+    metas = [read_metadata(p) for p in paths]
+    assert [m["name"] for m in metas] == ["toy-stage-1", "toy-stage-2"]
+    assert [m["provenance"]["total_steps"] for m in metas] == [200, 400]
+    assert metas[0]["notes"].startswith("stage 1 of 2 of run toy: its snapshot at step 200")
+    assert all(m["evaluation"]["episodes"] == 10 for m in metas)
+    assert sorted(p.name for p in out.glob("*.json")) == ["toy-stage-1.json", "toy-stage-2.json"]
+
+
+def test_dqn_cnn_has_the_configured_feature_size_and_exports(tmp_path, monkeypatch):
+    """The Atari DQN's fully connected layer is features_dim wide (256 by default: the shipped
+    mixtures' weight budget) and from_sb3 exports it; the key is refused for TD3."""
+    from pldt_bench.data.policy import from_sb3
+    from pldt_bench.zoo.train import zoo_env
+
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
+    hp = {"buffer_size": 100, "learning_starts": 10}
+    job = Job(JobConfig(env="breakout", algorithm="DQN", hyperparameters=hp, run="b"))
+    model = job._new_model()
+    assert model.policy.q_net.features_extractor.features_dim == 256
+    policy = from_sb3(model)
+    assert policy.spec.kind == "q_cnn" and policy.spec.hidden == (256,)
+    n_params = sum(t.numel() for t in policy.state_dict().values())
+    convs = (4 * 32 * 8 * 8 + 32) + (32 * 64 * 4 * 4 + 64) + (64 * 64 * 3 * 3 + 64)
+    assert n_params == convs + 3136 * 256 + 256 + 256 * 4 + 4  # Breakout: 4 actions
+    obs = torch.as_tensor(np.random.default_rng(0).integers(0, 256, (2, 4, 84, 84), np.uint8))
+    with torch.no_grad():
+        torch.testing.assert_close(policy(obs)[0], model.policy.q_net(obs), rtol=1e-5, atol=1e-5)
+    wide = Job(JobConfig(env="breakout", algorithm="DQN", run="w",
+                         hyperparameters={**hp, "features_dim": 512}))  # fmt: skip
+    assert wide._new_model().policy.q_net.features_extractor.features_dim == 512
+    zenv = zoo_env("hopper")
+    td3 = Job(JobConfig(env="hopper", hyperparameters={"features_dim": 64}, run="t"), zenv=zenv)
+    with pytest.raises(BenchError, match="features_dim is the size of DQN's CNN"):
+        td3._new_model()

@@ -104,6 +104,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sp.add_argument("--out", default=None, help="target folder (default: datasets/policies)")
     sp.set_defaults(func=_ship)
 
+    ss = sub.add_parser(
+        "ship-stages",
+        help="ship K snapshots of one run as PREFIX-1..K (the Atari mixtures' policies)",
+        description="Pick the run's evaluated snapshots nearest to 1/K, 2/K, ..., K/K of its "
+        "last evaluated step and ship each (re-measured) as PREFIX-i, in training order. "
+        "Example: pldt-bench policies ship-stages breakout-dqn-s0 --stages 5",
+    )
+    ss.add_argument("run", help="local zoo run name, e.g. breakout-dqn-s0")
+    ss.add_argument("--stages", type=int, default=5)
+    ss.add_argument("--prefix", default="", help="default <env>-<algo>, e.g. breakout-dqn")
+    ss.add_argument("--episodes", type=int, default=10, help="episodes per policy (>= 10)")
+    ss.add_argument("--float32", action="store_true", help="keep float32 weights")
+    ss.add_argument("--out", default=None, help="target folder (default: datasets/policies)")
+    ss.set_defaults(func=_ship_stages)
+
     pk = sub.add_parser(
         "park",
         help="save a zoo run's last checkpoint as portable files in datasets/zoo-runs/RUN",
@@ -243,6 +258,20 @@ def _ship(args: argparse.Namespace) -> int:
         args.snapshot, args.name, out_dir=args.out, episodes=args.episodes, half=not args.float32
     )
     print(f"wrote {path} and {Path(path).with_suffix('.safetensors')}")
+    return 0
+
+
+def _ship_stages(args: argparse.Namespace) -> int:
+    from pldt_bench.data.policy import read_metadata
+    from pldt_bench.zoo.train import ship_stages
+
+    paths = ship_stages(args.run, args.prefix, stages=args.stages, episodes=args.episodes,
+                        out_dir=args.out, half=not args.float32)  # fmt: skip
+    for path in paths:
+        m = read_metadata(path)
+        ev = m.get("evaluation") or {}
+        print(f"wrote {path}: step {m['provenance']['total_steps']}, return "
+              f"{ev.get('return_mean', float('nan')):.1f} ± {ev.get('return_std', 0):.1f}")  # fmt: skip
     return 0
 
 

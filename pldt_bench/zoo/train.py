@@ -90,12 +90,19 @@ CONTINUOUS_DEFAULTS: Mapping[str, Mapping[str, Any]] = {
         "gamma": 0.99, "net_arch": [256, 256], "fused_adam": True,
     },
 }  # fmt: skip
-# DQN (Atari): rl-baselines3-zoo hyperparams/dqn.yml atari entry (Nature DQN CNN).
+# DQN (Atari): rl-baselines3-zoo hyperparams/dqn.yml atari entry (Nature DQN CNN), except
+# features_dim: the CNN's fully connected layer has 256 units, not Nature DQN's 512, because the
+# Atari mixtures ship five snapshots per game (20 networks): at 512 units each is 1.68M
+# parameters (3.4 MB in float16, 67 MB in all, over the zoo's 50 MB); at 256, 0.88M (1.8 MB).
 DQN_DEFAULTS: Mapping[str, Any] = {
     "learning_rate": 1e-4, "batch_size": 32, "learning_starts": 100_000, "buffer_size": 100_000,
     "target_update_interval": 1000, "train_freq": 4, "gradient_steps": 1,
     "exploration_fraction": 0.1, "exploration_final_eps": 0.01, "optimize_memory_usage": False,
+    "features_dim": 256, "fused_adam": True,
 }  # fmt: skip
+# Keys of the defaults that are not SB3 constructor arguments (they go into policy_kwargs or
+# the action noise).
+_POLICY_KEYS = ("net_arch", "action_noise_std", "fused_adam", "features_dim")
 
 
 # ------------------------------------------------------------------------ environments
@@ -444,15 +451,18 @@ class Job:
 
         hp = self.config.resolved_hyperparameters()
         env = self._env_fn(train=True)()
-        kw: dict[str, Any] = {
-            k: v for k, v in hp.items() if k not in ("net_arch", "action_noise_std", "fused_adam")
-        }
+        kw: dict[str, Any] = {k: v for k, v in hp.items() if k not in _POLICY_KEYS}
         kw.setdefault("buffer_size", self.config.total_steps)
         policy_kwargs: dict[str, Any] = {}
         if "net_arch" in hp:
             policy_kwargs["net_arch"] = list(hp["net_arch"])
         if hp.get("fused_adam"):
             policy_kwargs["optimizer_kwargs"] = {"fused": True}
+        if "features_dim" in hp:
+            if self.config.algorithm != "DQN":
+                raise BenchError("features_dim is the size of DQN's CNN features; drop --hp "
+                                 "features_dim for SAC/TD3 (their MLP sizes: net_arch)")  # fmt: skip
+            policy_kwargs["features_extractor_kwargs"] = {"features_dim": int(hp["features_dim"])}
         if policy_kwargs:
             kw["policy_kwargs"] = policy_kwargs
         if self.config.algorithm == "TD3":
@@ -955,6 +965,7 @@ def ship(
     first_seed: int = 0,
     half: bool = True,
     quality: str | None = None,
+    note: str = "",
 ) -> Path:
     """Copy a run snapshot into the shipped policies (`datasets/policies/<name>`), re-measured.
 
@@ -962,7 +973,7 @@ def ship(
     candidate measured 90.5 over 20 episodes and 86.1 over 100) (float32 and, if `half`, float16 weights: float16
     is kept only when its mean return is within 1% of the reference range — or of |R| without
     references — of float32's). Refuses an 'expert'/'medium' name (or `quality`) that the measured
-    score does not reach."""
+    score does not reach. `note` is prepended to the shipped notes (e.g. which stage it is)."""
     from pldt_bench.data.policy import policies_dir
 
     policy = load_policy(snapshot)
@@ -996,16 +1007,79 @@ def ship(
         ev = ev16 if use_half else ev32
         for suffix in (".json", ".safetensors"):
             tmp.with_suffix(suffix).unlink(missing_ok=True)
-    note = (
+    notes = (
         f"float16 weights; float32 mean return {ev32.return_mean:.1f}" if use_half
         else "float32 weights"
     )  # fmt: skip
     if unreferenced:
         # Cheetah-dir: no published reference; its REF_MAX is defined as this policy's return.
-        note += "; no reference score for this environment: the quality name is the trainer's"
-    meta = policy.with_info(name=name, evaluation=ev, notes=note).save(out / name, half=use_half)
+        notes += "; no reference score for this environment: the quality name is the trainer's"
+    if note:
+        notes = f"{note}; {notes}"
+    meta = policy.with_info(name=name, evaluation=ev, notes=notes).save(out / name, half=use_half)
     write_readme(out)
     return meta
+
+
+def stage_snapshots(
+    evaluations: Sequence[Mapping[str, Any]], stages: int
+) -> list[Mapping[str, Any]]:
+    """The `stages` evaluations nearest to i/stages of the run's last evaluated step (i = 1..K),
+    in training order, all distinct: a DQN-replay-like spread from early to final play."""
+    evals = sorted(evaluations, key=lambda e: int(e["steps"]))
+    if stages < 1:
+        raise BenchError(f"--stages must be >= 1, got {stages}")
+    if len(evals) < stages:
+        raise DataError(
+            f"the run has {len(evals)} evaluated snapshots, fewer than --stages {stages}; train "
+            "it longer (--resume) or ship fewer stages"
+        )
+    last, prev = int(evals[-1]["steps"]), -1
+    picked: list[Mapping[str, Any]] = []
+    for i in range(1, stages + 1):
+        # after the stage before, leaving one snapshot for each stage still to pick
+        window = range(prev + 1, len(evals) - (stages - i))
+        prev = min(window, key=lambda k: abs(int(evals[k]["steps"]) - last * i / stages))
+        picked.append(evals[prev])
+    return picked
+
+
+def ship_stages(
+    run_name: str,
+    prefix: str = "",
+    *,
+    stages: int = 5,
+    episodes: int = 10,
+    out_dir: str | Path | None = None,
+    half: bool = True,
+) -> list[Path]:
+    """Ship `stages` snapshots of one run as ``<prefix>-1 … <prefix>-K`` (training order): the
+    Atari mixtures' policies (``datasets/atari.toml``). Each is re-measured over `episodes`
+    (>= 10) seeded episodes by :func:`ship`; its notes say which stage and step it is."""
+    if episodes < 10:
+        raise BenchError(
+            f"--episodes must be >= 10 (the zoo ships evaluations of >= 10), got {episodes}"
+        )
+    run = run_dir(run_name)
+    if not (run / "state.json").exists():
+        raise UnknownIdError(
+            "zoo run", run_name, sorted(p.parent.name for p in run.parent.glob("*/state.json")),
+            hint="ship stages from a local run (`pldt-bench policies list --runs`)",
+        )  # fmt: skip
+    state = _read_json(run / "state.json")
+    cfg = _read_json(run / "config.json")
+    prefix = prefix or f"{cfg['env'].replace('_', '-')}-{cfg['algorithm'].lower()}"
+    picked = stage_snapshots(state.get("evaluations", []), stages)
+    missing = [e["snapshot"] for e in picked if not (run / f"{e['snapshot']}.json").exists()]
+    if missing:
+        raise DataError(f"snapshot files missing in {run}: {', '.join(missing)}")
+    paths = []
+    for i, e in enumerate(picked, start=1):
+        note = (f"stage {i} of {stages} of run {run_name}: its snapshot at step {e['steps']} "
+                f"(of {picked[-1]['steps']})")  # fmt: skip
+        paths.append(ship(run / f"{e['snapshot']}.json", f"{prefix}-{i}", out_dir=out_dir,
+                          episodes=episodes, half=half, note=note))  # fmt: skip
+    return paths
 
 
 README_HEAD = """# Shipped behaviour policies
