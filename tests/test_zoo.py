@@ -527,3 +527,19 @@ def test_dqn_cnn_has_the_configured_feature_size_and_exports(tmp_path, monkeypat
     td3 = Job(JobConfig(env="hopper", hyperparameters={"features_dim": 64}, run="t"), zenv=zenv)
     with pytest.raises(BenchError, match="features_dim is the size of DQN's CNN"):
         td3._new_model()
+
+
+def test_zoo_environments_keep_the_catalogue_time_limit():
+    """AdroitHandPen-v1 registers 200-step episodes; D4RL's pen (and its references) 100: the
+    zoo's training and evaluation environments use the catalogue's 100."""
+    from pldt_bench.zoo.train import env_factory, zoo_env
+
+    for train in (True, False):
+        env = env_factory(zoo_env("pen"), train=train)()
+        env.reset(seed=0)
+        steps, done = 0, False
+        while not done:
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            steps, done = steps + 1, terminated or truncated
+        assert (steps, truncated) == (100, True)
+        env.close()

@@ -209,13 +209,13 @@ def _show(args: argparse.Namespace) -> int:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from pldt_bench.data.policy import load_policy
-    from pldt_bench.zoo.train import _zenv_for, evaluate, make_env
+    from pldt_bench.zoo.train import _zenv_for, env_factory, evaluate
 
     policy = load_policy(args.name)
     zenv = _zenv_for(policy.provenance)
     ev = evaluate(
         policy,
-        lambda: make_env(zenv.env_id, zenv.env_kwargs, train=False),
+        env_factory(zenv),
         episodes=args.episodes,
         first_seed=args.seed,
         rng=np.random.default_rng(args.seed),

@@ -97,7 +97,7 @@ class Reference:
 def measure(env: str, expert: str | Path, *, episodes: int = DEFAULT_EPISODES) -> Reference:
     """Play uniform-random actions and the expert policy over the same seeded episodes."""
     from pldt_bench.data.policy import load_policy
-    from pldt_bench.zoo.train import evaluate, make_env, zoo_env
+    from pldt_bench.zoo.train import env_factory, evaluate, zoo_env
 
     if episodes < 1:
         raise BenchError(f"--episodes must be >= 1, got {episodes}")
@@ -113,9 +113,7 @@ def measure(env: str, expert: str | Path, *, episodes: int = DEFAULT_EPISODES) -
             "pass that environment's policy"
         )
 
-    def make() -> Any:
-        return make_env(zenv.env_id, zenv.env_kwargs, train=False)
-
+    make = env_factory(zenv)
     probe = make()
     random_policy = UniformRandomPolicy(probe.action_space)
     probe.close()

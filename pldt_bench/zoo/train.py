@@ -150,9 +150,16 @@ def zoo_env(name: str) -> ZooEnv:
 
 
 def make_env(
-    env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, train: bool = True
+    env_id: str,
+    env_kwargs: Mapping[str, Any] | None = None,
+    *,
+    train: bool = True,
+    max_episode_steps: int | None = None,
 ) -> Any:
     """Build one Gymnasium environment by id + kwargs (every job goes through here).
+
+    `max_episode_steps` (agent steps) replaces the registered time limit: the catalogue's may
+    differ (AdroitHandPen-v1 registers 200 steps, D4RL's pen and its references use 100).
 
     MuJoCo / Adroit / Cheetah-dir: ``gymnasium.make(env_id, **kwargs)``. Atari (``ALE/...``): the
     DQN preprocessing of Mnih et al. 2015 as SB3's AtariWrapper does it (30 no-op starts, frame
@@ -176,6 +183,8 @@ def make_env(
             env, noop_max=30, frame_skip=4, screen_size=84, terminal_on_life_loss=train,
             grayscale_obs=True, scale_obs=False,
         )  # fmt: skip
+        if max_episode_steps is not None:  # after the frame skip: agent steps, not frames
+            env = gym.wrappers.TimeLimit(env, max_episode_steps)
         if train:
             env = gym.wrappers.TransformReward(env, lambda r: float(np.sign(float(r))))
         return gym.wrappers.FrameStackObservation(env, 4)
@@ -183,7 +192,15 @@ def make_env(
         import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps
     return gym.make(env_id, **kwargs)
+
+
+def env_factory(zenv: ZooEnv, *, train: bool = False) -> Callable[[], Any]:
+    """A maker of `zenv`'s environment with the catalogue's time limit (see :func:`make_env`)."""
+    return lambda: make_env(zenv.env_id, zenv.env_kwargs, train=train,
+                            max_episode_steps=zenv.max_episode_steps)  # fmt: skip
 
 
 # ------------------------------------------------------------------------ evaluation
@@ -443,7 +460,7 @@ class Job:
 
     # ---------------------------------------------------------------- setup
     def _env_fn(self, train: bool) -> Callable[[], Any]:
-        return lambda: make_env(self.zenv.env_id, self.zenv.env_kwargs, train=train)
+        return env_factory(self.zenv, train=train)
 
     def _new_model(self) -> Any:
         import stable_baselines3 as sb3
@@ -981,7 +998,7 @@ def ship(
     if prov is None:
         raise DataError(f"{snapshot} has no provenance; export snapshots with the zoo")
     zenv = _zenv_for(prov)
-    env_fn = lambda: make_env(zenv.env_id, zenv.env_kwargs, train=False)  # noqa: E731
+    env_fn = env_factory(zenv)
     eps = 0.05 if policy.spec.discrete else 0.0  # as JobConfig.evaluation_epsilon
     ev32 = evaluate(
         policy, env_fn, episodes=episodes, first_seed=first_seed, zenv=zenv, epsilon=eps
