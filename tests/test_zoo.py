@@ -543,3 +543,16 @@ def test_zoo_environments_keep_the_catalogue_time_limit():
             steps, done = steps + 1, terminated or truncated
         assert (steps, truncated) == (100, True)
         env.close()
+
+
+@pytest.mark.slow
+def test_a_resumed_run_may_take_snapshots_more_often(tmp_path, monkeypatch):
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
+    job = Job(_config(total_steps=200, medium_score=1e9), zenv=TOY, log=lambda m: None)
+    job.start(resume=False)
+    job.run()
+    denser = _config(total_steps=300, eval_every=50, medium_score=1e9)
+    again = Job(denser, zenv=TOY, log=lambda m: None)
+    again.start(resume=True)
+    state = again.run()
+    assert [e["steps"] for e in state["evaluations"]] == [100, 200, 250, 300]

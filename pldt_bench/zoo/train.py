@@ -898,9 +898,13 @@ class Job:
 
 
 # Settings a resumed run may change; every other one defines the run and must match.
-# zoo_env is descriptive (catalogue references may be filled in later); settings a newer
-# version added are compared only when the run's config.json has them.
-_MUTABLE = frozenset({"total_steps", "checkpoint_every_s", "quality", "config_version", "zoo_env"})
+# zoo_env is descriptive (catalogue references may be filled in later); eval_every only sets
+# how often snapshots are taken (evaluations use their own environments and generator, so the
+# training is the same); settings a newer version added are compared only when the run's
+# config.json has them.
+_MUTABLE = frozenset(
+    {"total_steps", "checkpoint_every_s", "quality", "config_version", "zoo_env", "eval_every"}
+)
 
 
 def _initial_state() -> dict[str, Any]:
