@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import signal
+from dataclasses import replace as dataclasses_replace
 
 import gymnasium as gym
 import numpy as np
@@ -556,3 +557,36 @@ def test_a_resumed_run_may_take_snapshots_more_often(tmp_path, monkeypatch):
     again.start(resume=True)
     state = again.run()
     assert [e["steps"] for e in state["evaluations"]] == [100, 200, 250, 300]
+
+
+@pytest.mark.slow
+def test_a_parked_dqn_run_resumes_with_its_networks_and_counters(tmp_path, monkeypatch):
+    """Atari DQN runs park and unpark like TD3 ones: Q-network, target and Adam moments equal,
+    and _n_calls (the phase of the target-network updates) carried over."""
+    import shutil
+
+    from pldt_bench.zoo import park as parking
+
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("PLDT_BENCH_CATALOG", str(tmp_path / "catalog"))
+    monkeypatch.setattr(parking, "REFILL_STEPS", 20)
+    hp = {"buffer_size": 500, "learning_starts": 100, "target_update_interval": 64}
+    cfg = JobConfig(env="breakout", algorithm="DQN", total_steps=300, eval_every=10_000,
+                    quality="stages", hyperparameters=hp, run="b")  # fmt: skip
+    job = Job(cfg, log=lambda m: None)
+    job.start(resume=False)
+    job.run()
+    job.park()
+    q = {k: v.clone() for k, v in job.model.policy.state_dict().items()}
+    adam = job.model.policy.optimizer.state_dict()["state"][0]["exp_avg"].clone()
+    n_calls = job.model._n_calls
+    assert n_calls >= 300 - 1
+
+    shutil.rmtree(tmp_path / "home")  # another machine: only the parked folder
+    again = Job(dataclasses_replace(cfg, total_steps=320), log=lambda m: None)
+    again.start(resume=True)
+    restored = again.model.policy.state_dict()
+    assert all(torch.equal(restored[k], v) for k, v in q.items())  # q_net and q_net_target
+    assert torch.equal(again.model.policy.optimizer.state_dict()["state"][0]["exp_avg"], adam)
+    assert again.model._n_calls == n_calls  # the refill acts without calling _on_step
+    assert again.model.num_timesteps == job.model.num_timesteps + 20

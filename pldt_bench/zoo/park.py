@@ -89,9 +89,10 @@ def _unflatten(tensors: Mapping[str, Any], meta: Mapping[str, Any]) -> dict[str,
     return out
 
 
-# Counters SB3 keeps outside the state dicts; restoring them keeps TD3's policy delay and the
-# schedules (DQN's ε) in step.
-_COUNTERS = ("num_timesteps", "_n_updates", "_episode_num")
+# Counters SB3 keeps outside the state dicts; restoring them keeps TD3's policy delay, the
+# schedules (DQN's ε) and DQN's target-network updates (every target_update_interval calls of
+# its _on_step, counted by _n_calls) in step; only those the model has are parked.
+_COUNTERS = ("num_timesteps", "_n_updates", "_episode_num", "_n_calls")
 # torch variables that are not modules (SAC's entropy coefficient).
 _VARIABLES = ("log_ent_coef",)
 
@@ -111,7 +112,7 @@ def model_payload(model: Any) -> tuple[dict[str, Any], dict[str, Any]]:
     info = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "parameters": meta,
         "variables": variables,
-        "counters": {c: int(getattr(model, c, 0)) for c in _COUNTERS},
+        "counters": {c: int(getattr(model, c)) for c in _COUNTERS if hasattr(model, c)},
         "versions": {"stable_baselines3": stable_baselines3.__version__,
                      "torch": torch.__version__},
     }  # fmt: skip

@@ -1130,6 +1130,7 @@ every evaluation's snapshot under `$PLDT_BENCH_HOME/zoo/<run>/`):
     pldt-bench policies park hopper-td3-s0     # before the machine goes: commit datasets/zoo-runs/
     pldt-bench policies train cheetah_dir_forward --init-from halfcheetah-td3-s0   # fine-tune a parked run
     pldt-bench policies reference cheetah_dir_forward --expert NAME --write   # REF_MIN/MAX where none is published
+    pldt-bench policies ship-stages breakout-dqn-s0 --stages 5   # an Atari run's stages: breakout-dqn-1..5
 
 A run's local checkpoint never leaves its machine (SB3 zip + replay-buffer pickle). `policies
 park` writes the run's networks, optimiser moments and progress as safetensors + JSON into
@@ -1144,6 +1145,15 @@ than SAC with the same networks (29.6 vs 18.5 steps/s on Hopper-v5, both jobs sh
 cores), and its paper's 1M-step returns (Table 1, v1 envs: HalfCheetah 9637, Hopper 3564,
 Walker2d 4683) are at or near D4RL's expert references. D4RL used SAC; data
 from a TD3 actor needs exploration noise (`noise_std`) to be stochastic like SAC's samples.
+
+Adroit runs use the same TD3 settings (with 10k random start steps), from scratch: D4RL's Adroit
+experts are DAPG policies, trained with 25 human demonstrations, which pure RL from scratch does
+not match in hours of CPU; the names say the algorithm and steps, never "expert" below 90.
+
+Atari runs use DQN (rl-baselines3-zoo's Atari settings, Nature-DQN CNN with a 256-unit fully
+connected layer: `DQN_DEFAULTS`) and ship `<game>-dqn-1 … 5`, five snapshots of one run spread
+from early to final play (`policies ship-stages`), for the DQN-replay-like mixtures of
+`datasets/atari.toml`; they are evaluated with ε = 0.05 (Mnih et al. 2015) over 10 episodes.
 """
 
 
