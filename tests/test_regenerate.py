@@ -104,8 +104,7 @@ def test_readme_says_when_a_level_is_not_reached() -> None:
 def test_pin_card_rewrites_only_its_entry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     shutil.copytree(catalog_dir("datasets"), tmp_path / "datasets")
     monkeypatch.setenv("PLDT_BENCH_CATALOG", str(tmp_path))
-    spec = get_dataset("pen-expert-v0")  # pins nothing yet
-    assert spec.checksum is None and spec.slice_checksum is None
+    spec = get_dataset("pen-expert-v0")
     path = tmp_path / "datasets" / "adroit.toml"
     before = path.read_text()
     measured.pin_card(spec, "sha256:" + "a" * 64, 2000, "sha256:" + "b" * 64)
@@ -116,8 +115,13 @@ def test_pin_card_rewrites_only_its_entry(tmp_path: Path, monkeypatch: pytest.Mo
         2000,
         "sha256:" + "d" * 64,
     )
-    lines_added = set(path.read_text().splitlines()) - set(before.splitlines())
-    assert len(lines_added) == 3
+    text = path.read_text()
+    changed = set(text.splitlines()) ^ set(before.splitlines())
+    assert changed and {ln.split(" = ")[0] for ln in changed} <= {
+        "checksum", "slice_steps", "slice_checksum"
+    }  # fmt: skip
+    pins = text.count("\nchecksum = ") - before.count("\nchecksum = ")
+    assert pins == (0 if spec.checksum else 1)  # one pin per card, replaced in place
     for cid, card in after.items():
         if cid != spec.id:
             assert dataclasses.replace(card, card_file="") == dataclasses.replace(
