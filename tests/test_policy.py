@@ -227,3 +227,62 @@ def test_unknown_name_and_listing(tmp_path, monkeypatch):
 def test_bad_observation_shape_names_the_problem():
     with pytest.raises(DataError, match="another task"):
         _toy().act(np.zeros((2, 4), np.float32), np.random.default_rng(0))
+
+
+def _summed_backwards(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make every nn.Linear add its products in reverse order: the same sum, other rounding, as
+    another CPU's matrix-product kernel would give."""
+    linear = torch.nn.functional.linear
+
+    def backwards(x, weight, bias=None):
+        return linear(x.flip(-1), weight.flip(-1), bias)
+
+    monkeypatch.setattr(torch.nn.functional, "linear", backwards)
+
+
+@pytest.mark.parametrize("kind", ["squashed_gaussian", "deterministic"])
+def test_actions_do_not_depend_on_the_summation_order(monkeypatch, kind):
+    torch.manual_seed(3)
+    spec = PolicySpec(kind=kind, obs_shape=(17,), n_actions=6, hidden=(256, 256),
+                      action_low=(-1.0,) * 6, action_high=(1.0,) * 6)  # fmt: skip
+    policy = BehaviourPolicy(spec)
+    obs = np.random.default_rng(0).standard_normal((4000, 17)).astype(np.float32) * 3
+    with torch.no_grad():
+        raw = policy(torch.as_tensor(obs))[0].numpy()
+    kw = {"deterministic": False, "noise_std": 0.1} if kind == "squashed_gaussian" else {}
+    want = policy.act(obs, np.random.default_rng(1), **kw)
+    _summed_backwards(monkeypatch)
+    with torch.no_grad():
+        raw_backwards = policy(torch.as_tensor(obs))[0].numpy()
+    # The test can fail: in float32 the two orders do give other numbers ...
+    assert not np.array_equal(raw, raw_backwards)
+    # ... and act() (float64, rounded to ACTION_GRID) gives the same actions all the same.
+    np.testing.assert_array_equal(policy.act(obs, np.random.default_rng(1), **kw), want)
+
+
+def test_greedy_actions_do_not_depend_on_float32_rounding(monkeypatch):
+    """Near-ties between Q-values are where another CPU's float32 rounding could pick another
+    action: act() settles them in float64."""
+    torch.manual_seed(4)
+    policy = BehaviourPolicy(PolicySpec(kind="q_mlp", obs_shape=(8,), n_actions=4, hidden=(64,)))
+    with torch.no_grad():  # actions 0 and 1 tie up to 1e-6 in every state
+        policy.head.weight[1] = policy.head.weight[0]
+        policy.head.bias[1] = policy.head.bias[0] + 1e-6
+    obs = np.random.default_rng(0).standard_normal((4000, 8)).astype(np.float32)
+    want = policy.act(obs, np.random.default_rng(1), epsilon=0.01)
+    want_greedy = policy.act(obs, np.random.default_rng(1))
+    linear = torch.nn.functional.linear
+    noise = torch.Generator().manual_seed(0)
+
+    def another_cpu(x, weight, bias=None):  # float32: errors of 1e-5; float64: another order
+        if x.dtype == torch.float32:
+            y = linear(x, weight, bias)
+            return y * (1 + 1e-5 * torch.randn(y.shape, generator=noise))
+        return linear(x.flip(-1), weight.flip(-1), bias)
+
+    monkeypatch.setattr(torch.nn.functional, "linear", another_cpu)
+    with torch.no_grad():  # the test can fail: a plain float32 argmax does change ...
+        plain = policy(torch.as_tensor(obs))[0].numpy().argmax(axis=1)
+    assert np.mean(plain != want_greedy) > 0.05
+    # ... act()'s does not
+    np.testing.assert_array_equal(policy.act(obs, np.random.default_rng(1), epsilon=0.01), want)

@@ -441,8 +441,9 @@ def mismatch_cause(spec: DatasetSpec, checksum: str, what: str = "built here") -
         "generates other data, most likely other MuJoCo/numpy/torch versions (install "
         "constraints/cpu.txt; datasets/builds.json lists the pinned build's) or another CPU's "
         f"floating point; `pldt-bench datasets verify {spec.id} --slice` tells in seconds, "
-        "`datasets build --force --accept-checksum` keeps this data under its own checksum, and a "
-        f"recipe changed on purpose needs `pldt-bench datasets record {spec.id} --pin`"
+        "`datasets build --force --accept-checksum` keeps this data under its own checksum, and "
+        "after a recipe change on purpose delete the card's checksum, slice_steps and "
+        f"slice_checksum lines, build, and `pldt-bench datasets record {spec.id} --pin`"
     )
 
 

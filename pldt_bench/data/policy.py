@@ -22,8 +22,19 @@ Four kinds cover the zoo (``KINDS``):
 Continuous actions live in [-1, 1] inside the network and are mapped to the action space's
 [low, high] as SB3's ``unscale_action`` does; ``noise_std`` is measured in that [-1, 1] space
 (as SB3's TD3 action noise is). All randomness comes from the ``np.random.Generator`` passed to
-:meth:`BehaviourPolicy.act` and is drawn with numpy, so a seed gives identical actions on any
-machine and any torch build.
+:meth:`BehaviourPolicy.act` and is drawn with numpy.
+
+Same seed, same data on any x86 CPU: torch's float32 kernels do not promise that (the summation
+order of a matrix product depends on the CPU's vector units; hopper-medium's 2000-step slice
+pinned on an Intel Xeon came out different on an AMD EPYC, while the random and waypoint recipes,
+with no network, matched). So :meth:`BehaviourPolicy.act` runs the network in float64 and, for
+continuous actions, rounds the final [-1, 1] action to a grid of 2⁻²⁰ (``ACTION_GRID``): the
+float64 differences (~1e-16) cross a grid point with a probability of about 1e-10 per action,
+float32's (~1e-7) would cross one every few thousand. Greedy discrete actions need no grid: the
+Q-network runs in float32 (float64 convolutions cost 4-5x), and only the rows whose two best
+Q-values are within ``TIE_MARGIN`` (relative), where float32's CPU-to-CPU error (~1e-5 at most)
+could swap them, are recomputed and compared in float64. ``forward`` keeps the network's own
+float32 for callers that want SB3's numbers.
 """
 
 from __future__ import annotations
@@ -52,6 +63,12 @@ ACTIVATIONS: Mapping[str, type[nn.Module]] = MappingProxyType(
     {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
 )
 # stable-baselines3 sac/policies.py: LOG_STD_MIN = -20, LOG_STD_MAX = 2.
+# act() rounds continuous actions (in the network's [-1, 1] scale) to multiples of this: far below
+# any effect on returns, far above float64's CPU-to-CPU differences (module docstring).
+ACTION_GRID = 2.0**-20
+# act() recomputes in float64 the rows whose best two Q-values are closer than this, times
+# (1 + |best|): float32's differences between CPUs are ~100x smaller.
+TIE_MARGIN = 1e-3
 SB3_LOG_STD_BOUNDS = (-20.0, 2.0)
 _LIST_HINT = "`pldt-bench policies list` shows the shipped ones, or pass a path to a .json file"
 
@@ -238,7 +255,7 @@ class BehaviourPolicy(nn.Module):
         """(n, *obs_shape) → (head output (n, n_actions), log_std (n, n_actions) or None).
 
         The head output is the pre-tanh mean (SAC), the pre-tanh action (TD3) or Q-values."""
-        x = obs.float()
+        x = obs.to(self.head.weight.dtype)  # float32, or float64 under act()'s functional_call
         if self.spec.kind == "q_cnn":
             x = self.cnn(x / 255.0)  # SB3 preprocess_obs divides image observations by 255
         elif self.spec.obs_normalised:
@@ -277,24 +294,45 @@ class BehaviourPolicy(nn.Module):
                 f"(n, {', '.join(map(str, self.spec.obs_shape))}); is it another task's policy?"
             )
         n = obs.shape[0]
-        with torch.no_grad():
-            out, log_std = self(torch.as_tensor(obs))
         if self.spec.discrete:
-            greedy = out.argmax(dim=1).numpy().astype(np.int64)
+            greedy = self._greedy(obs)
             if epsilon > 0.0:
                 explore = rng.random(n) < epsilon
                 random_actions = rng.integers(self.spec.n_actions, size=n)
                 greedy = np.where(explore, random_actions, greedy).astype(np.int64)
             return greedy
-        pre = out.numpy().astype(np.float64)
+        out, log_std = self._forward64(obs)
+        pre = out.numpy()
         if log_std is not None and not deterministic:
             pre = pre + np.exp(log_std.numpy().astype(np.float64)) * rng.standard_normal(pre.shape)
         scaled = np.tanh(pre)
         if noise_std > 0.0:
             scaled = np.clip(scaled + noise_std * rng.standard_normal(scaled.shape), -1.0, 1.0)
+        scaled = np.round(scaled / ACTION_GRID) * ACTION_GRID  # exact: a power of two
         # SB3 policies.py unscale_action: low + 0.5 * (scaled + 1) * (high - low)
         action = self._low + 0.5 * (scaled + 1.0) * (self._high - self._low)
         return np.clip(action, self._low, self._high).astype(np.float32)
+
+    def _forward64(self, obs: np.ndarray) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """forward() in float64 (a float64 copy of the weights; the module stays float32)."""
+        with torch.no_grad():
+            weights = {k: v.double() for k, v in self.state_dict().items()}
+            out: tuple[torch.Tensor, torch.Tensor | None] = torch.func.functional_call(
+                self, weights, (torch.as_tensor(obs).double(),)
+            )
+        return out
+
+    def _greedy(self, obs: np.ndarray) -> np.ndarray:
+        """argmax Q, the same on every CPU: float32, near-ties settled in float64."""
+        with torch.no_grad():
+            q = self(torch.as_tensor(obs))[0].numpy().astype(np.float64)
+        greedy = q.argmax(axis=1)
+        if q.shape[1] > 1:
+            best_two = np.sort(q, axis=1)[:, -2:]
+            close = best_two[:, 1] - best_two[:, 0] <= TIE_MARGIN * (1.0 + np.abs(best_two[:, 1]))
+            if close.any():
+                greedy[close] = self._forward64(obs[close])[0].numpy().argmax(axis=1)
+        return greedy.astype(np.int64)
 
     # ---------------------------------------------------------------- files
     def metadata(self, weights_dtype: str = "float32", sha256: str = "") -> dict[str, Any]:
