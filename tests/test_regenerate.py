@@ -35,7 +35,7 @@ def test_hopper_medium_slice_regenerates_the_cards_checksum() -> None:
     assert len(checksums) == 3
 
 
-@pytest.mark.parametrize("dataset_id", ["hopper-random-v0", "maze2d-umaze-v0"])
+@pytest.mark.parametrize("dataset_id", ["hopper-random-v0", "maze2d-umaze-v0", "pong-mixed-v0"])
 def test_other_recipes_regenerate_their_slices(dataset_id: str) -> None:
     assert cache.check_slice(dataset_id).checksum == get_dataset(dataset_id).slice_checksum
 

@@ -482,6 +482,12 @@ def test_stage_snapshots_spread_from_early_to_final_in_training_order():
         stage_snapshots(crowded, 6)
     with pytest.raises(BenchError, match="--stages must be >= 1"):
         stage_snapshots(crowded, 0)
+    # before learning starts every snapshot is the initial network: one stage of them at most
+    assert [e["steps"] for e in stage_snapshots(evals, 5, learning_starts=450)] == [
+        400, 500, 600, 800, 1000,
+    ]  # fmt: skip
+    with pytest.raises(DataError, match="fewer than --stages 5"):
+        stage_snapshots(evals, 5, learning_starts=750)
 
 
 @pytest.mark.slow

@@ -351,6 +351,12 @@ def _write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+def _job_config(cfg_json: Mapping[str, Any]) -> JobConfig:
+    """A run's config.json back as a JobConfig (keys it does not know, e.g. zoo_env, left out)."""
+    known = {f.name for f in dataclasses.fields(JobConfig)}
+    return JobConfig(**{k: v for k, v in cfg_json.items() if k in known})
+
+
 def _read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
@@ -971,8 +977,7 @@ def reexport_replay(run_name: str, out: str | Path | None = None) -> Path:
             f"{(state.get('best') or {}).get('normalised')}); resume it until it does"
         )
     zenv = ZooEnv(**cfg_json["zoo_env"]) if "zoo_env" in cfg_json else zoo_env(cfg_json["env"])
-    known = {f.name for f in dataclasses.fields(JobConfig)}
-    cfg = JobConfig(**{k: v for k, v in cfg_json.items() if k in known})
+    cfg = _job_config(cfg_json)
     return export_replay(run, state, zenv, cfg, Path(out) if out is not None else None)
 
 
@@ -1043,16 +1048,22 @@ def ship(
 
 
 def stage_snapshots(
-    evaluations: Sequence[Mapping[str, Any]], stages: int
+    evaluations: Sequence[Mapping[str, Any]], stages: int, learning_starts: int = 0
 ) -> list[Mapping[str, Any]]:
     """The `stages` evaluations nearest to i/stages of the run's last evaluated step (i = 1..K),
-    in training order, all distinct: a DQN-replay-like spread from early to final play."""
+    in training order, all distinct: a DQN-replay-like spread from early to final play.
+
+    Snapshots taken before `learning_starts` all hold the initial network (no update yet): only
+    the last of them counts, so that no two stages are the same policy."""
     evals = sorted(evaluations, key=lambda e: int(e["steps"]))
+    untrained = [e for e in evals if int(e["steps"]) <= learning_starts]
+    evals = untrained[-1:] + [e for e in evals if int(e["steps"]) > learning_starts]
     if stages < 1:
         raise BenchError(f"--stages must be >= 1, got {stages}")
     if len(evals) < stages:
         raise DataError(
-            f"the run has {len(evals)} evaluated snapshots, fewer than --stages {stages}; train "
+            f"the run has {len(evals)} evaluated snapshots of distinct networks (one before "
+            f"learning starts at step {learning_starts}), fewer than --stages {stages}; train "
             "it longer (--resume) or ship fewer stages"
         )
     last, prev = int(evals[-1]["steps"]), -1
@@ -1090,7 +1101,8 @@ def ship_stages(
     state = _read_json(run / "state.json")
     cfg = _read_json(run / "config.json")
     prefix = prefix or f"{cfg['env'].replace('_', '-')}-{cfg['algorithm'].lower()}"
-    picked = stage_snapshots(state.get("evaluations", []), stages)
+    starts = int(_job_config(cfg).resolved_hyperparameters()["learning_starts"])
+    picked = stage_snapshots(state.get("evaluations", []), stages, learning_starts=starts)
     missing = [e["snapshot"] for e in picked if not (run / f"{e['snapshot']}.json").exists()]
     if missing:
         raise DataError(f"snapshot files missing in {run}: {', '.join(missing)}")
@@ -1238,8 +1250,7 @@ def park_run(run_name: str, out: str | Path | None = None) -> Path:
             hint="`pldt-bench policies list --runs` lists them",
         )  # fmt: skip
     cfg_json = _read_json(run / "config.json")
-    known = {f.name for f in dataclasses.fields(JobConfig)}
-    cfg = JobConfig(**{k: v for k, v in cfg_json.items() if k in known})
+    cfg = _job_config(cfg_json)
     zenv = ZooEnv(**cfg_json["zoo_env"]) if "zoo_env" in cfg_json else None
     return Job(cfg, zenv=zenv).park(Path(out) if out is not None else None)
 
