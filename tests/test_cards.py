@@ -52,7 +52,7 @@ def test_known_cards_hold_their_recipes() -> None:
 
     atari = get_dataset("pong-mixed-v0")
     assert atari.recipe == "dqn_mixture" and len(atari.policies) == 5
-    assert atari.n_steps == 500_000  # DT's 1% of DQN-replay
+    assert atari.n_steps == 200_000  # DT: 500k, 1% of DQN-replay (the card says why less)
     assert atari.params["dqn_replay_game"] == "Pong" and atari.params["epsilon"] == 0.01
 
     assert get_dataset("cheetah-dir-expert-v0").components == (
