@@ -24,17 +24,18 @@ Continuous actions live in [-1, 1] inside the network and are mapped to the acti
 (as SB3's TD3 action noise is). All randomness comes from the ``np.random.Generator`` passed to
 :meth:`BehaviourPolicy.act` and is drawn with numpy.
 
-Same seed, same data on any x86 CPU: torch's float32 kernels do not promise that (the summation
-order of a matrix product depends on the CPU's vector units; hopper-medium's 2000-step slice
-pinned on an Intel Xeon came out different on an AMD EPYC, while the random and waypoint recipes,
-with no network, matched). So :meth:`BehaviourPolicy.act` runs the network in float64 and, for
-continuous actions, rounds the final [-1, 1] action to a grid of 2⁻²⁰ (``ACTION_GRID``): the
-float64 differences (~1e-16) cross a grid point with a probability of about 1e-10 per action,
-float32's (~1e-7) would cross one every few thousand. Greedy discrete actions need no grid: the
-Q-network runs in float32 (float64 convolutions cost 4-5x), and only the rows whose two best
-Q-values are within ``TIE_MARGIN`` (relative), where float32's CPU-to-CPU error (~1e-5 at most)
-could swap them, are recomputed and compared in float64. ``forward`` keeps the network's own
-float32 for callers that want SB3's numbers.
+Same seed, same data on every CPU is the aim, and torch's float32 kernels do not give it:
+hopper-medium's 2000-step slice pinned on an Intel Xeon came out different on an AMD EPYC, while
+the random and waypoint recipes, with no network, matched (a matrix product's summation order
+follows the kernel chosen for the CPU). So :meth:`BehaviourPolicy.act` runs the network in
+float64 and, for continuous actions, rounds the final [-1, 1] action to a grid of 2⁻²⁰
+(``ACTION_GRID``): the float64 differences (~1e-16) cross a grid point with a probability of
+about 1e-10 per action, float32's (~1e-7) would cross one every few thousand. Greedy discrete
+actions need no grid: the Q-network runs in float32 (float64 convolutions cost 4-5x), and only
+the rows whose two best Q-values are within ``TIE_MARGIN`` (relative), where float32's
+CPU error (estimated at 1e-5 at most: a few thousand products summed, ~1e-7 each) could swap
+them, are recomputed and compared in float64. ``forward`` keeps the network's own float32 for
+callers that want SB3's numbers.
 """
 
 from __future__ import annotations
@@ -63,13 +64,13 @@ ACTIVATIONS: Mapping[str, type[nn.Module]] = MappingProxyType(
     {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
 )
 # stable-baselines3 sac/policies.py: LOG_STD_MIN = -20, LOG_STD_MAX = 2.
+SB3_LOG_STD_BOUNDS = (-20.0, 2.0)
 # act() rounds continuous actions (in the network's [-1, 1] scale) to multiples of this: far below
 # any effect on returns, far above float64's CPU-to-CPU differences (module docstring).
 ACTION_GRID = 2.0**-20
 # act() recomputes in float64 the rows whose best two Q-values are closer than this, times
-# (1 + |best|): float32's differences between CPUs are ~100x smaller.
+# (1 + |best|): float32's differences between CPUs should be ~100x smaller (module docstring).
 TIE_MARGIN = 1e-3
-SB3_LOG_STD_BOUNDS = (-20.0, 2.0)
 _LIST_HINT = "`pldt-bench policies list` shows the shipped ones, or pass a path to a .json file"
 
 
