@@ -33,8 +33,8 @@ float64 and, for continuous actions, rounds the final [-1, 1] action to a grid o
 about 1e-10 per action, float32's (~1e-7) would cross one every few thousand. Greedy discrete
 actions need no grid: the Q-network runs in float32 (float64 convolutions cost 4-5x), and only
 the rows whose two best Q-values are within ``TIE_MARGIN`` (relative), where float32's
-CPU error (estimated at 1e-5 at most: a few thousand products summed, ~1e-7 each) could swap
-them, are recomputed and compared in float64. ``forward`` keeps the network's own float32 for
+CPU-to-CPU error (estimated at 1e-5 at most: a few thousand products summed, ~1e-7 each) could
+swap them, are recomputed and compared in float64. ``forward`` keeps the network's own float32 for
 callers that want SB3's numbers.
 """
 
