@@ -69,6 +69,14 @@ def _config(**kw) -> JobConfig:
     return JobConfig(**{**base, **kw})
 
 
+def _trained(cfg: JobConfig) -> Job:
+    """A toy run started from scratch and trained to cfg.total_steps (quietly)."""
+    job = Job(cfg, zenv=TOY, log=lambda m: None)
+    job.start(resume=False)
+    job.run()
+    return job
+
+
 def _replay_check(es: EpisodeSet) -> None:
     """Every recorded episode replays exactly in ToyWalk, and ends the way its flags say."""
     assert not np.any(es.terminated & es.truncated)
@@ -219,9 +227,7 @@ def test_park_then_resume_on_a_machine_without_the_run(tmp_path, monkeypatch):
     monkeypatch.setenv("PLDT_BENCH_CATALOG", str(tmp_path / "catalog"))
     monkeypatch.setattr(parking, "REFILL_STEPS", 40)
     cfg = _config(total_steps=200, medium_score=1e9)
-    job = Job(cfg, zenv=TOY, log=lambda m: None)
-    job.start(resume=False)
-    job.run()
+    job = _trained(cfg)
     before = {k: v.clone() for k, v in job.model.policy.state_dict().items()}
     adam = job.model.critic.optimizer.state_dict()["state"][0]["exp_avg"].clone()
     n_updates = job.model._n_updates
@@ -381,9 +387,7 @@ def parked_toy(tmp_path, monkeypatch) -> Job:
     monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path / "home"))
     monkeypatch.setenv("PLDT_BENCH_CATALOG", str(tmp_path / "catalog"))
     monkeypatch.setattr(parking, "REFILL_STEPS", 40)
-    source = Job(_config(total_steps=200, medium_score=1e9), zenv=TOY, log=lambda m: None)
-    source.start(resume=False)
-    source.run()
+    source = _trained(_config(total_steps=200, medium_score=1e9))
     source.park()
     return source
 
@@ -493,9 +497,7 @@ def test_stage_snapshots_spread_from_early_to_final_in_training_order():
 @pytest.mark.slow
 def test_ship_stages_ships_one_run_as_numbered_policies(tmp_path, monkeypatch):
     monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
-    job = Job(_config(total_steps=400, medium_score=1e9), zenv=TOY, log=lambda m: None)
-    job.start(resume=False)
-    job.run()
+    _trained(_config(total_steps=400, medium_score=1e9))
     out = tmp_path / "ship"
     with pytest.raises(BenchError, match="--episodes must be >= 10"):
         ship_stages("toy", "toy-stage", stages=2, episodes=5, out_dir=out)
@@ -555,9 +557,7 @@ def test_zoo_environments_keep_the_catalogue_time_limit():
 @pytest.mark.slow
 def test_a_resumed_run_may_take_snapshots_more_often(tmp_path, monkeypatch):
     monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
-    job = Job(_config(total_steps=200, medium_score=1e9), zenv=TOY, log=lambda m: None)
-    job.start(resume=False)
-    job.run()
+    _trained(_config(total_steps=200, medium_score=1e9))
     denser = _config(total_steps=300, eval_every=50, medium_score=1e9)
     again = Job(denser, zenv=TOY, log=lambda m: None)
     again.start(resume=True)

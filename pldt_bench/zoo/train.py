@@ -351,6 +351,15 @@ def _write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+def _local_run(run_name: str, marker: str, hint: str) -> Path:
+    """The local run folder of `run_name`, which must hold `marker`; else the runs that do."""
+    run = run_dir(run_name)
+    if not (run / marker).exists():
+        found = sorted(p.parent.name for p in run.parent.glob(f"*/{marker}"))
+        raise UnknownIdError("zoo run", run_name, found, hint=hint)
+    return run
+
+
 def _job_config(cfg_json: Mapping[str, Any]) -> JobConfig:
     """A run's config.json back as a JobConfig (keys it does not know, e.g. zoo_env, left out)."""
     known = {f.name for f in dataclasses.fields(JobConfig)}
@@ -1092,12 +1101,8 @@ def ship_stages(
         raise BenchError(
             f"--episodes must be >= 10 (the zoo ships evaluations of >= 10), got {episodes}"
         )
-    run = run_dir(run_name)
-    if not (run / "state.json").exists():
-        raise UnknownIdError(
-            "zoo run", run_name, sorted(p.parent.name for p in run.parent.glob("*/state.json")),
-            hint="ship stages from a local run (`pldt-bench policies list --runs`)",
-        )  # fmt: skip
+    run = _local_run(run_name, "state.json", "ship stages from a local run (`pldt-bench "
+                     "policies list --runs`)")  # fmt: skip
     state = _read_json(run / "state.json")
     cfg = _read_json(run / "config.json")
     prefix = prefix or f"{cfg['env'].replace('_', '-')}-{cfg['algorithm'].lower()}"
@@ -1243,12 +1248,7 @@ def config_from_args(args: argparse.Namespace) -> JobConfig:
 
 def park_run(run_name: str, out: str | Path | None = None) -> Path:
     """Park local zoo run `run_name` (its last checkpoint) into ``datasets/zoo-runs/<run>``."""
-    run = run_dir(run_name)
-    if not (run / "config.json").exists():
-        raise UnknownIdError(
-            "zoo run", run_name, sorted(p.parent.name for p in run.parent.glob("*/config.json")),
-            hint="`pldt-bench policies list --runs` lists them",
-        )  # fmt: skip
+    run = _local_run(run_name, "config.json", "`pldt-bench policies list --runs` lists them")
     cfg_json = _read_json(run / "config.json")
     cfg = _job_config(cfg_json)
     zenv = ZooEnv(**cfg_json["zoo_env"]) if "zoo_env" in cfg_json else None
