@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from pldt_bench.data import cache, minari_io, sources
-from pldt_bench.data.cards import DatasetRegistry, dataset_registry
+from pldt_bench.data.cards import DatasetRegistry, dataset_registry, get_dataset
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import DataError, UnknownIdError
 
@@ -429,6 +429,26 @@ def test_import_minari_and_dqn_replay(
     assert kinds["observations.npy"] == zipfile.ZIP_DEFLATED  # frames are stored compressed
     back = cache.load_dataset("breakout-mixed-v0")
     assert back.checksum() == atari.checksum() and back.frame_stack == 4
+
+
+def test_dqn_replay_import_samples_dts_size_by_default(
+    calls: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The card generates 200k transitions of our own runs; real DQN-replay data is sampled at
+    DT's 500k unless --n-steps says otherwise."""
+    from pldt_bench.data import sources
+
+    asked: dict[str, int] = {}
+
+    def fake(folder, *, n_steps, seed, progress):
+        asked.update(n_steps=n_steps, seed=seed)
+        raise DataError("stop here")
+
+    monkeypatch.setattr(sources, "read_dqn_replay", fake)
+    with pytest.raises(DataError, match="stop here"):
+        cache.import_dataset("breakout-mixed", dqn_replay=tmp_path, progress=False)
+    assert asked == {"n_steps": 500_000, "seed": get_dataset("breakout-mixed-v0").seed}
+    assert get_dataset("breakout-mixed-v0").n_steps == 200_000
 
 
 # ---------------------------------------------------------------------------- verify

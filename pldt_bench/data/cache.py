@@ -185,8 +185,8 @@ def import_dataset(
     dataset id, checked against the task's spaces, with its origin recorded.
 
     Exactly one of `d4rl` (an hdf5 file), `minari` (a Minari id in the local store, or a
-    folder) or `dqn_replay` (a game's folder; sampled with DT's protocol, `n_steps` and `seed`
-    defaulting to the card's) is given."""
+    folder) or `dqn_replay` (a game's folder; sampled with DT's protocol: `n_steps` defaults to
+    DT's 500k, whatever size the card generates, and `seed` to the card's) is given."""
     given = [(k, v) for k, v in (("d4rl", d4rl), ("minari", minari),
                                  ("dqn_replay", dqn_replay)) if v is not None]  # fmt: skip
     if len(given) != 1:
@@ -208,7 +208,7 @@ def import_dataset(
     else:
         ep = sources.read_dqn_replay(
             where,
-            n_steps=spec.n_steps if n_steps is None else n_steps,
+            n_steps=sources.DT_ATARI_STEPS if n_steps is None else n_steps,
             seed=spec.seed if seed is None else seed,
             progress=progress,
         )

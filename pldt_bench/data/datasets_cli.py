@@ -109,7 +109,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--from-dqn-replay", metavar="DIR",
         help="a DQN-replay game folder (<Game>/1/replay_logs), sampled with DT's 1%% protocol",
     )  # fmt: skip
-    q.add_argument("--n-steps", type=int, help="DQN-replay: transitions to sample (card's)")
+    q.add_argument("--n-steps", type=int, help="DQN-replay: transitions to sample (DT's 500k)")
     q.add_argument("--seed", type=int, help="DQN-replay: sampling seed (card's)")
     q.add_argument("--force", action="store_true", help="replace a dataset already in the cache")
     q.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -276,10 +276,14 @@ class _NpyGzStream:
         self._row += out.shape[0]
 
 
+# DT's Atari datasets: 1% of a DQN-replay run (kzl/decision-transformer atari/run_dt_atari.py).
+DT_ATARI_STEPS = 500_000
+
+
 def read_dqn_replay(
     folder: str | Path,
     *,
-    n_steps: int = 500_000,
+    n_steps: int = DT_ATARI_STEPS,
     seed: int = 0,
     num_buffers: int = 50,
     trajectories_per_buffer: int = 10,

@@ -108,7 +108,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "ship-stages",
         help="ship K snapshots of one run as PREFIX-1..K (the Atari mixtures' policies)",
         description="Pick the run's evaluated snapshots nearest to 1/K, 2/K, ..., K/K of its "
-        "last evaluated step and ship each (re-measured) as PREFIX-i, in training order. "
+        "last evaluated step and ship each (re-measured) as PREFIX-i, in training order; of "
+        "the snapshots before learning starts (all the initial network) only the last counts. "
         "Example: pldt-bench policies ship-stages breakout-dqn-s0 --stages 5",
     )
     ss.add_argument("run", help="local zoo run name, e.g. breakout-dqn-s0")
