@@ -596,3 +596,31 @@ def test_a_parked_dqn_run_resumes_with_its_networks_and_counters(tmp_path, monke
     assert torch.equal(again.model.policy.optimizer.state_dict()["state"][0]["exp_avg"], adam)
     assert again.model._n_calls == n_calls  # the refill acts without calling _on_step
     assert again.model.num_timesteps == job.model.num_timesteps + 20
+
+
+@pytest.mark.slow
+def test_an_evaluation_cap_shortens_episodes_and_travels_to_the_shipped_policy(
+    tmp_path, monkeypatch
+):
+    """--eval-max-steps caps a run's evaluation episodes (Seaquest's idle Q-networks ran every
+    27k-step episode to the limit); the cap is recorded, shipping re-measures with it, and a
+    resume may change it."""
+    from pldt_bench.zoo.train import env_factory, evaluate
+
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
+    with pytest.raises(BenchError, match="--eval-max-steps must be >= 1"):
+        _config(eval_max_steps=0).validate()
+    job = _trained(_config(total_steps=200, medium_score=1e9, eval_max_steps=4))
+    evals = job.state["evaluations"]
+    assert [e["length_mean"] <= 4 for e in evals] == [True, True]
+    snap = job.dir / f"{evals[-1]['snapshot']}.json"
+    assert read_metadata(snap)["evaluation"]["max_episode_steps"] == 4
+    uncapped = evaluate(load_policy(snap), env_factory(TOY), episodes=10, first_seed=1_000_000)
+    assert uncapped.length_mean > 4  # so the cap is what shortened the run's episodes
+    shipped = read_metadata(ship(snap, "toy-capped", out_dir=tmp_path / "ship", half=False))
+    assert shipped["evaluation"]["max_episode_steps"] == 4
+    assert shipped["evaluation"]["length_mean"] <= 4
+    again = Job(_config(total_steps=300, medium_score=1e9), zenv=TOY, log=lambda m: None)
+    again.start(resume=True)  # the cap is an evaluation setting: a resume may drop it
+    last = again.run()["evaluations"][-1]
+    assert last["steps"] == 300 and last["length_mean"] > 4

@@ -41,6 +41,12 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-every", type=int, default=10_000)
     p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument(
+        "--eval-max-steps", type=int, default=None, metavar="STEPS",
+        help="cap evaluation episodes at STEPS agent steps (default: the catalogue's limit; "
+        "Mnih et al. 2015's 5 min of Atari play is 4500), for policies that stall without "
+        "losing; may change on --resume",
+    )  # fmt: skip
     p.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds")
     p.add_argument("--no-replay", action="store_true", help="do not record transitions")
     p.add_argument(
@@ -214,9 +220,11 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     policy = load_policy(args.name)
     zenv = _zenv_for(policy.provenance)
+    cap = policy.evaluation.max_episode_steps if policy.evaluation else None  # as it was shipped
     ev = evaluate(
         policy,
-        env_factory(zenv),
+        env_factory(zenv, max_episode_steps=cap),
+        max_episode_steps=cap,
         episodes=args.episodes,
         first_seed=args.seed,
         rng=np.random.default_rng(args.seed),
@@ -228,6 +236,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(
         f"{policy.name}: return {ev.return_mean:.1f} ± {ev.return_std:.1f} over {ev.episodes} "
         f"episodes (seeds {ev.first_seed}..{ev.first_seed + ev.episodes - 1}), normalised {score}"
+        + (f", episodes capped at {cap} steps as shipped" if cap else "")
     )
     return 0
 

@@ -197,10 +197,16 @@ def make_env(
     return gym.make(env_id, **kwargs)
 
 
-def env_factory(zenv: ZooEnv, *, train: bool = False) -> Callable[[], Any]:
-    """A maker of `zenv`'s environment with the catalogue's time limit (see :func:`make_env`)."""
+def env_factory(
+    zenv: ZooEnv, *, train: bool = False, max_episode_steps: int | None = None
+) -> Callable[[], Any]:
+    """A maker of `zenv`'s environment with the catalogue's time limit, or the shorter
+    `max_episode_steps` (an evaluation cap; see :func:`make_env`)."""
+    limit = zenv.max_episode_steps
+    if max_episode_steps is not None:
+        limit = min(limit, max_episode_steps) if limit else max_episode_steps
     return lambda: make_env(zenv.env_id, zenv.env_kwargs, train=train,
-                            max_episode_steps=zenv.max_episode_steps)  # fmt: skip
+                            max_episode_steps=limit)  # fmt: skip
 
 
 # ------------------------------------------------------------------------ evaluation
@@ -228,9 +234,14 @@ def evaluate(
     epsilon: float = 0.0,
     zenv: ZooEnv | None = None,
     env_id: str = "",
+    max_episode_steps: int | None = None,
 ) -> Evaluation:
     """Play `episodes` episodes (episode i: reset(seed=first_seed + i)) in lockstep, one batched
-    act() per step, and summarise the returns. Same seeds → same numbers."""
+    act() per step, and summarise the returns. Same seeds → same numbers.
+
+    `max_episode_steps` is only recorded (Evaluation.max_episode_steps): an evaluation cap
+    shorter than the task's limit must already be applied by `env_fn`
+    (``env_factory(zenv, max_episode_steps=...)``)."""
     if episodes < 1:
         raise BenchError(f"episodes must be >= 1, got {episodes}")
     rng = rng if rng is not None else np.random.default_rng(first_seed)
@@ -259,6 +270,7 @@ def evaluate(
         epsilon=epsilon, length_mean=float(lengths.mean()), normalised_score=score,
         normalised_std=100.0 * std / scale if scale else None,
         reference=f"{zenv.name}: {zenv.ref_source}" if zenv and score is not None else "",
+        max_episode_steps=max_episode_steps,
     )  # fmt: skip
 
 
@@ -298,6 +310,13 @@ class JobConfig:
     eval_epsilon: float | None = None
     """ε-greedy during evaluations of discrete policies; None → 0.05 for DQN (Mnih et al. 2015
     evaluated with ε = 0.05; a greedy Atari policy can stall forever, e.g. never pressing FIRE)."""
+    eval_max_steps: int | None = None
+    """Time limit of evaluation episodes in agent steps when shorter than the catalogue's
+    (Atari: 27 000 = 108k frames, Machado et al. 2018); None: the catalogue's. Mnih et al. 2015
+    evaluated for at most 5 min of play (18 000 frames = 4 500 steps). A cap matters only for
+    a policy that stalls without losing (Seaquest's early Q-networks idle at the surface, so
+    every 27k-step evaluation episode ran to the limit); the cap is recorded in each
+    evaluation, and shipping a snapshot re-measures it with the same cap."""
     checkpoint_every_s: float = 300.0
     """Seconds between periodic checkpoints."""
     record_replay: bool = True
@@ -336,6 +355,10 @@ class JobConfig:
             raise BenchError("--steps and eval_every must be positive")
         if self.eval_episodes < 1:
             raise BenchError("eval_episodes must be >= 1 (the zoo ships evaluations of >= 10)")
+        if self.eval_max_steps is not None and self.eval_max_steps < 1:
+            raise BenchError(
+                f"--eval-max-steps must be >= 1 (agent steps), got {self.eval_max_steps}"
+            )
         if self.quality not in ("expert", "medium", "stages"):
             raise BenchError(f"unknown quality {self.quality!r}; use expert, medium or stages")
 
@@ -475,7 +498,8 @@ class Job:
 
     # ---------------------------------------------------------------- setup
     def _env_fn(self, train: bool) -> Callable[[], Any]:
-        return env_factory(self.zenv, train=train)
+        cap = None if train else self.config.eval_max_steps
+        return env_factory(self.zenv, train=train, max_episode_steps=cap)
 
     def _new_model(self) -> Any:
         import stable_baselines3 as sb3
@@ -785,7 +809,7 @@ class Job:
         ev = evaluate(
             policy, self._env_fn(train=False), episodes=self.config.eval_episodes,
             first_seed=self.config.eval_seed, zenv=self.zenv,
-            epsilon=self.config.evaluation_epsilon,
+            epsilon=self.config.evaluation_epsilon, max_episode_steps=self.config.eval_max_steps,
         )  # fmt: skip
         name = f"{self.config.run_name}-{steps:09d}"
         policy.with_info(name=name, evaluation=ev).save(self.dir / "snapshots" / name)
@@ -913,13 +937,14 @@ class Job:
 
 
 # Settings a resumed run may change; every other one defines the run and must match.
-# zoo_env is descriptive (catalogue references may be filled in later); eval_every only sets
-# how often snapshots are taken (evaluations use their own environments and generator, so the
-# training is the same); settings a newer version added are compared only when the run's
+# zoo_env is descriptive (catalogue references may be filled in later); eval_every and
+# eval_max_steps only set how often snapshots are taken and how long evaluation episodes may run
+# (evaluations use their own environments and generator, so the training is the same); settings a newer version added are compared only when the run's
 # config.json has them.
 _MUTABLE = frozenset(
-    {"total_steps", "checkpoint_every_s", "quality", "config_version", "zoo_env", "eval_every"}
-)
+    {"total_steps", "checkpoint_every_s", "quality", "config_version", "zoo_env", "eval_every",
+     "eval_max_steps"}
+)  # fmt: skip
 
 
 def _initial_state() -> dict[str, Any]:
@@ -1005,9 +1030,10 @@ def ship(
     """Copy a run snapshot into the shipped policies (`datasets/policies/<name>`), re-measured.
 
     Re-evaluates over `episodes` seeded episodes (100 by default: hopper's first expert
-    candidate measured 90.5 over 20 episodes and 86.1 over 100) (float32 and, if `half`, float16 weights: float16
-    is kept only when its mean return is within 1% of the reference range — or of |R| without
-    references — of float32's). Refuses an 'expert'/'medium' name (or `quality`) that the measured
+    candidate measured 90.5 over 20 episodes and 86.1 over 100), float32 and, if `half`, float16
+    weights: float16 is kept only when its mean return is within 1% of the reference range — or
+    of |R| without references — of float32's. Episodes are capped as the snapshot's own
+    evaluation was (the run's ``eval_max_steps``). Refuses an 'expert'/'medium' name (or `quality`) that the measured
     score does not reach. `note` is prepended to the shipped notes (e.g. which stage it is)."""
     from pldt_bench.data.policy import policies_dir
 
@@ -1016,11 +1042,11 @@ def ship(
     if prov is None:
         raise DataError(f"{snapshot} has no provenance; export snapshots with the zoo")
     zenv = _zenv_for(prov)
-    env_fn = env_factory(zenv)
+    cap = policy.evaluation.max_episode_steps if policy.evaluation else None  # the run's
+    env_fn = env_factory(zenv, max_episode_steps=cap)
     eps = 0.05 if policy.spec.discrete else 0.0  # as JobConfig.evaluation_epsilon
-    ev32 = evaluate(
-        policy, env_fn, episodes=episodes, first_seed=first_seed, zenv=zenv, epsilon=eps
-    )
+    ev32 = evaluate(policy, env_fn, episodes=episodes, first_seed=first_seed, zenv=zenv,
+                    epsilon=eps, max_episode_steps=cap)  # fmt: skip
     level = quality or next((q for q in ("expert", "medium") if name.endswith(f"-{q}")), None)
     got = quality_of(ev32.normalised_score)
     unreferenced = ev32.normalised_score is None
@@ -1036,7 +1062,7 @@ def ship(
     if half:
         policy.save(tmp, half=True)
         ev16 = evaluate(load_policy(tmp), env_fn, episodes=episodes, first_seed=first_seed,
-                        zenv=zenv, epsilon=eps)  # fmt: skip
+                        zenv=zenv, epsilon=eps, max_episode_steps=cap)  # fmt: skip
         scale = _ref_range(zenv) or abs(ev32.return_mean)
         use_half = abs(ev16.return_mean - ev32.return_mean) <= 0.01 * max(scale, 1e-9)
         ev = ev16 if use_half else ev32
@@ -1243,6 +1269,7 @@ def config_from_args(args: argparse.Namespace) -> JobConfig:
         quality=args.quality, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
         checkpoint_every_s=args.checkpoint_every, record_replay=not args.no_replay,
         hyperparameters=hp, run=args.run, init_from=getattr(args, "init_from", "") or "",
+        eval_max_steps=getattr(args, "eval_max_steps", None),
     )  # fmt: skip
 
 
