@@ -602,15 +602,15 @@ def test_a_parked_dqn_run_resumes_with_its_networks_and_counters(tmp_path, monke
 def test_an_evaluation_cap_shortens_episodes_and_travels_to_the_shipped_policy(
     tmp_path, monkeypatch
 ):
-    """--eval-max-steps caps a run's evaluation episodes (Seaquest's idle Q-networks ran every
-    27k-step episode to the limit); the cap is recorded, shipping re-measures with it, and a
-    resume may change it."""
+    """--eval-max-episode-steps caps a run's evaluation episodes (Seaquest's idle Q-networks ran
+    every 27k-step episode to the limit); the cap is recorded, shipping re-measures with it, and
+    a resume may change it."""
     from pldt_bench.zoo.train import env_factory, evaluate
 
     monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
-    with pytest.raises(BenchError, match="--eval-max-steps must be >= 1"):
-        _config(eval_max_steps=0).validate()
-    job = _trained(_config(total_steps=200, medium_score=1e9, eval_max_steps=4))
+    with pytest.raises(BenchError, match="--eval-max-episode-steps must be >= 1"):
+        _config(eval_max_episode_steps=0).validate()
+    job = _trained(_config(total_steps=200, medium_score=1e9, eval_max_episode_steps=4))
     evals = job.state["evaluations"]
     assert [e["length_mean"] <= 4 for e in evals] == [True, True]
     snap = job.dir / f"{evals[-1]['snapshot']}.json"

@@ -42,7 +42,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-every", type=int, default=10_000)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument(
-        "--eval-max-steps", type=int, default=None, metavar="STEPS",
+        "--eval-max-episode-steps", type=int, default=None, metavar="STEPS",
         help="cap evaluation episodes at STEPS agent steps (default: the catalogue's limit; "
         "Mnih et al. 2015's 5 min of Atari play is 4500), for policies that stall without "
         "losing; may change on --resume",

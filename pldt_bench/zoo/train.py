@@ -310,7 +310,7 @@ class JobConfig:
     eval_epsilon: float | None = None
     """ε-greedy during evaluations of discrete policies; None → 0.05 for DQN (Mnih et al. 2015
     evaluated with ε = 0.05; a greedy Atari policy can stall forever, e.g. never pressing FIRE)."""
-    eval_max_steps: int | None = None
+    eval_max_episode_steps: int | None = None
     """Time limit of evaluation episodes in agent steps when shorter than the catalogue's
     (Atari: 27 000 = 108k frames, Machado et al. 2018); None: the catalogue's. Mnih et al. 2015
     evaluated for at most 5 min of play (18 000 frames = 4 500 steps). A cap matters only for
@@ -355,10 +355,9 @@ class JobConfig:
             raise BenchError("--steps and eval_every must be positive")
         if self.eval_episodes < 1:
             raise BenchError("eval_episodes must be >= 1 (the zoo ships evaluations of >= 10)")
-        if self.eval_max_steps is not None and self.eval_max_steps < 1:
-            raise BenchError(
-                f"--eval-max-steps must be >= 1 (agent steps), got {self.eval_max_steps}"
-            )
+        cap = self.eval_max_episode_steps
+        if cap is not None and cap < 1:
+            raise BenchError(f"--eval-max-episode-steps must be >= 1 (agent steps), got {cap}")
         if self.quality not in ("expert", "medium", "stages"):
             raise BenchError(f"unknown quality {self.quality!r}; use expert, medium or stages")
 
@@ -498,7 +497,7 @@ class Job:
 
     # ---------------------------------------------------------------- setup
     def _env_fn(self, train: bool) -> Callable[[], Any]:
-        cap = None if train else self.config.eval_max_steps
+        cap = None if train else self.config.eval_max_episode_steps
         return env_factory(self.zenv, train=train, max_episode_steps=cap)
 
     def _new_model(self) -> Any:
@@ -809,7 +808,8 @@ class Job:
         ev = evaluate(
             policy, self._env_fn(train=False), episodes=self.config.eval_episodes,
             first_seed=self.config.eval_seed, zenv=self.zenv,
-            epsilon=self.config.evaluation_epsilon, max_episode_steps=self.config.eval_max_steps,
+            epsilon=self.config.evaluation_epsilon,
+            max_episode_steps=self.config.eval_max_episode_steps,
         )  # fmt: skip
         name = f"{self.config.run_name}-{steps:09d}"
         policy.with_info(name=name, evaluation=ev).save(self.dir / "snapshots" / name)
@@ -938,12 +938,13 @@ class Job:
 
 # Settings a resumed run may change; every other one defines the run and must match.
 # zoo_env is descriptive (catalogue references may be filled in later); eval_every and
-# eval_max_steps only set how often snapshots are taken and how long evaluation episodes may run
-# (evaluations use their own environments and generator, so the training is the same); settings a newer version added are compared only when the run's
+# eval_max_episode_steps only set how often snapshots are taken and how long evaluation
+# episodes may run (evaluations use their own environments and generator, so the training is
+# the same); settings a newer version added are compared only when the run's
 # config.json has them.
 _MUTABLE = frozenset(
     {"total_steps", "checkpoint_every_s", "quality", "config_version", "zoo_env", "eval_every",
-     "eval_max_steps"}
+     "eval_max_episode_steps"}
 )  # fmt: skip
 
 
@@ -1033,8 +1034,9 @@ def ship(
     candidate measured 90.5 over 20 episodes and 86.1 over 100), float32 and, if `half`, float16
     weights: float16 is kept only when its mean return is within 1% of the reference range — or
     of |R| without references — of float32's. Episodes are capped as the snapshot's own
-    evaluation was (the run's ``eval_max_steps``). Refuses an 'expert'/'medium' name (or `quality`) that the measured
-    score does not reach. `note` is prepended to the shipped notes (e.g. which stage it is)."""
+    evaluation was (the run's ``eval_max_episode_steps``). Refuses an 'expert'/'medium' name
+    (or `quality`) that the measured score does not reach. `note` is prepended to the shipped
+    notes (e.g. which stage it is)."""
     from pldt_bench.data.policy import policies_dir
 
     policy = load_policy(snapshot)
@@ -1269,7 +1271,7 @@ def config_from_args(args: argparse.Namespace) -> JobConfig:
         quality=args.quality, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
         checkpoint_every_s=args.checkpoint_every, record_replay=not args.no_replay,
         hyperparameters=hp, run=args.run, init_from=getattr(args, "init_from", "") or "",
-        eval_max_steps=getattr(args, "eval_max_steps", None),
+        eval_max_episode_steps=getattr(args, "eval_max_episode_steps", None),
     )  # fmt: skip
 
 
