@@ -624,3 +624,14 @@ def test_an_evaluation_cap_shortens_episodes_and_travels_to_the_shipped_policy(
     again.start(resume=True)  # the cap is an evaluation setting: a resume may drop it
     last = again.run()["evaluations"][-1]
     assert last["steps"] == 300 and last["length_mean"] > 4
+    capped = _config(total_steps=400, medium_score=1e9, eval_max_episode_steps=4)
+    third = Job(capped, zenv=TOY, log=lambda m: None)
+    third.start(resume=True)
+    third.run()
+    # Stages come from snapshots at 100, 300 (evaluated uncapped) and 400: all are shipped
+    # with the run's current cap.
+    paths = ship_stages("toy", "toy-stage", stages=3, out_dir=tmp_path / "stages", half=False)
+    metas = [read_metadata(p)["evaluation"] for p in paths]
+    assert [m["max_episode_steps"] for m in metas] == [4, 4, 4]
+    assert all(m["length_mean"] <= 4 for m in metas)
+    assert [read_metadata(p)["provenance"]["total_steps"] for p in paths] == [100, 300, 400]

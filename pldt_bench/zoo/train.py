@@ -1027,6 +1027,7 @@ def ship(
     half: bool = True,
     quality: str | None = None,
     note: str = "",
+    max_episode_steps: int | None = None,
 ) -> Path:
     """Copy a run snapshot into the shipped policies (`datasets/policies/<name>`), re-measured.
 
@@ -1034,7 +1035,7 @@ def ship(
     candidate measured 90.5 over 20 episodes and 86.1 over 100), float32 and, if `half`, float16
     weights: float16 is kept only when its mean return is within 1% of the reference range — or
     of |R| without references — of float32's. Episodes are capped as the snapshot's own
-    evaluation was (the run's ``eval_max_episode_steps``). Refuses an 'expert'/'medium' name
+    evaluation was (the run's ``eval_max_episode_steps``), or at `max_episode_steps`. Refuses an 'expert'/'medium' name
     (or `quality`) that the measured score does not reach. `note` is prepended to the shipped
     notes (e.g. which stage it is)."""
     from pldt_bench.data.policy import policies_dir
@@ -1044,7 +1045,9 @@ def ship(
     if prov is None:
         raise DataError(f"{snapshot} has no provenance; export snapshots with the zoo")
     zenv = _zenv_for(prov)
-    cap = policy.evaluation.max_episode_steps if policy.evaluation else None  # the run's
+    cap = max_episode_steps
+    if cap is None and policy.evaluation is not None:
+        cap = policy.evaluation.max_episode_steps  # as the run evaluated it
     env_fn = env_factory(zenv, max_episode_steps=cap)
     eps = 0.05 if policy.spec.discrete else 0.0  # as JobConfig.evaluation_epsilon
     ev32 = evaluate(policy, env_fn, episodes=episodes, first_seed=first_seed, zenv=zenv,
@@ -1124,7 +1127,9 @@ def ship_stages(
 ) -> list[Path]:
     """Ship `stages` snapshots of one run as ``<prefix>-1 … <prefix>-K`` (training order): the
     Atari mixtures' policies (``datasets/atari.toml``). Each is re-measured over `episodes`
-    (>= 10) seeded episodes by :func:`ship`; its notes say which stage and step it is."""
+    (>= 10) seeded episodes by :func:`ship`, with the run's evaluation cap (its config's
+    ``eval_max_episode_steps``, also for snapshots taken before it was set); its notes say which
+    stage and step it is."""
     if episodes < 10:
         raise BenchError(
             f"--episodes must be >= 10 (the zoo ships evaluations of >= 10), got {episodes}"
@@ -1144,7 +1149,8 @@ def ship_stages(
         note = (f"stage {i} of {stages} of run {run_name}: its snapshot at step {e['steps']} "
                 f"(of {picked[-1]['steps']})")  # fmt: skip
         paths.append(ship(run / f"{e['snapshot']}.json", f"{prefix}-{i}", out_dir=out_dir,
-                          episodes=episodes, half=half, note=note))  # fmt: skip
+                          episodes=episodes, half=half, note=note,
+                          max_episode_steps=cfg.get("eval_max_episode_steps")))  # fmt: skip
     return paths
 
 
