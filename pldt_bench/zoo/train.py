@@ -1205,6 +1205,10 @@ Atari runs use DQN (rl-baselines3-zoo's Atari settings, Nature-DQN CNN with a 25
 connected layer: `DQN_DEFAULTS`) and ship `<game>-dqn-1 … 5`, five snapshots of one run spread
 from early to final play (`policies ship-stages`), for the DQN-replay-like mixtures of
 `datasets/atari.toml`; they are evaluated with ε = 0.05 (Mnih et al. 2015) over 10 episodes.
+Seaquest's evaluation episodes are capped at 4,500 agent steps (Mnih et al.'s 5 minutes of play;
+`policies train --eval-max-episode-steps`, recorded as the evaluation's `max_episode_steps`): its
+Q-network at 25k steps idles at the surface, and each uncapped episode ran to the 27,000-step
+limit.
 """
 
 
