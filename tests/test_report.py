@@ -198,6 +198,13 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
         f"hopper-medium {read_metadata('hopper-medium')['evaluation']['normalised_score']:.1f}; "
         f"hopper-td3-320k {hopper_expert:.1f} |" in text
     )
+    # The runs here trained on data with checksum ab…ab, which no card pins: the board says the
+    # cards were rebuilt since, so the policy column is not read as the runs' data.
+    from pldt_bench.data.cards import dataset_registry
+
+    pinned = dataset_registry()["hopper-medium-expert-v0"].checksum
+    assert pinned is not None and "Rebuilt since these runs: the cards of " in text
+    assert f"hopper-medium-expert-v0 (now {pinned.split(':')[-1][:12]})" in text
     out = tmp_path / "board" / "leaderboard.md"
     out.parent.mkdir()
     args = ["leaderboard", "--results", str(st.root), "--out", str(out), "--reps", "200"]

@@ -27,12 +27,15 @@ MAIN = "cpu-leaderboard"
 
 
 def datasets_table(res: SuiteResults) -> str:
-    """Per task: dataset card, how it was made, its size, and the checksum the runs trained on."""
+    """Per task: dataset card, how it was made, its size, and the checksum the runs trained on;
+    then the cards that now pin other data than the runs trained on (rebuilt since), because
+    the behaviour-policy column describes what each card builds now."""
     from pldt_bench.catalog import get_task
     from pldt_bench.data.cards import dataset_registry
 
     cards = dataset_registry()
     rows = []
+    rebuilt: list[str] = []
     for t in res.suite.tasks:
         task = get_task(t.id)
         checksums = sorted({str(h.get("dataset_checksum")) for k, h in res.headers.items()
@@ -59,9 +62,18 @@ def datasets_table(res: SuiteResults) -> str:
         rows.append(
             [t.id, card.id, how, behaviour, f"{card.n_steps:,} steps", ", ".join(short) or "—"]
         )
+        if checksums and card.checksum and card.checksum not in checksums:
+            rebuilt.append(f"{card.id} (now {card.checksum.split(':')[-1][:12]})")
     header = ["task", "dataset", "made by", "behaviour policy: measured normalised score",
               "size", "checksum (sha256, first 12)"]  # fmt: skip
-    return md_table(header, rows)
+    text = md_table(header, rows)
+    if rebuilt:
+        text += (
+            "\n\nRebuilt since these runs: the cards of " + ", ".join(rebuilt) + " pin other "
+            "data than the checksums above, which the runs trained on; the behaviour-policy "
+            "column describes what the cards build now (`pldt-bench datasets show ID`)."
+        )
+    return text
 
 
 def _behaviour(cards: DatasetRegistry, dataset_id: str) -> list[str]:
