@@ -16,6 +16,7 @@ import pytest
 
 from pldt_bench.data import cache, measured
 from pldt_bench.data.cards import SLICE_RECIPES, dataset_registry, get_dataset, load_card_file
+from pldt_bench.data.policy import read_metadata
 from pldt_bench.errors import DataError
 from pldt_bench.paths import catalog_dir
 
@@ -92,9 +93,18 @@ def test_readme_says_when_a_level_is_not_reached() -> None:
         table = measured.render(builds)
         return next(ln for ln in table.splitlines() if ln.startswith(f"| {dataset_id} |"))
 
-    # hopper-expert's policy is below 90 (86.1 over 100 episodes): named "not expert" whatever
-    # its data scores; hopper-medium's policy is medium, so low data is called out on its own.
-    assert "**not expert**: policy 86.1, data 95.0, not >= 90" in row("hopper-expert-v0", 95.0)
+    # walker2d-expert's policy is below 90: named "not expert" whatever its data scores;
+    # hopper-expert's and hopper-medium's policies reach their levels, so low data is called
+    # out on its own.
+    walker = read_metadata("walker2d-td3-560k")["evaluation"]["normalised_score"]
+    assert f"**not expert**: policy {walker:.1f}, data 95.0, not >= 90" in row(
+        "walker2d-expert-v0", 95.0
+    )
+    hopper = read_metadata("hopper-expert")["evaluation"]["normalised_score"]
+    assert hopper >= 90
+    assert "expert (>= 90): policy and data both are" in row("hopper-expert-v0", 95.0)
+    assert f"**data below expert**: its episodes score 80.0, not >= 90 (the policy alone: " \
+        f"{hopper:.1f})" in row("hopper-expert-v0", 80.0)  # fmt: skip
     assert "**data below medium**: its episodes score 20.0, not in [25, 65]" in row(
         "hopper-medium-v0", 20.0
     )

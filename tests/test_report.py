@@ -193,10 +193,10 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
     # medium-expert task whose "expert" half is below expert level says so.
     from pldt_bench.data.policy import read_metadata
 
-    hopper_expert = read_metadata("hopper-td3-320k")["evaluation"]["normalised_score"]
+    hopper_expert = read_metadata("hopper-expert")["evaluation"]["normalised_score"]
     assert (
         f"hopper-medium {read_metadata('hopper-medium')['evaluation']['normalised_score']:.1f}; "
-        f"hopper-td3-320k {hopper_expert:.1f} |" in text
+        f"hopper-expert {hopper_expert:.1f} |" in text
     )
     # The runs here trained on data with checksum ab…ab, which no card pins: the board says the
     # cards were rebuilt since, so the policy column is not read as the runs' data.
@@ -307,8 +307,8 @@ def test_data_table_says_when_a_behaviour_policy_has_no_score(monkeypatch) -> No
 
     real = policy_mod.read_metadata
     unscored = {"hopper-medium": {"evaluation": None},
-                "hopper-td3-320k": {"evaluation": {"normalised_score": None}}}  # fmt: skip
+                "hopper-expert": {"evaluation": {"normalised_score": None}}}  # fmt: skip
     monkeypatch.setattr(policy_mod, "read_metadata",
                         lambda name: unscored.get(str(name)) or real(name))  # fmt: skip
     got = leaderboard._behaviour(dataset_registry(), "hopper-medium-expert-v0")
-    assert got == ["hopper-medium (no measured score)", "hopper-td3-320k (no measured score)"]
+    assert got == ["hopper-medium (no measured score)", "hopper-expert (no measured score)"]
