@@ -203,7 +203,8 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
     from pldt_bench.data.cards import dataset_registry
 
     pinned = dataset_registry()["hopper-medium-expert-v0"].checksum
-    assert pinned is not None and "Rebuilt since these runs: the cards of " in text
+    assert pinned is not None and "† Rebuilt since these runs: the cards of " in text
+    assert "| 400,000 steps | abababababab † |" in text
     assert f"hopper-medium-expert-v0 (now {pinned.split(':')[-1][:12]})" in text
     out = tmp_path / "board" / "leaderboard.md"
     out.parent.mkdir()

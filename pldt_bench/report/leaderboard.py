@@ -57,19 +57,18 @@ def datasets_table(res: SuiteResults) -> str:
             how += f" ({', '.join(card.policies)})"
         if card.components:
             how += f" ({' + '.join(card.components)})"
-        short = [c.split(":")[-1][:12] for c in checksums]
+        short = ", ".join(c.split(":")[-1][:12] for c in checksums) or "—"
         behaviour = "; ".join(_behaviour(cards, card.id)) or "—"
-        rows.append(
-            [t.id, card.id, how, behaviour, f"{card.n_steps:,} steps", ", ".join(short) or "—"]
-        )
         if checksums and card.checksum and card.checksum not in checksums:
             rebuilt.append(f"{card.id} (now {card.checksum.split(':')[-1][:12]})")
+            short += " †"
+        rows.append([t.id, card.id, how, behaviour, f"{card.n_steps:,} steps", short])
     header = ["task", "dataset", "made by", "behaviour policy: measured normalised score",
               "size", "checksum (sha256, first 12)"]  # fmt: skip
     text = md_table(header, rows)
     if rebuilt:
         text += (
-            "\n\nRebuilt since these runs: the cards of " + ", ".join(rebuilt) + " pin other "
+            "\n\n† Rebuilt since these runs: the cards of " + ", ".join(rebuilt) + " pin other "
             "data than the checksums above, which the runs trained on; the behaviour-policy "
             "column describes what the cards build now (`pldt-bench datasets show ID`)."
         )
