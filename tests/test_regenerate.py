@@ -96,7 +96,8 @@ def test_readme_says_when_a_level_is_not_reached() -> None:
     # walker2d-expert's policy is below 90: named "not expert" whatever its data scores;
     # hopper-expert's and hopper-medium's policies reach their levels, so low data is called
     # out on its own.
-    walker = read_metadata("walker2d-td3-560k")["evaluation"]["normalised_score"]
+    walker_policy = get_dataset("walker2d-expert-v0").policies[0]
+    walker = read_metadata(walker_policy)["evaluation"]["normalised_score"]
     assert f"**not expert**: policy {walker:.1f}, data 95.0, not >= 90" in row(
         "walker2d-expert-v0", 95.0
     )
