@@ -181,7 +181,7 @@ class Evaluation:
     """Which references normalised the score ('hopper: D4RL d4rl/infos.py')."""
     max_episode_steps: int | None = None
     """Time limit of the evaluation episodes in agent steps when it was shorter than the task's
-    (an Atari zoo run's ``eval_max_steps``); None: the task's own limit (the catalogue's)."""
+    (a zoo run's ``eval_max_episode_steps``); None: the task's own limit (the catalogue's)."""
 
 
 def package_versions() -> dict[str, str]:

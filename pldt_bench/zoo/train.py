@@ -1034,10 +1034,10 @@ def ship(
     Re-evaluates over `episodes` seeded episodes (100 by default: hopper's first expert
     candidate measured 90.5 over 20 episodes and 86.1 over 100), float32 and, if `half`, float16
     weights: float16 is kept only when its mean return is within 1% of the reference range — or
-    of |R| without references — of float32's. Episodes are capped as the snapshot's own
-    evaluation was (the run's ``eval_max_episode_steps``), or at `max_episode_steps`. Refuses an 'expert'/'medium' name
-    (or `quality`) that the measured score does not reach. `note` is prepended to the shipped
-    notes (e.g. which stage it is)."""
+    of |R| without references — of float32's. Episodes are capped at `max_episode_steps`, or
+    as the snapshot's own evaluation was (the run's ``eval_max_episode_steps``). Refuses an
+    'expert'/'medium' name (or `quality`) that the measured score does not reach. `note` is
+    prepended to the shipped notes (e.g. which stage it is)."""
     from pldt_bench.data.policy import policies_dir
 
     policy = load_policy(snapshot)
