@@ -27,6 +27,7 @@ from pldt_bench.algos.transformer import (
     interleave,
     token_rows,
 )
+from pldt_bench.precision import check_precision
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,11 @@ class DTConfig:
     batch_size: int = 64
     """Segments per update."""
     precision: str = "fp32"
-    """'fp32', or 'bf16' to autocast matmuls to bfloat16 on the CPU (faster, slightly noisier)."""
+    """'fp32', or 'bf16' to autocast matmuls to bfloat16: only on a CPU with native bf16 (AMX /
+    AVX-512 BF16; refused elsewhere, see pldt_bench/precision.py); never chosen automatically."""
+
+    def __post_init__(self) -> None:
+        check_precision(self.precision)  # before any data is built or weights drawn
 
 
 class DTNet(nn.Module):

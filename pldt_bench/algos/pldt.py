@@ -107,6 +107,7 @@ class PLDTConfig(DTConfig):
     shares (no dropout: exactly the same actions)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name, allowed in (
             ("extractor", ("lstm", "none")), ("extractor_scope", ("global", "local")),
             ("extractor_variant", ("paper", "reference")), ("prompt_selection", SELECTIONS),

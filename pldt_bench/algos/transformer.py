@@ -23,6 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pldt_bench.precision import check_precision
+
 ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU}
 
 
@@ -336,10 +338,9 @@ def token_rows(
 
 
 def autocast(precision: str) -> torch.autocast:
-    """CPU autocast: 'bf16' runs matmuls in bfloat16 (fast on CPUs with AVX-512 BF16 / AMX);
-    'fp32' changes nothing."""
-    if precision not in ("fp32", "bf16"):
-        raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+    """CPU autocast: 'bf16' runs matmuls in bfloat16, only where the CPU has native bf16
+    (AVX-512 BF16 / AMX; refused elsewhere, pldt_bench/precision.py); 'fp32' changes nothing."""
+    check_precision(precision)
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
