@@ -13,6 +13,8 @@ field 'max_episode_steps' must be a positive integer, got -5``).
 
 from __future__ import annotations
 
+import math
+import re
 import sys
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field, replace
@@ -36,6 +38,27 @@ VARIANTS = ("delayed",)
 # Wrapper names a catalogue may use; the classes live in pldt_bench.environments.wrappers.
 WRAPPER_NAMES = ("delayed_reward", "interval_reward", "flatten_goal", "atari_dt")
 REFERENCE_STATUSES = ("published", "placeholder", "measured")
+# The one pattern every id a user types must match (tasks, datasets, agents, suites, policies):
+# lower-case letters, digits, '-', '_' and '.', starting with a letter or digit, at most 100
+# characters, never '..'. Ids become folder and file names (results, run dirs, the cache), so
+# this is what keeps them inside their folder and under the file system's name limit.
+ID_PATTERN = re.compile(r"[a-z0-9][a-z0-9_.-]{0,99}\Z")
+ID_RULE = "lower-case letters, digits, '-', '_' or '.' (at most 100, starting with a letter or digit, no '..')"
+# Counts (steps, budgets, sizes) beyond this are mistakes, not plans (2**31: ~2e9).
+MAX_COUNT = 2**31 - 1
+
+
+def valid_id(value: object) -> bool:
+    """True when `value` is an id of the documented pattern (:data:`ID_PATTERN`)."""
+    return isinstance(value, str) and bool(ID_PATTERN.match(value)) and ".." not in value
+
+
+def check_id(value: object, kind: str, where: str) -> str:
+    """`value` when it is a valid id, else a CatalogError naming the rule."""
+    if not valid_id(value):
+        shown = value if not isinstance(value, str) or len(value) <= 60 else value[:57] + "..."
+        raise CatalogError(f"{where}: {kind} id {shown!r} is not a valid id; use {ID_RULE}")
+    return str(value)
 
 
 @dataclass(frozen=True)
@@ -132,6 +155,16 @@ def display_path(path: Path) -> str:
 _REQUIRED: Any = object()
 
 
+def is_finite_number(value: object) -> bool:
+    """True for an int or float (not a bool) that is finite and fits a float64 (|x| < 1e300)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    try:
+        return math.isfinite(float(value)) and abs(float(value)) < 1e300
+    except OverflowError:  # an int too large for a float
+        return False
+
+
 class Fields:
     """Typed access to one TOML table, raising errors that name file, entry and field
     (shared by the task and dataset catalogues)."""
@@ -171,22 +204,22 @@ class Fields:
         value = self._get(name, default)
         if value is None:
             return None
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self._bad(name, "a number", value)
+        if not is_finite_number(value):
+            raise self._bad(name, "a finite number", value)
         return float(value)
 
     def positive_int(self, name: str) -> int:
         value = self._get(name, _REQUIRED)
         if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
             raise self._bad(name, "a positive integer", value)
+        if value > MAX_COUNT:
+            raise self._bad(name, f"a positive integer of at most {MAX_COUNT}", value)
         return value
 
     def numbers(self, name: str, default: Any = _REQUIRED) -> tuple[float, ...]:
         value = self._get(name, default)
-        if not isinstance(value, list) or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in value
-        ):
-            raise self._bad(name, "a list of numbers", value)
+        if not isinstance(value, list) or not all(is_finite_number(v) for v in value):
+            raise self._bad(name, "a list of finite numbers", value)
         return tuple(float(v) for v in value)
 
     def table_of(self, name: str) -> Mapping[str, Any]:
@@ -242,12 +275,29 @@ def _choice(value: str, allowed: tuple[str, ...], what: str, where: str) -> str:
 def read_toml(path: Path) -> dict[str, Any]:
     """Parse one catalogue file (tasks, dataset or agent cards, suites); a syntax error is one
     line naming the file and the position."""
+    where = display_path(Path(path))
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
+        data = Path(path).read_bytes()
+    except OSError as exc:
         raise CatalogError(
-            f"{display_path(path)}: malformed TOML ({exc}); fix the syntax at that line"
+            f"{where} cannot be read ({exc.strerror or exc}); check the path"
         ) from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise CatalogError(
+            f"{where}: line {line} is not valid UTF-8 text; save the file as UTF-8"
+        ) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else "syntax error"
+        raise CatalogError(
+            f"{where}: malformed TOML ({msg}); fix the syntax at that line"
+        ) from None
+    except RecursionError:  # deeply nested arrays/tables
+        raise CatalogError(f"{where}: malformed TOML (nested too deeply); fix the file") from None
 
 
 class IdLookup(Generic[T]):
@@ -306,11 +356,12 @@ def load_family_file(path: Path) -> list[TaskSpec]:
             )
         e = Fields(envs[env_name], f"{where}: task {task_id!r} (env.{env_name})", _ENV_FIELDS)
         paper = t.table_of("paper")
+        check_id(task_id, "task", where)
         for agent, score in paper.items():
-            if isinstance(score, bool) or not isinstance(score, int | float):
+            if not is_finite_number(score):
                 raise CatalogError(
-                    f"{where}: task {task_id!r}: paper score of {agent!r} must be a number, "
-                    f"got {score!r}"
+                    f"{where}: task {task_id!r}: paper score of {agent!r} must be a finite "
+                    f"number, got {score!r}"
                 )
         ref = Reference(
             min=e.number("ref_min", None),

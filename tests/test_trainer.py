@@ -228,10 +228,9 @@ def test_time_based_checkpoints_and_pruning(episodes: EpisodeSet, tmp_path: Path
     train(agent(episodes), episodes, TASK, config, tmp_path, progress=False)
     kept = sorted(p.name for p in (tmp_path / "checkpoints").glob("step_*"))
     assert kept == ["step_00000003", "step_00000004"]  # one per step by time, newest two kept
-    assert json.loads((tmp_path / "checkpoints/latest.json").read_text()) == {
-        "step": 4,
-        "dir": "step_00000004",
-    }
+    latest = json.loads((tmp_path / "checkpoints/latest.json").read_text())
+    assert {k: latest[k] for k in ("step", "dir")} == {"step": 4, "dir": "step_00000004"}
+    assert latest["manifest"].startswith("sha256:")  # the step's manifest.json, written last
 
 
 def test_resume_after_the_last_checkpoint_but_before_the_result(

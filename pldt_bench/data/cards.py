@@ -23,7 +23,16 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, ClassVar
 
-from pldt_bench.catalog import Fields, IdLookup, TaskRegistry, display_path, read_toml, registry
+from pldt_bench.catalog import (
+    MAX_COUNT,
+    Fields,
+    IdLookup,
+    TaskRegistry,
+    display_path,
+    is_finite_number,
+    read_toml,
+    registry,
+)
 from pldt_bench.errors import CatalogError, UnknownIdError
 from pldt_bench.paths import catalog_dir
 
@@ -106,7 +115,23 @@ def _nonneg_int(f: Fields, name: str, default: int) -> int:
     value = f.table.get(name, default)
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise f._bad(name, "a non-negative integer", value)
+    if value > MAX_COUNT:
+        raise f._bad(name, f"a non-negative integer of at most {MAX_COUNT}", value)
     return value
+
+
+def _check_finite(value: Any, where: str, name: str) -> None:
+    """Every number inside a card's ``params`` (nested tables and lists too) must be finite."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _check_finite(v, where, f"{name}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _check_finite(v, where, f"{name}[{i}]")
+    elif isinstance(value, float) and not is_finite_number(value):
+        raise CatalogError(f"{where}: field {name!r} must be a finite number, got {value!r}")
+    elif isinstance(value, int) and not isinstance(value, bool) and abs(value) > MAX_COUNT:
+        raise CatalogError(f"{where}: field {name!r} must be at most {MAX_COUNT}, got {value!r}")
 
 
 def _merge(defaults: Mapping[str, Any], raw: Mapping[str, Any]) -> dict[str, Any]:
@@ -215,7 +240,7 @@ def _card(raw: Mapping[str, Any], where_file: str) -> DatasetSpec:
         components=components,
         n_steps=n_steps,
         seed=seed,
-        params=MappingProxyType(dict(f.table_of("params"))),
+        params=MappingProxyType(_finite_params(f.table_of("params"), where)),
         minari_id=minari_id,
         d4rl_file=d4rl_file,
         checksum=checksum,
@@ -225,6 +250,11 @@ def _card(raw: Mapping[str, Any], where_file: str) -> DatasetSpec:
         differences=differences,
         card_file=where_file,
     )
+
+
+def _finite_params(params: Mapping[str, Any], where: str) -> dict[str, Any]:
+    _check_finite(dict(params), where, "params")
+    return dict(params)
 
 
 def load_card_file(path: Path) -> list[DatasetSpec]:

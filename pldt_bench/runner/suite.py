@@ -53,7 +53,16 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from pldt_bench.catalog import TaskSpec, WrapperSpec, display_path, get_task, read_toml, registry
+from pldt_bench.catalog import (
+    MAX_COUNT,
+    TaskSpec,
+    WrapperSpec,
+    display_path,
+    get_task,
+    is_finite_number,
+    read_toml,
+    registry,
+)
 from pldt_bench.errors import BenchError, CatalogError, UnknownIdError
 from pldt_bench.paths import catalog_dir
 from pldt_bench.training.trainer import TrainConfig
@@ -72,7 +81,19 @@ BUDGET_INT_FIELDS = {
 BUDGET_FIELDS = {*BUDGET_INT_FIELDS, "checkpoint_every_s"}
 CONFIG_HASH_VERSION = 1
 """Bumped when what the config hash covers changes (old results then read as another config)."""
-_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
+_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,99}$")
+
+
+class _IdPattern:
+    """Labels that name results folders: letters, digits, '_', '.', '+', '-' (at most 100,
+    starting with a letter or digit), never '..' (it would leave the folder)."""
+
+    def match(self, text: str) -> bool:
+        return bool(_ID_RE.match(text)) and ".." not in text
+
+
+_ID = _IdPattern()
+_MAX_REF = 1024  # a card reference longer than this is a mistake (and beyond a file name's limit)
 # Bookkeeping the runner sets when neither card nor suite does (trainer defaults are for
 # 100k-step runs: checkpoint every 10k would lose a whole short run to a crash).
 _RUNNER_BUDGET = {"eval_every": 0, "eval_episodes": 10, "log_every": 100}
@@ -327,13 +348,14 @@ def _check_budget(table: Any, where: str, name: str) -> dict[str, Any]:
                 f"{where}: [{name}] field {k!r} unknown; allowed: {', '.join(sorted(BUDGET_FIELDS))}"
             )
         if k == "checkpoint_every_s":
-            if isinstance(v, bool) or not isinstance(v, int | float) or v < 0:
+            if not is_finite_number(v) or v < 0:
                 raise _bad(where, f"{name}.{k}", "a number of seconds >= 0", v)
             continue
         low = BUDGET_INT_FIELDS[k]
-        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+        if isinstance(v, bool) or not isinstance(v, int) or v < low or v > MAX_COUNT:
             raise CatalogError(
-                f"{where}: [{name}] {k} = {v!r} is impossible; it must be an integer >= {low}"
+                f"{where}: [{name}] {k} = {v!r} is impossible; it must be an integer >= {low} "
+                f"and <= {MAX_COUNT}"
             )
     return dict(table)
 
@@ -454,8 +476,8 @@ def parse_suite(doc: Mapping[str, Any], where: str, file: Path | None = None) ->
                 )
             dataset_file = str(p.resolve())
         target = t.get("target_return")
-        if target is not None and (isinstance(target, bool) or not isinstance(target, int | float)):
-            raise _bad(where, f"task.{tid}.target_return", "a number", target)
+        if target is not None and not is_finite_number(target):
+            raise _bad(where, f"task.{tid}.target_return", "a finite number", target)
         tasks.append(TaskEntry(tid, dataset_file, None if target is None else float(target)))
 
     seeds = doc.get("seeds", [0])
@@ -503,8 +525,11 @@ def parse_suite(doc: Mapping[str, Any], where: str, file: Path | None = None) ->
                 f"{aw}: unknown field {bad[0]!r}; allowed: {', '.join(sorted(AGENT_FIELDS))}"
             )
         card_ref = a.get("card")
-        if not isinstance(card_ref, str) or not card_ref:
-            raise _bad(aw, "card", "a card name or .toml path", card_ref)
+        if not isinstance(card_ref, str) or not card_ref or len(card_ref) > _MAX_REF:
+            shown = card_ref if not isinstance(card_ref, str) else card_ref[:60]
+            raise _bad(
+                aw, "card", f"a card name or .toml path (at most {_MAX_REF} characters)", shown
+            )
         ref = _card_ref(card_ref, base)
         card = load_card(ref)
         aid = a.get("id", card.name)
@@ -519,8 +544,8 @@ def parse_suite(doc: Mapping[str, Any], where: str, file: Path | None = None) ->
             card.config_for(reg[tid], overrides)
         for k in ("ms_per_step", "eval_s"):
             v = a.get(k)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or v < 0):
-                raise _bad(aw, k, "a number >= 0", v)
+            if v is not None and (not is_finite_number(v) or v < 0):
+                raise _bad(aw, k, "a finite number >= 0", v)
         note = a.get("note", "")
         if not isinstance(note, str):
             raise _bad(aw, "note", "a string", note)

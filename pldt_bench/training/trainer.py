@@ -45,7 +45,7 @@ from pldt_bench.catalog import TaskSpec
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError
 from pldt_bench.evaluation.evaluator import EvalResult, evaluate, seeded_devices
-from pldt_bench.io import atomic_write_bytes, atomic_write_text
+from pldt_bench.io import atomic_write_bytes, atomic_write_text, sha256_bytes, sha256_file
 
 TRAINER_FORMAT = 1
 EVAL_SEED_OFFSET = 1_000_000
@@ -111,10 +111,90 @@ class TrainConfig:
             raise BenchError(
                 f"checkpoint_every_s must be >= 0 seconds, got {self.checkpoint_every_s}"
             )
+        check_device(self.device)
 
     @property
     def first_eval_seed(self) -> int:
         return EVAL_SEED_OFFSET + 1000 * self.seed if self.eval_seed is None else self.eval_seed
+
+
+def check_device(device: str) -> None:
+    """Refuse a device this torch cannot use (``--device cuda`` on a CPU-only build) up front."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise BenchError(
+            f"unknown device {device!r}; use 'cpu', 'cuda' or 'cuda:N' (--device)"
+        ) from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise BenchError(
+                f"device {device!r} asked for, but this torch ({torch.__version__}) sees no CUDA "
+                "GPU; use --device cpu, or install a CUDA build of torch on a machine with a GPU"
+            )
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise BenchError(
+                f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s); "
+                "pick one of them"
+            )
+    elif dev.type not in ("cpu", "mps"):
+        raise BenchError(f"device {device!r} is not supported; use 'cpu' or 'cuda' (--device)")
+    elif dev.type == "mps" and not torch.backends.mps.is_available():
+        raise BenchError(f"device {device!r}: MPS is not available here; use --device cpu")
+
+
+def preflight(
+    card: Any,
+    task: TaskSpec,
+    overrides: Mapping[str, Any] | None,
+    cfg: TrainConfig,
+    run_dir: str | Path | None = None,
+    *,
+    resume: bool = True,
+) -> None:
+    """The cheap checks of a training run, before any dataset is built or read (seconds, not
+    the minutes a build takes): the budget and device, the card's hyperparameters for this
+    task, whether the agent handles the task's action space, the run dir's task and its write
+    access. Each failure is one line naming the fix."""
+    cfg.check()
+    card.config_for(task, overrides)  # unknown hyperparameters, wrong types, family
+    cls = card.agent_class()
+    import gymnasium as gym
+
+    from pldt_bench.data.cache import task_spaces
+
+    discrete = isinstance(task_spaces(task)[1], gym.spaces.Discrete)
+    if discrete and not getattr(cls, "supports_discrete", False):
+        raise BenchError(
+            f"agent {cls.name!r} has no discrete-action variant; task {task.id!r} has discrete "
+            "actions (pick an agent that handles them: bc, cql, dt, gdt, pldt)"
+        )
+    if not discrete and not getattr(cls, "supports_continuous", True):
+        raise BenchError(
+            f"agent {cls.name!r} only handles discrete actions ({task.id!r} is continuous)"
+        )
+    if run_dir is None:
+        return
+    run_dir = Path(run_dir)
+    if resume and (run_dir / "run.json").is_file():
+        old = _read_run_json(run_dir)
+        if old.get("task_id") not in (None, task.id):
+            raise BenchError(
+                f"{run_dir} holds a run of task {old.get('task_id')!r}, not {task.id!r}; pick "
+                "another --run-dir, or start over there with --no-resume"
+            )
+    from pldt_bench.io import check_writable
+
+    check_writable(run_dir, "run")
+
+
+def _read_run_json(run_dir: Path) -> dict[str, Any]:
+    from pldt_bench.io import read_json_object
+
+    return read_json_object(
+        run_dir / "run.json", error=BenchError,
+        fix="delete the run dir's run.json (or the run dir) or use --no-resume",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -240,9 +320,14 @@ class _CsvLog:
         """Keep the rows of steps <= last_step (rows after the resumed checkpoint are redone)."""
         if not self.path.exists():
             return
-        text = self.path.read_text(encoding="utf-8")
-        rows = list(csv.DictReader(io.StringIO(text)))
+        text = self.path.read_bytes().decode("utf-8", "replace").replace("\0", "")
+        try:
+            rows = list(csv.DictReader(io.StringIO(text)))
+        except csv.Error:  # a corrupt log: rows after the checkpoint are redone anyway
+            rows = []
         header = text.splitlines()[0].split(",") if text else None
+        if header is not None and "step" not in header:
+            header, rows = None, []  # not our header: start the log afresh
         keep = []
         for row in rows:
             try:
@@ -280,15 +365,81 @@ def _tensorboard(run_dir: Path, enabled: bool) -> Any:
 
 
 # ---------------------------------------------------------------------------- checkpoints
+MANIFEST_FILE = "manifest.json"
+MANIFEST_FORMAT = 1
+
+
 def _latest(run_dir: Path) -> tuple[int, Path] | None:
+    """(step, folder) of the checkpoint latest.json names, validated: the folder is the step's,
+    and its manifest (when it has one) matches its files byte for byte."""
+    from pldt_bench.io import read_json
+
     pointer = run_dir / "checkpoints" / "latest.json"
     if not pointer.exists():
         return None
+    fix = "delete it to start over, or use --no-resume"
+    data = read_json(pointer, error=BenchError, fix=fix)
+    step = data.get("step") if isinstance(data, dict) else None
+    folder = data.get("dir") if isinstance(data, dict) else None
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise BenchError(f"{pointer} is corrupt (no integer 'step'); {fix}")
+    if folder != f"step_{step:08d}":
+        raise BenchError(
+            f"{pointer} names step {step} but folder {folder!r} (expected 'step_{step:08d}'); "
+            f"it was edited or is corrupt: {fix}"
+        )
+    ckpt = run_dir / "checkpoints" / folder
+    if not ckpt.is_dir():
+        raise BenchError(f"{pointer} names {ckpt}, which does not exist; {fix}")
+    manifest = data.get("manifest")
+    if manifest is not None or (ckpt / MANIFEST_FILE).exists():
+        _check_manifest(ckpt, step, manifest if isinstance(manifest, str) else None)
+    return step, ckpt
+
+
+def _previous_checkpoints(ckpt: Path) -> list[str]:
+    return sorted(p.name for p in ckpt.parent.glob("step_*") if p.is_dir() and p.name < ckpt.name)
+
+
+def _corrupt_checkpoint(ckpt: Path, what: str) -> BenchError:
+    prev = _previous_checkpoints(ckpt)
+    back = (
+        f"resume from the previous checkpoint (delete {ckpt} and write "
+        f'{{"step": {int(prev[-1][5:])}, "dir": "{prev[-1]}"}} into {ckpt.parent / "latest.json"})'
+        " or "
+        if prev
+        else ""
+    )
+    return BenchError(f"checkpoint {ckpt} is corrupt ({what}); {back}start over with --no-resume")
+
+
+def _check_manifest(ckpt: Path, step: int, manifest_sha: str | None) -> None:
+    """Every file of a checkpoint has the sha256 its manifest (written last) records."""
+    from pldt_bench.io import sha256_bytes, sha256_file
+
+    path = ckpt / MANIFEST_FILE
     try:
-        data = json.loads(pointer.read_text())
-        return int(data["step"]), run_dir / "checkpoints" / data["dir"]
-    except (ValueError, KeyError, TypeError) as exc:
-        raise BenchError(f"{pointer} is corrupt ({exc}); delete it or use --no-resume") from None
+        raw = path.read_bytes()
+    except OSError:
+        raise _corrupt_checkpoint(ckpt, f"its {MANIFEST_FILE} is missing") from None
+    if manifest_sha is not None and sha256_bytes(raw) != manifest_sha:
+        raise _corrupt_checkpoint(ckpt, f"{MANIFEST_FILE} is not the one latest.json names")
+    try:
+        doc = json.loads(raw.decode("utf-8"))
+        files = doc["files"]
+        ok = doc.get("format") == "pldt-bench-checkpoint" and isinstance(files, dict) and files
+    except (ValueError, KeyError, TypeError):
+        ok, files = False, {}
+    if not ok:
+        raise _corrupt_checkpoint(ckpt, f"{MANIFEST_FILE} is unreadable")
+    if doc.get("step") != step:
+        raise _corrupt_checkpoint(ckpt, f"its manifest is of step {doc.get('step')!r}, not {step}")
+    for name, want in sorted(files.items()):
+        f = ckpt / str(name)
+        if Path(str(name)).name != name or not f.is_file():
+            raise _corrupt_checkpoint(ckpt, f"{name} is missing")
+        if sha256_file(f) != want:
+            raise _corrupt_checkpoint(ckpt, f"{name} differs from its sha256 in the manifest")
 
 
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
@@ -377,7 +528,7 @@ def train(
 
     latest = _latest(run_dir) if resume else None
     if resume and (run_dir / "run.json").exists():
-        _check_same_run(run_dir, json.loads((run_dir / "run.json").read_text()), identity)
+        _check_same_run(run_dir, _read_run_json(run_dir), identity)
     if latest is None:
         _clear_run(run_dir)
     elif latest[0] > cfg.steps:
@@ -407,16 +558,22 @@ def train(
         metrics_log, evals_log = _CsvLog(run_dir / "metrics.csv"), _CsvLog(run_dir / "evals.csv")
         if latest is not None:
             start, ckpt_dir = latest
-            state = _load_trainer_state(ckpt_dir / "trainer.pt")
-            agent.load(ckpt_dir / "agent")
-            for k, opt in optimizers.items():
-                opt.load_state_dict(state["optimizers"][k])
-            for k, sch in schedulers.items():
-                sch.load_state_dict(state["schedulers"][k])
-            _restore_generators(
-                generators, state["numpy_generators"], state["torch_generators"], ckpt_dir
-            )
-            torch.set_rng_state(state["torch_rng"])
+            state = _load_trainer_state(ckpt_dir / "trainer.pt", start)
+            try:
+                agent.load(ckpt_dir / "agent")
+                for k, opt in optimizers.items():
+                    opt.load_state_dict(state["optimizers"][k])
+                for k, sch in schedulers.items():
+                    sch.load_state_dict(state["schedulers"][k])
+                _restore_generators(
+                    generators, state["numpy_generators"], state["torch_generators"], ckpt_dir
+                )
+                torch.set_rng_state(state["torch_rng"])
+            except BenchError:
+                raise
+            except (ValueError, KeyError, TypeError, RuntimeError, IndexError) as exc:
+                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+                raise _corrupt_checkpoint(ckpt_dir, f"it does not load: {first}") from None
             if device.type == "cuda" and "cuda_rng" in state:
                 torch.cuda.set_rng_state(state["cuda_rng"], device)
             elapsed_before = float(state["elapsed"])
@@ -458,12 +615,9 @@ def _loop(
         return elapsed_before + time.perf_counter() - t0
 
     if start == cfg.steps and (run_dir / "result.json").exists():  # already complete
-        final = json.loads((run_dir / "result.json").read_text())
-        ev = final.get("final_eval")
-        return TrainResult(
-            run_dir, start, Path(final["checkpoint"]), None if ev is None else EvalResult.from_json(ev),
-            (), float(final["wall_time"]), resumed_from,
-        )  # fmt: skip
+        done = _read_result(run_dir, start, resumed_from)
+        if done is not None:
+            return done
 
     tb = _tensorboard(run_dir, cfg.tensorboard)
     evals: list[tuple[int, EvalResult]] = []
@@ -574,6 +728,23 @@ def _loop(
     return out
 
 
+def _read_result(run_dir: Path, step: int, resumed_from: int | None) -> TrainResult | None:
+    """A finished run's result.json, or None when it is unreadable (then the final
+    evaluation is taken from evals.jsonl or redone, and result.json rewritten)."""
+    from pldt_bench.io import read_json_object
+
+    try:
+        final = read_json_object(run_dir / "result.json", error=BenchError)
+        ev = final.get("final_eval")
+        return TrainResult(
+            run_dir, step, Path(final["checkpoint"]),
+            None if ev is None else EvalResult.from_json(ev), (), float(final["wall_time"]),
+            resumed_from,
+        )  # fmt: skip
+    except (BenchError, KeyError, TypeError, ValueError, AttributeError):
+        return None
+
+
 def _evaluate(agent: Agent, task: TaskSpec, cfg: TrainConfig) -> EvalResult:
     try:
         return evaluate(
@@ -605,12 +776,12 @@ def _logged_eval(path: Path, step: int) -> EvalResult | None:
     if not path.exists():
         return None
     found = None
-    for line in path.read_text(encoding="utf-8").splitlines():
+    for line in path.read_bytes().decode("utf-8", "replace").splitlines():
         try:
             data = json.loads(line)
             if data["step"] == step:
                 found = EvalResult.from_json(data)
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, AttributeError):
             continue
     return found
 
@@ -619,7 +790,7 @@ def _truncate_jsonl(path: Path, last_step: int) -> None:
     if not path.exists():
         return
     keep = []
-    for line in path.read_text(encoding="utf-8").splitlines():
+    for line in path.read_bytes().decode("utf-8", "replace").splitlines():
         try:
             if json.loads(line)["step"] <= last_step:
                 keep.append(line)
@@ -661,21 +832,45 @@ def _save_checkpoint(
     buf = io.BytesIO()
     torch.save(state, buf)
     atomic_write_bytes(folder / "trainer.pt", buf.getvalue())
-    atomic_write_text(ckpt_root / "latest.json", json.dumps({"step": step, "dir": name}))
+    # The manifest is written last: a checkpoint with a manifest was complete, and resume checks
+    # every byte against it (a bit flip in the weights would otherwise resume silently).
+    files = {p.name: sha256_file(p) for p in sorted(folder.iterdir())
+             if p.is_file() and not p.name.startswith(".") and p.name != MANIFEST_FILE}  # fmt: skip
+    manifest = json.dumps({"format": "pldt-bench-checkpoint", "format_version": MANIFEST_FORMAT,
+                           "step": step, "files": files}, indent=1).encode()  # fmt: skip
+    atomic_write_bytes(folder / MANIFEST_FILE, manifest)
+    atomic_write_text(
+        ckpt_root / "latest.json",
+        json.dumps({"step": step, "dir": name, "manifest": sha256_bytes(manifest)}),
+    )
     old = sorted(p for p in ckpt_root.glob("step_*") if p.is_dir() and p.name != name)
     for p in old[: max(0, len(old) - (keep - 1))]:
         shutil.rmtree(p, ignore_errors=True)
 
 
-def _load_trainer_state(path: Path) -> dict[str, Any]:
+_STATE_KEYS = {"step": int, "elapsed": float, "optimizers": dict, "schedulers": dict,
+               "torch_rng": torch.Tensor, "numpy_generators": str, "torch_generators": dict}  # fmt: skip
+
+
+def _load_trainer_state(path: Path, step: int | None = None) -> dict[str, Any]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError) as exc:
+    except Exception as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
         raise BenchError(
-            f"{path} is unreadable ({str(exc).splitlines()[0]}); use --no-resume"
+            f"{path} is unreadable ({first}); resume from an earlier checkpoint or use --no-resume"
         ) from None
     if not isinstance(state, dict) or state.get("format") != "pldt-bench-trainer":
         raise BenchError(f"{path} is not a pldt-bench trainer state; use --no-resume")
     if state.get("format_version", 0) > TRAINER_FORMAT:
         raise BenchError(f"{path} was written by a newer pldt-bench; upgrade the package")
+    for key, kind in _STATE_KEYS.items():
+        value = state.get(key)
+        if not isinstance(value, kind) and not (kind is float and isinstance(value, int)):
+            raise BenchError(f"{path} is incomplete (no valid {key!r}); use --no-resume")
+    if step is not None and state["step"] != step:
+        raise BenchError(
+            f"{path} is of step {state['step']}, but latest.json names step {step}; the "
+            "checkpoint was mixed up: use --no-resume"
+        )
     return state
