@@ -25,7 +25,10 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
+import re
+import sys
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +58,8 @@ class RunRecords:
     """Evaluation lines in step order, one per step."""
     path: Path
     """The file."""
+    problems: tuple[str, ...] = ()
+    """Malformed lines that were skipped, each as 'file:line: what' (the rest still counts)."""
 
     @property
     def steps_done(self) -> set[int]:
@@ -74,48 +79,109 @@ class RunRecords:
         return None
 
 
-def _read_lines(path: Path) -> tuple[list[dict[str, Any]], bool]:
-    """Parsed lines of a run file and whether its last line was torn (and skipped)."""
-    data = path.read_bytes()
-    out: list[dict[str, Any]] = []
-    torn = False
+# What two lines of the same (run, step) must agree on to be the same evaluation (a resumed
+# run re-does the evaluations after its checkpoint: seeded, so equal; wall times and dates
+# differ and do not count).
+_SAME_EVAL_KEYS = ("returns", "lengths", "normalized", "score", "config_hash", "dataset_checksum")
+RUN_NAME = re.compile(r"^seed\d+$")
+
+
+def _finite(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _eval_problem(obj: Mapping[str, Any]) -> str | None:
+    """Why an evaluation line cannot be counted, or None when it is well formed."""
+    step = obj.get("step")
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        return f"its 'step' is {step!r}, not an integer >= 0"
+    returns = obj.get("returns")
+    if not isinstance(returns, list) or not returns or not all(_finite(r) for r in returns):
+        return "its 'returns' is not a non-empty list of finite numbers"
+    for name in ("score", "return_mean"):
+        value = obj.get(name)
+        if value is not None and not _finite(value):
+            return f"its {name!r} is {value!r}, not a finite number"
+    normalized = obj.get("normalized")
+    if normalized is not None and (
+        not isinstance(normalized, list) or not all(_finite(r) for r in normalized)
+    ):
+        return "its 'normalized' is not a list of finite numbers"
+    return None
+
+
+def _read_lines(path: Path) -> tuple[list[tuple[int, dict[str, Any]]], list[str]]:
+    """(line number, parsed line) of a run file, and the problems of the lines skipped. A torn
+    last line (no newline after it: a write killed half-way) is skipped silently."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise DataError(f"{path} cannot be read ({exc.strerror or exc}); check the file") from None
+    out: list[tuple[int, dict[str, Any]]] = []
+    problems: list[str] = []
     lines = data.split(b"\n")
     for i, raw in enumerate(lines):
         if not raw.strip():
             continue
         last = i == len(lines) - 1  # no newline after it: the write may not have finished
         try:
-            obj = json.loads(raw)
+            obj = json.loads(raw.decode("utf-8"))
             if not isinstance(obj, dict):
                 raise ValueError("not an object")
-        except ValueError:
-            if last:
-                torn = True
-                continue
-            raise DataError(
-                f"{path}: line {i + 1} is not valid JSON (edited by hand?); restore it from git "
-                "or delete the line"
-            ) from None
-        out.append(obj)
-    return out, torn
+        except (ValueError, RecursionError):
+            if not last:
+                problems.append(
+                    f"{path}:{i + 1}: not valid JSON (edited by hand?); restore it from git or "
+                    "delete the line"
+                )
+            continue
+        out.append((i + 1, obj))
+    return out, problems
 
 
 def read_run(path: str | Path, key: str = "") -> RunRecords:
-    """One run file, tolerating a torn last line; duplicate steps keep their first line."""
+    """One run file, tolerating a torn last line. Malformed lines are skipped and listed in
+    ``problems`` (file:line); an identical duplicate of a (run, step) is dropped; a second line
+    for a stored step with *different* content is a DataError naming both lines."""
     path = Path(path)
-    lines, _ = _read_lines(path) if path.exists() else ([], False)
+    lines, problems = _read_lines(path) if path.exists() else ([], [])
     header = None
-    evals: dict[int, dict[str, Any]] = {}
-    for obj in lines:
+    evals: dict[int, tuple[int, dict[str, Any]]] = {}
+    for lineno, obj in lines:
+        where = f"{path}:{lineno}"
         if obj.get("format") != "pldt-bench-result":
-            raise DataError(f"{path} is not a pldt-bench results file (no format field)")
-        if obj.get("format_version", 0) > RESULT_FORMAT:
-            raise DataError(f"{path} was written by a newer pldt-bench; upgrade the package")
+            problems.append(f"{where}: not a pldt-bench results line (no format field)")
+            continue
+        version = obj.get("format_version", 0)
+        if not isinstance(version, int) or isinstance(version, bool):
+            problems.append(f"{where}: its format_version is {version!r}, not an integer")
+            continue
+        if version > RESULT_FORMAT:
+            raise DataError(f"{where} was written by a newer pldt-bench; upgrade the package")
+        if key and obj.get("run") not in (None, key):
+            problems.append(f"{where}: a line of run {obj.get('run')!r}, not {key!r} (a copy?)")
+            continue
         if obj.get("kind") == "run":
             header = header or obj
         elif obj.get("kind") == "eval":
-            evals.setdefault(int(obj["step"]), obj)
-    return RunRecords(key, header, tuple(evals[s] for s in sorted(evals)), path)
+            bad = _eval_problem(obj)
+            if bad is not None:
+                problems.append(f"{where}: {bad}; fix or delete the line")
+                continue
+            step = obj["step"]
+            if step in evals:
+                first_line, first = evals[step]
+                if any(first.get(k) != obj.get(k) for k in _SAME_EVAL_KEYS):
+                    raise DataError(
+                        f"{path}: lines {first_line} and {lineno} both hold step {step} of the "
+                        "run with different results; delete the wrong one (git log -p shows "
+                        "which was added by hand)"
+                    )
+                continue
+            evals[step] = (lineno, obj)
+        else:
+            problems.append(f"{where}: unknown kind {obj.get('kind')!r}")
+    return RunRecords(key, header, tuple(evals[s][1] for s in sorted(evals)), path, tuple(problems))
 
 
 class RunFile:
@@ -165,7 +231,11 @@ class RunFile:
         return True
 
     def write_eval(self, record: Mapping[str, Any]) -> bool:
-        """Append one evaluation unless its step is already stored; False when it was."""
+        """Append one evaluation unless its step is already stored; False when it was. A
+        record that the reader would refuse (non-finite numbers) is refused here."""
+        bad = _eval_problem(record)
+        if bad is not None:
+            raise DataError(f"refusing to store an evaluation of {self.path}: {bad}")
         if int(record["step"]) in self.read().steps_done:
             return False
         self._append({"format": "pldt-bench-result", "format_version": RESULT_FORMAT,
@@ -178,6 +248,9 @@ class ResultsStore:
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
+        self.problems: list[str] = []
+        """Stray files and malformed lines met so far (each also printed once on stderr)."""
+        self._reported: set[str] = set()
 
     def run_path(self, suite: str, key: str) -> Path:
         return self.root / suite / f"{key}{SUFFIX}"
@@ -196,14 +269,32 @@ class ResultsStore:
             p.name for p in self.root.iterdir() if p.is_dir() and any(p.rglob(f"*{SUFFIX}"))
         )
 
-    def runs(self, suite: str) -> dict[str, RunRecords]:
-        """Every run file of a suite, by run key."""
+    def runs(self, suite: str, *, report: bool = True) -> dict[str, RunRecords]:
+        """Every run file of a suite, by run key.
+
+        Only files at a run's place (``<agent>/<task>/seed<k>.jsonl``) are read: a stray copy
+        (``seed0 copy.jsonl``, a backup folder) is reported and never counted. Malformed lines
+        are reported with file and line (on stderr when `report`) and the rest is counted."""
         base = self.root / suite
         out = {}
         for path in sorted(base.rglob(f"*{SUFFIX}")) if base.is_dir() else []:
-            key = path.relative_to(base).with_suffix("").as_posix()
-            out[key] = read_run(path, key)
+            rel = path.relative_to(base).with_suffix("")
+            key = rel.as_posix()
+            if len(rel.parts) != 3 or not RUN_NAME.match(rel.name):
+                self._report(f"{path}: not a run file of suite {suite!r} (expected "
+                             "<agent>/<task>/seed<k>.jsonl); not counted", report)  # fmt: skip
+                continue
+            records = read_run(path, key)
+            for problem in records.problems:
+                self._report(problem, report)
+            out[key] = records
         return out
+
+    def _report(self, problem: str, report: bool) -> None:
+        self.problems.append(problem)
+        if report and problem not in self._reported:
+            self._reported.add(problem)
+            print(f"pldt-bench: warning: {problem}", file=sys.stderr)
 
     def count(self, suite: str) -> int:
         """Evaluations stored for a suite."""

@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pldt_bench.errors import DataError
 from pldt_bench.evaluation import EvalResult
 from pldt_bench.results import ResultsStore, RunFile, content, eval_record, read_run
 
@@ -71,12 +70,13 @@ def test_torn_last_line_is_skipped_then_repaired(tmp_path: Path) -> None:
     assert read_run(rf.path).steps_done == {10, 20}
 
 
-def test_corrupt_middle_line_is_an_error_naming_the_file(tmp_path: Path) -> None:
+def test_corrupt_middle_line_is_reported_with_file_and_line(tmp_path: Path) -> None:
     rf = RunFile(tmp_path / "r.jsonl")
     rf.write_eval(record(10, [1.0]))
     rf.path.write_text("{not json\n" + rf.path.read_text())
-    with pytest.raises(DataError, match="line 1 is not valid JSON"):
-        read_run(rf.path)
+    records = read_run(rf.path)  # the rest of the file still counts (issue 14)
+    assert records.steps_done == {10}
+    assert len(records.problems) == 1 and f"{rf.path}:1: not valid JSON" in records.problems[0]
 
 
 def test_csv_export(tmp_path: Path) -> None:
