@@ -1,0 +1,196 @@
+"""Choosing a training budget from learning curves (the ``budget-study`` suite, issue 13 §1).
+
+A budget is read off a suite whose runs are evaluated at regular steps (every 1k updates):
+
+- a **curve** is, per (agent, task), the mean and spread over seeds of the normalised score at
+  every evaluation step that every seed has reached;
+- a curve has **flattened** at step s when its last three evaluations up to s agree within the
+  seeds' spread: the range of the three means is no larger than the mean of their seed standard
+  deviations (sample std, ddof 1). With 2 seeds that spread is small-sample noisy; the test is
+  what the issue asks for, not a significance test;
+- the **medium level** of a medium-expert task is the mean normalised return of its medium
+  component's data (``datasets/builds.json``, measured when the data was built); DT *clearly
+  exceeds* it at step s when its mean minus its seed spread is above it.
+
+``python -m pldt_bench.report.budget budget-study [--results DIR]`` prints the tables that
+``docs/runner.md`` reads the chosen budget from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pldt_bench.catalog import get_task
+from pldt_bench.errors import BenchError
+from pldt_bench.paths import catalog_dir
+from pldt_bench.report.summary import eval_score
+from pldt_bench.results import ResultsStore, RunRecords
+
+WINDOW = 3
+"""Evaluations that must agree for a curve to count as flat (the issue's "last three")."""
+
+
+@dataclass(frozen=True)
+class Curve:
+    """One agent's learning curve on one task: seed means and spreads per evaluation step."""
+
+    agent: str
+    task: str
+    steps: tuple[int, ...]
+    """Evaluation steps every seed has reached, ascending."""
+    mean: tuple[float, ...]
+    """Mean normalised score over seeds at each step."""
+    std: tuple[float, ...]
+    """Sample standard deviation over seeds (ddof 1; nan for one seed)."""
+    n_seeds: int
+    budget: int
+    """The runs' training budget (updates)."""
+
+    def at(self, step: int) -> tuple[float, float] | None:
+        """(mean, std) at ``step``, if evaluated there."""
+        if step not in self.steps:
+            return None
+        i = self.steps.index(step)
+        return self.mean[i], self.std[i]
+
+
+def curves(runs: Mapping[str, RunRecords]) -> dict[tuple[str, str], Curve]:
+    """Learning curves of a suite's runs (keys 'agent/task/seedK'), by (agent, task)."""
+    by_cell: dict[tuple[str, str], list[RunRecords]] = {}
+    for key, rec in runs.items():
+        agent, task, _ = key.split("/")
+        by_cell.setdefault((agent, task), []).append(rec)
+    out = {}
+    for (agent, task), recs in sorted(by_cell.items()):
+        per_seed = [{int(e["step"]): eval_score(e) for e in r.evals} for r in recs]
+        common = sorted(set.intersection(*(set(s) for s in per_seed)))
+        if not common:
+            continue
+        values = np.array([[s[t] for t in common] for s in per_seed])  # (seeds, steps)
+        std = values.std(axis=0, ddof=1) if len(recs) > 1 else np.full(len(common), math.nan)
+        budget = max(int(e.get("steps", 0)) for r in recs for e in r.evals)
+        out[(agent, task)] = Curve(
+            agent, task, tuple(common), tuple(values.mean(axis=0)), tuple(std), len(recs), budget
+        )
+    return out
+
+
+def flat_at(curve: Curve, i: int, window: int = WINDOW) -> bool:
+    """Whether the ``window`` evaluations ending at index ``i`` agree within the seeds' spread."""
+    if i + 1 < window or curve.n_seeds < 2:
+        return False
+    means = curve.mean[i + 1 - window : i + 1]
+    spread = float(np.mean(curve.std[i + 1 - window : i + 1]))
+    return max(means) - min(means) <= spread
+
+
+def first_flat(curve: Curve, window: int = WINDOW) -> int | None:
+    """The first evaluation step at which the curve has flattened, or None."""
+    for i, step in enumerate(curve.steps):
+        if flat_at(curve, i, window):
+            return step
+    return None
+
+
+def medium_level(task_id: str, builds: Mapping[str, object] | None = None) -> float | None:
+    """Mean normalised return of the medium data inside a medium-expert task's dataset (None for
+    other tasks, or when its build was not recorded)."""
+    if not task_id.endswith("-medium-expert"):
+        return None
+    medium = task_id.removesuffix("-expert")
+    dataset = get_task(medium).dataset_id
+    if builds is None:
+        path = catalog_dir("datasets") / "builds.json"
+        builds = json.loads(path.read_text(encoding="utf-8")).get("datasets", {})
+    entry = builds.get(dataset) if builds else None
+    value = entry.get("normalised_mean") if isinstance(entry, Mapping) else None
+    return float(value) if isinstance(value, int | float) else None
+
+
+def clearly_above(curve: Curve, level: float) -> int | None:
+    """The first step at which mean − seed spread exceeds ``level``, or None."""
+    for m, s, step in zip(curve.mean, curve.std, curve.steps, strict=True):
+        if not math.isnan(s) and m - s > level:
+            return step
+    return None
+
+
+def _cell(m: float, s: float) -> str:
+    return f"{m:.1f}" if math.isnan(s) else f"{m:.1f} ± {s:.1f}"
+
+
+def curve_table(cs: Mapping[tuple[str, str], Curve], task: str, agents: Sequence[str]) -> str:
+    """Markdown: one row per evaluation step, one column per agent (mean ± seed std); a flat
+    window's end is marked ▪."""
+    rows = [c for a in agents if (c := cs.get((a, task))) is not None]
+    steps = sorted({s for c in rows for s in c.steps})
+    lines = [
+        "| updates | " + " | ".join(c.agent for c in rows) + " |",
+        "|---" * (len(rows) + 1) + "|",
+    ]
+    for step in steps:
+        cells = []
+        for c in rows:
+            v = c.at(step)
+            flat = v is not None and flat_at(c, c.steps.index(step))
+            cells.append("" if v is None else _cell(*v) + (" ▪" if flat else ""))
+        lines.append(f"| {step:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def summary_table(cs: Mapping[tuple[str, str], Curve], agents: Sequence[str]) -> str:
+    """Markdown: per agent and task, seeds, evaluations stored / budget, first flat step, and
+    (medium-expert tasks) the medium level and the first step clearly above it."""
+    lines = [
+        "| agent | task | seeds | evaluated to | first flat | medium level | first clearly above |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (agent, task), c in sorted(cs.items(), key=lambda kv: (agents.index(kv[0][0]), kv[0][1])):
+        flat = first_flat(c)
+        level = medium_level(task)
+        above = clearly_above(c, level) if level is not None else None
+        lines.append(
+            f"| {agent} | {task} | {c.n_seeds} | {c.steps[-1]:,} / {c.budget:,} | "
+            f"{'—' if flat is None else f'{flat:,}'} | "
+            f"{'' if level is None else f'{level:.1f}'} | "
+            f"{'' if level is None else ('—' if above is None else f'{above:,}')} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m pldt_bench.report.budget",
+        description="Learning-curve tables of a suite evaluated at regular steps: seed means and "
+        "spreads, where each curve flattens, and where it clears the medium level.",
+    )
+    p.add_argument("suite", help="suite name whose results to read (e.g. budget-study)")
+    p.add_argument("--results", default="results", help="results root (default: results)")
+    args = p.parse_args(argv)
+    try:
+        store = ResultsStore(Path(args.results))
+        runs = store.runs(args.suite)
+        if not runs:
+            raise BenchError(f"no results for suite {args.suite!r} under {args.results}")
+        cs = curves(runs)
+        agents = list(dict.fromkeys(a for a, _ in cs))
+        print(summary_table(cs, agents))
+        for task in dict.fromkeys(t for _, t in cs):
+            print(f"\n### {task}\n")
+            print(curve_table(cs, task, agents))
+    except BenchError as e:
+        print(f"pldt-bench: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
