@@ -53,6 +53,9 @@ class Curve:
     n_seeds: int
     budget: int
     """The runs' training budget (updates)."""
+    wall_s: float = math.nan
+    """Mean over seeds of the wall seconds spent up to the last common step (training plus
+    every evaluation), as the runs recorded them."""
 
     def at(self, step: int) -> tuple[float, float] | None:
         """(mean, std) at ``step``, if evaluated there."""
@@ -77,10 +80,22 @@ def curves(runs: Mapping[str, RunRecords]) -> dict[tuple[str, str], Curve]:
         values = np.array([[s[t] for t in common] for s in per_seed])  # (seeds, steps)
         std = values.std(axis=0, ddof=1) if len(recs) > 1 else np.full(len(common), math.nan)
         budget = max(int(e.get("steps", 0)) for r in recs for e in r.evals)
+        wall = [_wall_s(r, common[-1]) for r in recs]
         out[(agent, task)] = Curve(
-            agent, task, tuple(common), tuple(values.mean(axis=0)), tuple(std), len(recs), budget
-        )
+            agent, task, tuple(common), tuple(values.mean(axis=0)), tuple(std), len(recs), budget,
+            float(np.mean(wall)),
+        )  # fmt: skip
     return out
+
+
+def _wall_s(rec: RunRecords, step: int) -> float:
+    """Training wall time at ``step`` plus the evaluations up to it (nan if not recorded)."""
+    evals = [e for e in rec.evals if int(e["step"]) <= step]
+    try:
+        train = float(next(e for e in evals if int(e["step"]) == step)["train_wall_time"])
+        return train + sum(float(e["eval_wall_time"]) for e in evals)
+    except (StopIteration, KeyError, TypeError, ValueError):
+        return math.nan
 
 
 def flat_at(curve: Curve, i: int, window: int = WINDOW) -> bool:
@@ -150,8 +165,9 @@ def summary_table(cs: Mapping[tuple[str, str], Curve], agents: Sequence[str]) ->
     """Markdown: per agent and task, seeds, evaluations stored / budget, first flat step, and
     (medium-expert tasks) the medium level and the first step clearly above it."""
     lines = [
-        "| agent | task | seeds | evaluated to | first flat | medium level | first clearly above |",
-        "|---|---|---|---|---|---|---|",
+        "| agent | task | seeds | evaluated to | wall s per run | first flat | medium level "
+        "| first clearly above |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for (agent, task), c in sorted(cs.items(), key=lambda kv: (agents.index(kv[0][0]), kv[0][1])):
         flat = first_flat(c)
@@ -159,6 +175,7 @@ def summary_table(cs: Mapping[tuple[str, str], Curve], agents: Sequence[str]) ->
         above = clearly_above(c, level) if level is not None else None
         lines.append(
             f"| {agent} | {task} | {c.n_seeds} | {c.steps[-1]:,} / {c.budget:,} | "
+            f"{c.wall_s:,.0f} | "
             f"{'—' if flat is None else f'{flat:,}'} | "
             f"{'' if level is None else f'{level:.1f}'} | "
             f"{'' if level is None else ('—' if above is None else f'{above:,}')} |"
