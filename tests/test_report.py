@@ -130,7 +130,10 @@ def test_tables_and_statistics(store: tuple[Path, ResultsStore]) -> None:
     assert agg.runs["bc"] == 2 and agg.runs["pldt"] == 3
     assert agg.improvement["dt"].estimate == pytest.approx(1.0)  # every pldt run beats every dt run
     assert agg.improvement["my_agent"].estimate == pytest.approx(0.0)
-    assert "pldt beats dt: P(pldt > dt) = 1.00" in md and "my_agent beats pldt" in md
+    # Every pldt run beats every dt run: every resample gives P = 1, a zero-width interval that
+    # says nothing about the spread, so no "beats".
+    assert "too few runs to compare pldt and dt: the interval has zero width" in md
+    assert "beats" not in md
     # Reported numbers: their own table, never in a measured one.
     rep = md.split("Reported by others", 1)[1]
     assert (
@@ -143,7 +146,13 @@ def test_verdict_reads_the_interval() -> None:
     assert verdict("a", "b", Interval(0.7, 0.55, 0.85)).startswith("a beats b")
     assert verdict("a", "b", Interval(0.3, 0.1, 0.45)).startswith("b beats a")
     assert verdict("a", "b", Interval(0.6, 0.4, 0.8)).startswith("no significant difference")
-    assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (1, 1)).startswith("cannot tell")
+    assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (1, 1)).startswith("too few runs")
+    # Never "beats" below 3 runs per task, however clear the interval looks (issue 16).
+    two = verdict("a", "b", Interval(0.9, 0.8, 0.95), (2, 3))
+    assert two.startswith("too few runs to compare a and b: 2 runs per task") and "beats" not in two
+    assert verdict("a", "b", Interval(0.9, 0.8, 0.95), (3, 3)).startswith("a beats b")
+    zero = verdict("a", "b", Interval(1.0, 1.0, 1.0), (3, 5))
+    assert zero.startswith("too few runs to compare") and "zero width" in zero
 
 
 def test_report_files(store: tuple[Path, ResultsStore], tmp_path: Path) -> None:

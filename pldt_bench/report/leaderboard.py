@@ -57,11 +57,14 @@ def datasets_table(res: SuiteResults) -> str:
             how += f" ({', '.join(card.policies)})"
         if card.components:
             how += f" ({' + '.join(card.components)})"
-        short = ", ".join(c.split(":")[-1][:12] for c in checksums) or "—"
+        # Each checksum is marked on its own: a run added on the current data must not take
+        # the mark off the older runs' checksum.
+        old = [c for c in checksums if card.checksum and c != card.checksum]
+        short = ", ".join(c.split(":")[-1][:12] + (" †" if c in old else "") for c in checksums)
+        short = short or "—"
         behaviour = "; ".join(_behaviour(cards, card.id)) or "—"
-        if checksums and card.checksum and card.checksum not in checksums:
+        if old and card.checksum:
             rebuilt.append(f"{card.id} (now {card.checksum.split(':')[-1][:12]})")
-            short += " †"
         rows.append([t.id, card.id, how, behaviour, f"{card.n_steps:,} steps", short])
     header = ["task", "dataset", "made by", "behaviour policy: measured normalised score",
               "size", "checksum (sha256, first 12)"]  # fmt: skip
@@ -69,8 +72,9 @@ def datasets_table(res: SuiteResults) -> str:
     if rebuilt:
         text += (
             "\n\n† Rebuilt since these runs: the cards of " + ", ".join(rebuilt) + " pin other "
-            "data than the checksums above, which the runs trained on; the behaviour-policy "
-            "column describes what the cards build now (`pldt-bench datasets show ID`)."
+            "data than the checksums marked †, which those runs trained on; the behaviour-policy "
+            "column describes what the cards build now (`pldt-bench datasets show ID`). Which "
+            "runs trained on which data: the Provenance table."
         )
     return text
 
@@ -130,6 +134,97 @@ PLOTS = (
 """The main board's figures: file stem under the plots folder, and the caption."""
 
 
+def provenance_table(res: SuiteResults) -> str:
+    """One row per (agent, task) with results: its seeds, dates, data checksum, config hash and
+    code revision, read off that cell's own runs (a data checksum the card no longer pins is
+    marked †). Adding an agent adds rows and changes none."""
+    from pldt_bench.report.tables import md_table
+
+    current = _current_checksums(res)
+    rows = []
+    for a in res.agents:
+        for t in res.tasks:
+            c = res.cell(a, t)
+            if c is None or not c.curves:
+                continue
+            p = c.provenance
+            pin = current.get(t)
+            data = ", ".join(x.split(":")[-1][:12] + (" †" if pin and x != pin else "")
+                             for x in p.dataset_checksums) or "—"  # fmt: skip
+            dates = p.dates[0] if len(p.dates) == 1 else " to ".join((p.dates[0], p.dates[-1]))
+            rows.append([a, t, ", ".join(map(str, p.seeds)), dates, data,
+                         ", ".join(x.split(":")[-1] for x in p.config_hashes) or "—",
+                         ", ".join(_rev(x) for x in p.revisions) or "—"])  # fmt: skip
+    return md_table(["agent", "task", "seeds", "measured", "data checksum", "config hash",
+                     "code"], rows)  # fmt: skip
+
+
+def _rev(x: str) -> str:
+    return x[:12] + ("-dirty" if x.endswith("-dirty") else "")
+
+
+def _current_checksums(res: SuiteResults) -> dict[str, str]:
+    """Task label → the checksum its dataset card pins now (tasks with a card and a pin)."""
+    from pldt_bench.catalog import get_task
+    from pldt_bench.data.cards import dataset_registry
+    from pldt_bench.errors import BenchError
+    from pldt_bench.runner.suite import task_label
+
+    cards = dataset_registry()
+    out = {}
+    for t in res.suite.tasks:
+        if t.dataset_file:
+            continue
+        try:
+            card = cards[get_task(t.id).dataset_id]
+        except (BenchError, KeyError):
+            continue
+        if card.checksum:
+            for k in res.suite.reward_intervals:
+                out[task_label(t.id, k)] = card.checksum
+    return out
+
+
+def provenance_section(res: SuiteResults, h: str = "###") -> list[str]:
+    """The Provenance table folded in a <details> block (GitHub renders it collapsed)."""
+    if not any(c.curves for c in res.cells.values()):
+        return []
+    return [f"{h} Provenance", "", "<details><summary>Seeds, dates, data checksum, config hash "
+            "and code revision of every cell (read from its own runs)</summary>", "",
+            provenance_table(res), "", "</details>", ""]  # fmt: skip
+
+
+def suite_board(
+    name_or_suite: Any, store: ResultsStore, *, reps: int = 2000, results_label: str = "results/",
+    heading: int = 2, plots_dir: Path | None = None, plots_link: str = "",
+    only_stored: bool = False,
+) -> list[str]:  # fmt: skip
+    """The full board of one suite (Markdown lines): headline, Budget, Data, environment, the
+    report's tables and statistics, Provenance and, with ``plots_dir``, its figures."""
+    suite = load_suite(name_or_suite) if isinstance(name_or_suite, str | Path) else name_or_suite
+    h = "#" * heading
+    res = collect(suite, store, only_stored=only_stored)
+    agg = aggregates(res, reps=reps)
+    lines = [f"{h} {suite.description or suite.name}", ""]
+    lines += [f"Suite `{suite.name}`. Measured {res.measured()}; seeds "
+              f"{', '.join(map(str, suite.seeds))}; {res.n_evals} evaluations in "
+              f"`{results_label}{suite.name}/`.", ""]  # fmt: skip
+    statement = _pldt_vs_dt(res, agg)
+    if statement:
+        lines += [f"**{statement}**", ""]
+    lines += [f"{h}# Budget", "", budget_table(res), ""]
+    lines += [f"{h}# Data", "", datasets_table(res), ""]
+    lines += [f"- {x}" for x in environment_lines(res)] + [""]
+    body = render_markdown(res, agg, heading=heading)
+    # The per-suite report without its title and budget (given above).
+    body = body.split(f"{h}# Final evaluation", 1)[-1]
+    lines += [f"{h}# Final evaluation" + body.rstrip(), ""]
+    lines += provenance_section(res, f"{h}#")
+    if plots_dir is not None:
+        lines += _figures(res, agg, plots_dir, plots_link, f"{h}#")
+    return lines
+
+
 def render_leaderboard(
     store: ResultsStore, *, reps: int = 2000, results_label: str = "results/",
     plots_dir: Path | None = None, plots_link: str = "",
@@ -144,57 +239,60 @@ def render_leaderboard(
         "",
         f"Generated by `pldt-bench leaderboard` from the results committed under `{results_label}`; "
         "do not edit by hand. Add an agent with `pldt-bench run cpu-leaderboard --agent "
-        "my_card.toml`, then `pldt-bench leaderboard`.",
+        "my_card.toml`, then `pldt-bench leaderboard`; any suite's own board: "
+        "`pldt-bench leaderboard SUITE_OR_FILE [--html DIR]`.",
         "",
     ]
     if MAIN not in suites:
         lines += [f"No results of `{MAIN}` are committed yet: `pldt-bench run {MAIN} --workers 2` "
                   "(about 6 CPU-hours; resumable), then `pldt-bench leaderboard`.", ""]  # fmt: skip
     for i, name in enumerate(ordered):
-        suite = load_suite(name)
-        res = collect(suite, store, only_stored=name != MAIN)
-        agg = aggregates(res, reps=reps)
         if name == MAIN:
-            lines += [f"## {suite.description or name}", ""]
-            date = (res.latest or "?")[:10]
-            lines += [f"Measured {date}; seeds {', '.join(map(str, suite.seeds))}; "
-                      f"{res.n_evals} evaluations in `{results_label}{name}/`.", ""]  # fmt: skip
-            statement = _pldt_vs_dt(res, agg)
-            if statement:
-                lines += [f"**{statement}**", ""]
-            lines += ["### Budget", "", budget_table(res), ""]
-            lines += ["### Data", "", datasets_table(res), ""]
-            lines += [f"- {x}" for x in environment_lines(res)] + [""]
-            body = render_markdown(res, agg, heading=2)
-            # The per-suite report without its title and budget (given above).
-            body = body.split("### Final evaluation", 1)[-1]
-            lines += ["### Final evaluation" + body.rstrip(), ""]
-            if plots_dir is not None:
-                lines += _figures(res, agg, plots_dir, plots_link)
+            lines += suite_board(name, store, reps=reps, results_label=results_label,
+                                 plots_dir=plots_dir, plots_link=plots_link)  # fmt: skip
         else:
-            lines += [render_markdown(res, agg, heading=2).rstrip(), ""]
+            res = collect(load_suite(name), store, only_stored=True)
+            lines += [render_markdown(res, aggregates(res, reps=reps), heading=2).rstrip(), ""]
+            lines += provenance_section(res)
         if i < len(ordered) - 1:
             lines += ["---", ""]
     if others:
         lines += [
-            f"Results in `{results_label}` without a suite file (not shown): {', '.join(others)}.",
+            f"Results in `{results_label}` of suites that are not shipped (their own boards: "
+            f"`pldt-bench leaderboard SUITE_FILE --results {results_label.rstrip('/')}`): "
+            f"{', '.join(others)}.",
             "",
         ]
     return "\n".join(lines).rstrip() + "\n"
 
 
-def _figures(res: SuiteResults, agg: Any, folder: Path, link: str) -> list[str]:
+def render_suite_leaderboard(
+    suite: Any, store: ResultsStore, *, reps: int = 2000, results_label: str = "results/",
+    plots_dir: Path | None = None, plots_link: str = "",
+) -> str:  # fmt: skip
+    """A leaderboard file of one suite, shipped or a user's (a Suite, name or .toml path)."""
+    s = load_suite(suite) if isinstance(suite, str | Path) else suite
+    lines = [f"# pldt-bench leaderboard: `{s.name}`", "",
+             f"Generated by `pldt-bench leaderboard {s.name}` from the results under "
+             f"`{results_label}`; do not edit by hand.", ""]  # fmt: skip
+    lines += suite_board(s, store, reps=reps, results_label=results_label, plots_dir=plots_dir,
+                         plots_link=plots_link)  # fmt: skip
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _figures(res: SuiteResults, agg: Any, folder: Path, link: str, h: str = "###") -> list[str]:
     from pldt_bench.report.plots import draw_figures
 
     folder.mkdir(parents=True, exist_ok=True)
-    drawn = draw_figures(res, agg, folder, prefix=f"{MAIN}-")
-    lines = ["### Figures", ""]
+    name = res.suite.name
+    drawn = draw_figures(res, agg, folder, prefix=f"{name}-")
+    lines = [f"{h} Figures", ""]
     for stem, caption in PLOTS:
         path = drawn[stem]
         if path is not None:
             lines += [f"{caption}:", "", f"![{caption}]({link}{path.name})", ""]
         else:  # not drawable from these results: no stale figure
-            (folder / f"{MAIN}-{stem}.png").unlink(missing_ok=True)
+            (folder / f"{name}-{stem}.png").unlink(missing_ok=True)
     return lines if len(lines) > 2 else []
 
 
@@ -235,4 +333,21 @@ PLOTS_DIR = "docs/leaderboard"
 """Where ``pldt-bench leaderboard`` draws the board's figures, relative to leaderboard.md."""
 
 
-__all__: Sequence[str] = ["render_leaderboard", "write_leaderboard"]
+def write_suite_leaderboard(
+    suite: Any, store: ResultsStore, out_dir: str | Path, *, reps: int = 2000,
+    results_label: str = "results/", plots: bool = True,
+) -> Path:  # fmt: skip
+    """``out_dir/leaderboard.md`` of one suite, its figures beside it (``out_dir/*.png``)."""
+    from pldt_bench.io import atomic_write_text
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    text = render_suite_leaderboard(suite, store, reps=reps, results_label=results_label,
+                                    plots_dir=out if plots else None)  # fmt: skip
+    return atomic_write_text(out / "leaderboard.md", text)
+
+
+__all__: Sequence[str] = [
+    "render_leaderboard", "render_suite_leaderboard", "suite_board", "write_leaderboard",
+    "write_suite_leaderboard",
+]  # fmt: skip

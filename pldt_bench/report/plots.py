@@ -1,10 +1,14 @@
 """PNG plots of a suite's results (matplotlib, Agg backend: no display needed).
 
-- ``learning_curves.png``: score vs update step per task, mean over seeds with a ±1 std band;
+- ``learning_curves.png``: score vs update step (or fraction of each agent's budget when the
+  budgets differ by more than 2x) per task, mean over seeds with a spread band;
 - ``aggregates.png``: IQM / mean / median with their 95 % bootstrap CIs per agent (rliable's
   interval-estimate plot);
 - ``performance_profile.png``: fraction of runs × tasks scoring above each threshold (rliable's
-  run-score profile, computed by :func:`pldt_bench.scoring.performance_profile`).
+  run-score profile, computed by :func:`pldt_bench.scoring.performance_profile`), τ up to the
+  best run's score.
+
+An agent a summary figure cannot show (no complete run on some task) is named under it.
 """
 
 from __future__ import annotations
@@ -38,21 +42,50 @@ def _save(fig: Any, path: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
+_STYLES = ("-", "--", "-.", ":")
+
+
 def _colors(agents: list[str]) -> dict[str, object]:
     plt = _plt()
     cmap = plt.get_cmap("tab10")
     return {a: cmap(i % 10) for i, a in enumerate(agents)}
 
 
+def _budgets(res: SuiteResults) -> dict[str, int]:
+    """agent → its update budget: the last evaluated step of its longest stored curve."""
+    out: dict[str, int] = {}
+    for (a, _), c in res.cells.items():
+        for cur in c.curves.values():
+            if cur:
+                out[a] = max(out.get(a, 0), max(s for s, _ in cur))
+    return out
+
+
+def _k(n: int) -> str:
+    return f"{n / 1000:g}k" if n >= 1000 and n % 100 == 0 else str(n)
+
+
 def learning_curves(res: SuiteResults, path: Path) -> Path | None:
+    """One panel per task: every agent's mean score over seeds (line) and its spread (band:
+    ±1 std over seeds; min-max with 2 seeds). When the agents' update budgets differ by more
+    than 2x, x is the fraction of each agent's own budget (so a 10k-update agent does not
+    squeeze 2.5k-update agents into a quarter of the axis); otherwise x is the update step.
+    An agent with no curve on any task is named in a note under the figure."""
     plt = _plt()
     tasks = [t for t in res.tasks if any(c.curves for (a, tt), c in res.cells.items() if tt == t)]
     if not tasks:
         return None
+    budgets = _budgets(res)
+    relative = bool(budgets) and max(budgets.values()) > 2 * min(budgets.values())
     ncols = min(3, len(tasks))
     nrows = -(-len(tasks) // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 3.2 * nrows), squeeze=False)
+    many = len(res.agents) > 5
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, (3.6 if many else 3.2) * nrows),
+                             squeeze=False)  # fmt: skip
     colors = _colors(res.agents)
+    styles = {a: _STYLES[(i // 10 + i) % len(_STYLES)] if many else "-"
+              for i, a in enumerate(res.agents)}  # fmt: skip
+    drawn: set[str] = set()
     for ax, t in zip(axes.flat, tasks, strict=False):
         for a in res.agents:
             c = res.cell(a, t)
@@ -64,12 +97,19 @@ def learning_curves(res: SuiteResults, path: Path) -> Path | None:
             vals = np.array(
                 [[dict(cur)[s] for s in steps] for cur in c.curves.values()]
             )  # (seeds, steps)
-            m, sd = vals.mean(0), vals.std(0)
-            ax.plot(steps, m, label=a, color=colors[a], marker="o", markersize=3)
-            ax.fill_between(steps, m - sd, m + sd, color=colors[a], alpha=0.2)
+            m = vals.mean(0)
+            lo, hi = (
+                (vals.min(0), vals.max(0)) if len(vals) == 2 else (m - vals.std(0), m + vals.std(0))
+            )
+            x = np.array(steps, dtype=float) / (budgets[a] if relative else 1)
+            ax.plot(
+                x, m, label=a, color=colors[a], ls=styles[a], marker="o", markersize=2.5, lw=1.4
+            )
+            ax.fill_between(x, lo, hi, color=colors[a], alpha=0.15, lw=0)
+            drawn.add(a)
         raw = any(c.raw for (a, tt), c in res.cells.items() if tt == t)
         ax.set_title(t, fontsize=10)
-        ax.set_xlabel("update step")
+        ax.set_xlabel("fraction of the agent's update budget" if relative else "update step")
         ax.set_ylabel("return" if raw else "normalised score")
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(tasks) :]:
@@ -79,58 +119,95 @@ def learning_curves(res: SuiteResults, path: Path) -> Path | None:
         for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
             seen.setdefault(label, handle)
     labels = [a for a in res.agents if a in seen]
-    fig.legend([seen[a] for a in labels], labels, loc="lower center",
-               ncol=min(len(labels), 6), frameon=False)  # fmt: skip
-    fig.suptitle(f"{res.suite.name}: learning curves (mean ± std over seeds)", fontsize=11)
-    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    names = [f"{a} ({_k(budgets[a])} updates)" if relative else a for a in labels]
+    ncol = min(len(labels), 4 if many else 6)
+    fig.legend([seen[a] for a in labels], names, loc="lower center", ncol=ncol, frameon=False,
+               fontsize=9)  # fmt: skip
+    missing = [a for a in res.agents if a not in drawn]
+    note = f"no stored evaluation, not drawn: {', '.join(missing)}" if missing else ""
+    if note:
+        fig.text(0.5, 0.005, note, ha="center", va="bottom", fontsize=8, color="0.3")
+    seeds = {len(c.curves) for c in res.cells.values() if c.curves}
+    band = "min-max over 2 seeds" if seeds == {2} else "±1 std over seeds"
+    fig.suptitle(f"{res.suite.name}: learning curves (mean over seeds, band {band})", fontsize=11)
+    rows_legend = -(-len(labels) // max(ncol, 1))
+    bottom = (0.035 * rows_legend + (0.03 if note else 0.0) + 0.02) * (2 / (nrows + 1))
+    fig.tight_layout(rect=(0, min(bottom * 1.6, 0.3), 1, 0.95))
     _save(fig, path)
     plt.close(fig)
     return path
 
 
+def _left_out_note(fig: Any, agg: Aggregates, drawn: list[str]) -> None:
+    """Name every agent of the suite that a summary figure leaves out, and why."""
+    left = {a: why for a, why in agg.left_out.items() if a not in drawn}
+    if left:
+        text = "not shown: " + "; ".join(f"{a} ({why})" for a, why in left.items())
+        fig.text(0.5, 0.005, text, ha="center", va="bottom", fontsize=8, color="0.3", wrap=True)
+
+
 def aggregate_plot(agg: Aggregates, path: Path) -> Path | None:
+    """IQM / mean / median per agent: the 95 % CI as a bar, the estimate as a black tick, and
+    the estimate with its interval written beside each bar."""
     plt = _plt()
     agents = list(agg.intervals)
     if not agents:
         return None
     colors = _colors(agents)
-    fig, axes = plt.subplots(1, 3, figsize=(11, 0.6 * len(agents) + 1.4), sharey=True)
+    extra = 0.35 if agg.left_out else 0.0
+    fig, axes = plt.subplots(1, 3, figsize=(12, 0.6 * len(agents) + 1.5 + extra), sharey=True)
+    right = max(iv[m].high for iv in agg.intervals.values() for m in ("iqm", "mean", "median"))
+    left = min(iv[m].low for iv in agg.intervals.values() for m in ("iqm", "mean", "median"))
+    span = max(right - left, 1.0)
     for ax, metric in zip(axes, ("iqm", "mean", "median"), strict=True):
         for i, a in enumerate(agents):
             iv = agg.intervals[a][metric]
-            ax.barh(i, iv.high - iv.low, left=iv.low, height=0.6, color=colors[a], alpha=0.75)
+            ax.barh(i, max(iv.high - iv.low, span * 0.004), left=iv.low, height=0.6,
+                    color=colors[a], alpha=0.75)  # fmt: skip
             ax.plot([iv.estimate, iv.estimate], [i - 0.3, i + 0.3], color="black", lw=1.5)
+            label = (f"{iv.estimate:.1f}" if agg.runs.get(a, 0) < 2
+                     else f"{iv.estimate:.1f} [{iv.low:.1f}, {iv.high:.1f}]")  # fmt: skip
+            ax.text(iv.high + span * 0.02, i, label, va="center", fontsize=7.5)
+        ax.set_xlim(left - span * 0.05, right + span * 0.55)
         ax.set_title(metric.upper() if metric == "iqm" else metric.capitalize())
         ax.set_xlabel("normalised score")
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(range(len(agents)), agents)
+    axes[0].invert_yaxis()  # the suite's first agent on top, as in the tables
     fig.suptitle(
         f"95 % stratified-bootstrap CIs over {len(agg.tasks)} tasks (rliable)", fontsize=10
     )
-    fig.tight_layout()
+    _left_out_note(fig, agg, agents)
+    fig.tight_layout(rect=(0, 0.06 if agg.left_out else 0, 1, 1))
     _save(fig, path)
     plt.close(fig)
     return path
 
 
 def profile_plot(res: SuiteResults, agg: Aggregates, path: Path) -> Path | None:
+    """Fraction of runs × tasks scoring above τ, for τ from the lowest to the best score of any
+    run (not to 100 when every score is far below it)."""
     plt = _plt()
     mats = {a: m for a in agg.intervals if (m := score_matrix(res, a, list(agg.tasks))) is not None}
     if not mats:
         return None
-    hi = max(100.0, max(float(m.max()) for m in mats.values()))
+    hi = max(float(m.max()) for m in mats.values())
     lo = min(0.0, min(float(m.min()) for m in mats.values()))
-    thresholds = np.linspace(lo, hi, 101)
+    hi = hi + 0.02 * max(hi - lo, 1.0)  # the best run's step down stays visible
+    thresholds = np.linspace(lo, hi, 201)
     colors = _colors(list(mats))
-    fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    for a, m in mats.items():
-        ax.plot(thresholds, performance_profile(m, thresholds), label=a, color=colors[a])
+    fig, ax = plt.subplots(figsize=(6, 3.9 if agg.left_out else 3.6))
+    for i, (a, m) in enumerate(mats.items()):
+        ax.plot(thresholds, performance_profile(m, thresholds), label=a, color=colors[a],
+                ls=_STYLES[i // 10 % len(_STYLES)] if len(mats) <= 10 else _STYLES[i % 4])  # fmt: skip
+    ax.set_xlim(lo, hi)
     ax.set_xlabel("normalised score τ")
     ax.set_ylabel("fraction of runs with score > τ")
     ax.set_title("performance profile (final evaluation)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(frameon=False, fontsize=8)
-    fig.tight_layout()
+    _left_out_note(fig, agg, list(mats))
+    fig.tight_layout(rect=(0, 0.07 if agg.left_out else 0, 1, 1))
     _save(fig, path)
     plt.close(fig)
     return path

@@ -39,6 +39,42 @@ def eval_score(e: Mapping[str, Any]) -> float:
 
 
 @dataclass(frozen=True)
+class Provenance:
+    """Where one cell's numbers come from, read off its own runs only: a cell whose runs did
+    not change renders the same, whatever else is added to the store."""
+
+    seeds: tuple[int, ...] = ()
+    """Seeds with stored evaluations."""
+    dataset_checksums: tuple[str, ...] = ()
+    """Checksums of the data the runs trained on."""
+    config_hashes: tuple[str, ...] = ()
+    """Config hashes the runs were stored with."""
+    revisions: tuple[str, ...] = ()
+    """Code revisions (git, ``-dirty`` when uncommitted changes) the runs ran."""
+    dates: tuple[str, ...] = ()
+    """Distinct UTC dates (YYYY-MM-DD) of the runs' evaluations."""
+
+    def text(self) -> str:
+        """One line: seeds, dates, data checksum, config hash, code revision."""
+
+        def short(xs: tuple[str, ...], n: int = 12) -> str:
+            return ", ".join(_short_hash(x, n) for x in xs) or "—"
+
+        dates = self.dates[0] if len(self.dates) == 1 else (
+            f"{self.dates[0]} to {self.dates[-1]}" if self.dates else "—")  # fmt: skip
+        return (f"seeds {', '.join(map(str, self.seeds)) or '—'}; measured {dates}; "
+                f"data {short(self.dataset_checksums)}; config {short(self.config_hashes)}; "
+                f"code {short(self.revisions)}")  # fmt: skip
+
+
+def _short_hash(x: str, n: int = 12) -> str:
+    """'sha256:e02aa02ddd43…' → 'e02aa02ddd43'; a git revision keeps its -dirty mark."""
+    dirty = x.endswith("-dirty")
+    core = x.split(":")[-1].removesuffix("-dirty")[:n]
+    return core + ("-dirty" if dirty else "")
+
+
+@dataclass(frozen=True)
 class Cell:
     """One agent on one task: its complete runs' scores and curves."""
 
@@ -59,6 +95,8 @@ class Cell:
     """True when a run was stored with another configuration than the suite now gives."""
     train_seconds: Mapping[int, float] = field(default_factory=dict)
     """Seed → training wall time of the complete run (seconds)."""
+    provenance: Provenance = Provenance()
+    """Seeds, dates, data, configuration and code of the cell's own runs."""
 
     @property
     def n(self) -> int:
@@ -91,6 +129,22 @@ class SuiteResults:
     """UTC time of the newest stored evaluation."""
     not_run: list[str] = field(default_factory=list)
     """Suite tasks left out because nothing of them is stored (``collect(only_stored=True)``)."""
+    dates: Mapping[str, int] = field(default_factory=dict)
+    """UTC date (YYYY-MM-DD) → evaluations stored that day, oldest first."""
+
+    def measured(self) -> str:
+        """When the evaluations were made: one date, or the range with the count per date
+        (so a board where one agent was added today does not read as measured today)."""
+        days = list(self.dates)
+        if not days:
+            return "?"
+        if len(days) == 1:
+            return days[0]
+        span = f"{days[0]} to {days[-1]}"
+        if len(days) > 3:
+            return f"{span} (on {len(days)} days)"
+        counts = ", ".join(f"{n} on {d}" for d, n in self.dates.items())
+        return f"{span} ({counts})"
 
     def cell(self, agent: str, task: str) -> Cell | None:
         return self.cells.get((agent, task))
@@ -109,11 +163,21 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
           expected: Mapping[str, str]) -> Cell:  # fmt: skip
     final, best, curves, walls = {}, {}, {}, {}
     raw, stale = False, False
+    checksums: set[str] = set()
+    hashes: set[str] = set()
+    revisions: set[str] = set()
+    dates: set[str] = set()
     for seed in seeds:
         key = f"{agent}/{task}/seed{seed}"
         rec = runs.get(key)
         if rec is None or not rec.evals:
             continue
+        for rec_line in (rec.header or {}, *rec.evals):
+            for name, into in (("dataset_checksum", checksums), ("config_hash", hashes),
+                               ("git_revision", revisions)):  # fmt: skip
+                if rec_line.get(name):
+                    into.add(str(rec_line[name]))
+        dates.update(str(e["time"])[:10] for e in rec.evals if e.get("time"))
         if key in expected and rec.config_hash not in (None, expected[key]):
             stale = True
         raw = raw or any(e.get("score") is None for e in rec.evals)
@@ -124,7 +188,9 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
             best[seed] = max(eval_score(e) for e in rec.evals)
             if fin.get("train_wall_time") is not None:
                 walls[seed] = float(fin["train_wall_time"])
-    return Cell(agent, task, len(seeds), final, best, curves, raw, stale, walls)
+    prov = Provenance(tuple(sorted(curves)), tuple(sorted(checksums)), tuple(sorted(hashes)),
+                      tuple(sorted(revisions)), tuple(sorted(dates)))  # fmt: skip
+    return Cell(agent, task, len(seeds), final, best, curves, raw, stale, walls, prov)
 
 
 def collect(
@@ -153,7 +219,10 @@ def collect(
     times = [str(e.get("time")) for r in stored.values() for e in r.evals if e.get("time")]
     n = sum(len(r.evals) for r in stored.values())
     latest = max(times) if times else None
-    return SuiteResults(suite, agents, tasks, cells, headers, n, latest, not_run)
+    days: dict[str, int] = {}
+    for t in sorted(times):
+        days[t[:10]] = days.get(t[:10], 0) + 1
+    return SuiteResults(suite, agents, tasks, cells, headers, n, latest, not_run, days)
 
 
 # ---------------------------------------------------------------------------- aggregates
@@ -212,13 +281,27 @@ def aggregates(
                       improvement, left)  # fmt: skip
 
 
-def verdict(ref: str, other: str, p: Interval, runs: tuple[int, int] = (2, 2)) -> str:
+MIN_RUNS_TO_COMPARE = 3
+"""Runs (seeds) per task both agents need before a verdict says one beats the other: with 2
+the stratified bootstrap draws from 4 arrangements per task, and its interval says little."""
+
+
+def verdict(ref: str, other: str, p: Interval, runs: tuple[int, int] = (3, 3)) -> str:
     """One sentence on whether ``ref`` beats ``other``, read off the CI of P(ref > other);
-    ``runs`` are the two agents' runs per task (one run per task gives no interval at all)."""
+    ``runs`` are the two agents' runs per task. Below :data:`MIN_RUNS_TO_COMPARE` runs per task,
+    or when the interval has zero width (every resample gave the same P), it never says
+    "beats": the sentence starts "too few runs to compare"."""
     stat = f"P({ref} > {other}) = {p.estimate:.2f}, 95 % CI [{p.low:.2f}, {p.high:.2f}]"
-    if min(runs) < 2:
-        return (f"cannot tell {ref} from {other}: with one run per task the bootstrap has "
-                f"nothing to resample (P({ref} > {other}) = {p.estimate:.2f}, no CI).")  # fmt: skip
+    n = min(runs)
+    if n < 2:
+        return (f"too few runs to compare {ref} and {other}: with one run per task the bootstrap "
+                f"has nothing to resample (P({ref} > {other}) = {p.estimate:.2f}, no CI).")  # fmt: skip
+    if n < MIN_RUNS_TO_COMPARE:
+        return (f"too few runs to compare {ref} and {other}: {n} runs per task, a verdict needs "
+                f"{MIN_RUNS_TO_COMPARE} ({stat}).")  # fmt: skip
+    if p.high - p.low <= 0:
+        return (f"too few runs to compare {ref} and {other}: the interval has zero width, every "
+                f"bootstrap resample gave the same value ({stat}).")  # fmt: skip
     if p.low > 0.5:
         return f"{ref} beats {other}: {stat}, above 0.5."
     if p.high < 0.5:

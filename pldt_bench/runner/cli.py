@@ -13,6 +13,7 @@ pldt-bench quickstart                                 # ≤ 5 minutes on 2 CPU c
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 from collections.abc import Iterator
@@ -65,7 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     r.add_argument(
         "--results",
-        help="results root (default: the checkout's results/, else $PLDT_BENCH_HOME/results)",
+        help="results root (default: $PLDT_BENCH_RESULTS, else $PLDT_BENCH_HOME/results; the "
+        "checkout's committed store only when named: --results results)",
     )
     r.add_argument(
         "--runs-dir", help="where run dirs / checkpoints go (default $PLDT_BENCH_HOME/runs/suites)"
@@ -85,7 +87,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--format", default="md,csv,latex", help="comma list of md, csv, latex (default all)"
     )
     p.add_argument("--out", help="output folder (default: $PLDT_BENCH_HOME/reports/<suite>)")
-    p.add_argument("--results", help="results root (default as for `run`)")
+    p.add_argument("--results", help=_READ_HELP)
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
     p.add_argument("--print", action="store_true", help="also print the Markdown report")
@@ -93,13 +95,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     lb = subparsers.add_parser(
         "leaderboard",
-        help="regenerate leaderboard.md from the committed results",
-        description="Rebuild leaderboard.md (repository root) from the results store.",
+        help="a suite's leaderboard (Markdown, HTML site), or rebuild leaderboard.md",
+        description="Without SUITE: rebuild leaderboard.md (next to the results root: the "
+        "checkout's committed results/) from every shipped suite's results. With SUITE (a name "
+        "or your .toml): that suite's board, leaderboard.md and its figures in --out DIR. "
+        "--html DIR writes a self-contained static site (no server, no CDN). Examples: "
+        "pldt-bench leaderboard; pldt-bench leaderboard my_suite.toml --html site/",
     )
-    lb.add_argument("--results", help="results root (default as for `run`)")
+    lb.add_argument("suite", nargs="?", help="suite name or .toml (default: the whole board)")
+    lb.add_argument("--results", help=_READ_HELP)
     lb.add_argument(
-        "--out", help="file to write (default: leaderboard.md next to the results root)"
+        "--out",
+        help="without SUITE: the file to write (default: leaderboard.md next to the results "
+        "root); with SUITE: a folder (default $PLDT_BENCH_HOME/leaderboards/<suite>)",
     )
+    lb.add_argument("--html", metavar="DIR", help="also write the static web leaderboard here")
     lb.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
     lb.add_argument(
         "--no-plots", action="store_true", help="skip the figures (docs/leaderboard/*.png)"
@@ -119,6 +129,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--suite", default="quickstart", help="suite to run (default quickstart)")
     q.add_argument("--no-progress", action="store_true", help="no progress display")
     q.set_defaults(func=_quickstart)
+
+
+_READ_HELP = (
+    "results root to read (default: $PLDT_BENCH_RESULTS, else $PLDT_BENCH_HOME/results when it "
+    "holds the suite, else the checkout's committed results/)"
+)
+
+
+def read_root(suite_name: str | None, given: str | None) -> Path:
+    """Where ``report`` / ``leaderboard`` read a suite's results: ``--results``, else where
+    ``run`` writes by default when it holds the suite, else the checkout's committed store."""
+    from pldt_bench.results import ResultsStore
+    from pldt_bench.runner.driver import default_results_root, repo_root
+
+    if given:
+        return Path(given)
+    default = default_results_root()
+    repo = repo_root()
+    committed = repo / "results" if repo is not None else None
+    if committed is None or os.environ.get("PLDT_BENCH_RESULTS"):
+        return default
+    if suite_name is None:
+        return committed
+    if ResultsStore(default).runs(suite_name) or not ResultsStore(committed).runs(suite_name):
+        return default
+    return committed
 
 
 # ---------------------------------------------------------------------------- run
@@ -177,9 +213,9 @@ def _run(args: argparse.Namespace) -> int:
     suite = _suite(args)
     results = Path(args.results) if args.results else default_results_root()
     runs_dir = Path(args.runs_dir) if args.runs_dir else default_runs_root()
+    print(f"suite {suite.name}: results in {results / suite.name}", file=sys.stderr)
     if args.dry_run:
         return _dry_run(suite, results, runs_dir, args.workers)
-    print(f"suite {suite.name}: results in {results / suite.name}", file=sys.stderr)
     with _sigterm_interrupts():
         out = run_suite(
             suite, backend=args.backend, workers=args.workers, address=args.address,
@@ -194,7 +230,9 @@ def _run(args: argparse.Namespace) -> int:
     for key, err in out.failed.items():
         print(f"  failed {key}: {err}")
     if not out.failed:
-        print(f"next: pldt-bench report {args.suite}")
+        where = f" --results {args.results}" if args.results else ""
+        print(f"next: pldt-bench report {args.suite}{where}; "
+              f"pldt-bench leaderboard {args.suite}{where} --html SITE_DIR")  # fmt: skip
     return 1 if out.failed else 0
 
 
@@ -246,10 +284,9 @@ def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
 def _report(args: argparse.Namespace) -> int:
     from pldt_bench.report import write_report
     from pldt_bench.results import ResultsStore
-    from pldt_bench.runner.driver import default_results_root
 
     suite = _suite(args)
-    results = Path(args.results) if args.results else default_results_root()
+    results = read_root(suite.name, args.results)
     store = ResultsStore(results)
     if not store.runs(suite.name):
         raise BenchError(
@@ -269,17 +306,43 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _leaderboard(args: argparse.Namespace) -> int:
-    from pldt_bench.report.leaderboard import write_leaderboard
+    from pldt_bench.report.leaderboard import write_leaderboard, write_suite_leaderboard
     from pldt_bench.results import ResultsStore
-    from pldt_bench.runner.driver import default_results_root
 
-    results = Path(args.results) if args.results else default_results_root()
-    out = Path(args.out) if args.out else results.resolve().parent / "leaderboard.md"
+    if args.reps < 1:
+        raise BenchError(f"--reps must be a positive integer, got {args.reps}")
+    suite = _suite(args) if args.suite else None
+    results = read_root(suite.name if suite else None, args.results)
+    store = ResultsStore(results)
     label = f"{results.name}/"
-    path = write_leaderboard(
-        ResultsStore(results), out, reps=args.reps, results_label=label, plots=not args.no_plots
-    )
+    if suite is not None and not store.runs(suite.name):
+        raise BenchError(
+            f"no results for suite {suite.name!r} under {results}; run `pldt-bench run "
+            f"{args.suite}` first (or pass --results DIR)"
+        )
+    if args.html:  # checked before anything is written
+        html = Path(args.html)
+        if html.exists() and not html.is_dir():
+            raise BenchError(f"--html {html} is a file; give a folder for the site")
+    if suite is None:
+        out = Path(args.out) if args.out else results.resolve().parent / "leaderboard.md"
+        if out.is_dir() or not out.suffix:
+            out = out / "leaderboard.md"
+        path = write_leaderboard(store, out, reps=args.reps, results_label=label,
+                                 plots=not args.no_plots)  # fmt: skip
+    else:
+        from pldt_bench.paths import home
+
+        folder = Path(args.out) if args.out else home() / "leaderboards" / suite.name
+        path = write_suite_leaderboard(suite, store, folder, reps=args.reps,
+                                       results_label=label, plots=not args.no_plots)  # fmt: skip
     print(f"wrote {path}")
+    if args.html:
+        from pldt_bench.report.site import write_site
+
+        suites = [suite] if suite is not None else None
+        index = write_site(store, args.html, suites=suites, reps=args.reps, results_label=label)
+        print(f"wrote {index} (open it in a browser; no server needed)")
     return 0
 
 

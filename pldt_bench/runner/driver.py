@@ -22,15 +22,16 @@ from pldt_bench.runner.suite import RunSpec, Suite, expand
 
 
 def default_results_root() -> Path:
-    """``$PLDT_BENCH_RESULTS``; in a source checkout its ``results/`` (the committed store);
-    otherwise ``$PLDT_BENCH_HOME/results``."""
+    """Where a suite's results are written unless ``--results`` says otherwise:
+    ``$PLDT_BENCH_RESULTS``, else ``$PLDT_BENCH_HOME/results`` — never the checkout's
+    committed ``results/`` by default (an editable install's user suite must not write into
+    it); the committed store is written only when named (``--results results``)."""
     import os
 
     env = os.environ.get("PLDT_BENCH_RESULTS")
     if env:
         return Path(env).expanduser()
-    repo = repo_root()
-    return repo / "results" if repo is not None else home() / "results"
+    return home() / "results"
 
 
 def repo_root() -> Path | None:
