@@ -195,27 +195,43 @@ def _owner_text() -> str:
 
 @contextlib.contextmanager
 def file_lock(path: str | Path, what: str, *, wait: bool = False) -> Iterator[Path]:
-    """Hold an exclusive ``fcntl.flock`` on `path` (created; it records pid + host).
+    """Hold an exclusive ``fcntl.flock`` on `path` (created, recording pid + host; removed on
+    release, so no lock file stays behind).
 
     The kernel drops a flock when its process dies, so a lock left by a killed process (kill -9)
     is simply taken over: its file still names the dead pid, and the next holder overwrites it.
     Without `wait`, a lock another live process holds raises :class:`LockHeld` naming it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
         except BlockingIOError:
             try:
-                owner = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "another process"
+                owner = os.pread(fd, 200, 0).decode("utf-8", "replace").strip()
             except OSError:
-                owner = "another process"
+                owner = ""
+            os.close(fd)
+            owner = owner or "another process"
             raise LockHeld(
                 f"{what} is in use by {owner} ({path}); wait for it to finish", owner
             ) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        try:  # the holder before us may have removed the file: then lock the new one
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
         os.ftruncate(fd, 0)
         os.pwrite(fd, (_owner_text() + "\n").encode(), 0)
         yield path
     finally:
+        with contextlib.suppress(OSError):
+            path.unlink()  # still holding the lock: a waiter then re-checks the inode
         os.close(fd)  # releases the flock

@@ -497,7 +497,7 @@ def test_cli(calls: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str
     shown = json.loads(capsys.readouterr().out)
     assert shown["origin"] == "card" and shown["n_episodes"] == 12 and shown["has_minari"]
     assert _cli("show", "hopper-medium") == 0
-    assert "task hopper-medium trains on:" in capsys.readouterr().out
+    assert "task hopper-medium trains on (built from the card):" in capsys.readouterr().out
     assert _cli("verify", "hopper-medium-v0", "--json") == 0
     assert json.loads(capsys.readouterr().out)["ok"] is True
     path = _d4rl_file(tmp_path / "w.hdf5", 100, 17, 6)

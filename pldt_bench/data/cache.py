@@ -25,6 +25,7 @@ downloads anything.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib.metadata
 import json
@@ -32,8 +33,10 @@ import os
 import secrets
 import shutil
 import subprocess
+import sys
 import time
-from collections.abc import Callable, Mapping
+import zipfile
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -47,12 +50,22 @@ from pldt_bench.data import minari_io, sources
 from pldt_bench.data.cards import SLICE_RECIPES, DatasetSpec, dataset_registry
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import DataError, UnknownIdError
-from pldt_bench.io import atomic_write_text
+from pldt_bench.io import (
+    LockHeld,
+    atomic_write_text,
+    check_free_space,
+    check_writable,
+    disk_error,
+    file_lock,
+)
 from pldt_bench.paths import home
 
 CACHE_FORMAT = 1
 EPISODES_FILE = "episodes.npz"
 MINARI_DIR = "data"
+# Imported / built actions may stray this fraction of the action box's width outside it
+# (rounding in a file); further out they are another task's or another scale's actions.
+ACTION_BOX_TOLERANCE = 1e-3
 BUILD_FILE = "build.json"  # how long the last build took, on what machine (not part of the data)
 # Recorded with every cached dataset, under the import names generate.versions() uses.
 _VERSION_PACKAGES = (
@@ -144,8 +157,24 @@ def build_dataset(
     if not force:
         ep = _open(spec, progress=progress)
         if ep is not None:
+            _sweep_if_free(spec.id)
             return ep
     task = get_task(spec.task)
+    check_writable(cache_root(), "dataset cache")
+    with _build_lock(spec.id):
+        if not force:  # another process may have finished the same build while we waited
+            ep = _open(spec, progress=progress)
+            if ep is not None:
+                return ep
+        if spec.source == "generated":
+            _check_space_for(spec, task)
+        return _build_locked(spec, task, force=force, progress=progress,
+                             accept_checksum=accept_checksum)  # fmt: skip
+
+
+def _build_locked(
+    spec: DatasetSpec, task: TaskSpec, *, force: bool, progress: bool, accept_checksum: bool
+) -> EpisodeSet:
     started, load = time.perf_counter(), _loadavg()
     if spec.source == "generated":
         ep, origin = _generate(spec, task, progress), "card"
@@ -164,10 +193,8 @@ def build_dataset(
         ep = sources.read_dqn_replay(folder, n_steps=spec.n_steps, seed=spec.seed,
                                      progress=progress)  # fmt: skip
         origin = "card"
-    ep = _install(spec, task, ep, origin=origin, force=force, progress=progress,
-                  accept_checksum=accept_checksum)  # fmt: skip
-    _write_build_record(spec, ep, time.perf_counter() - started, load)
-    return ep
+    return _install(spec, task, ep, origin=origin, force=force, progress=progress,
+                    accept_checksum=accept_checksum, build=(started, load))  # fmt: skip
 
 
 def import_dataset(
@@ -201,18 +228,20 @@ def import_dataset(
             "to replace it"
         )
     kind, where = given[0]
-    if kind == "d4rl":
-        ep = sources.read_d4rl_hdf5(where, append_goal=_goal_task(task))
-    elif kind == "minari":
-        ep = sources.read_minari(where, progress=progress)
-    else:
-        ep = sources.read_dqn_replay(
-            where,
-            n_steps=sources.DT_ATARI_STEPS if n_steps is None else n_steps,
-            seed=spec.seed if seed is None else seed,
-            progress=progress,
-        )
-    return _install(spec, task, ep, origin=f"import:{kind}", force=force, progress=progress)
+    check_writable(cache_root(), "dataset cache")
+    with _build_lock(spec.id):
+        if kind == "d4rl":
+            ep = sources.read_d4rl_hdf5(where, append_goal=_goal_task(task))
+        elif kind == "minari":
+            ep = sources.read_minari(where, progress=progress)
+        else:
+            ep = sources.read_dqn_replay(
+                where,
+                n_steps=sources.DT_ATARI_STEPS if n_steps is None else n_steps,
+                seed=spec.seed if seed is None else seed,
+                progress=progress,
+            )
+        return _install(spec, task, ep, origin=f"import:{kind}", force=force, progress=progress)
 
 
 @dataclass(frozen=True)
@@ -269,7 +298,7 @@ def verify(task_or_dataset_id: str, *, progress: bool = False) -> VerifyReport:
     if (minari_data / minari_io.METADATA_FILE).is_file():
         m = minari_io.read_minari_data(minari_data, progress=progress)
         stored = minari_io.read_metadata(minari_data).get(minari_io.METADATA_KEY, {})
-        if m.checksum() != stored.get("checksum"):
+        if not isinstance(stored, dict) or m.checksum() != stored.get("checksum"):
             raise DataError(
                 f"{minari_data}: the Minari data does not match the checksum it was written with "
                 f"(file corrupt or edited); rebuild with `pldt-bench datasets build {spec.id} "
@@ -284,6 +313,7 @@ def verify(task_or_dataset_id: str, *, progress: bool = False) -> VerifyReport:
     assert ep is not None
     checksum = ep.checksum()
     origin = str(ep.metadata.get("origin", "card"))
+    _check_identity(spec, d, checksum, ep.metadata)
     _check_pinned(spec, checksum, ep.metadata)
     matches = None if spec.checksum is None or origin != "card" else checksum == spec.checksum
     return VerifyReport(spec.id, checksum, spec.checksum, origin, minari_ok, ep.n_steps,
@@ -337,18 +367,25 @@ def entry_info(dataset_id: str) -> dict[str, Any] | None:
     d = dataset_dir(dataset_id)
     npz = d / EPISODES_FILE
     info: dict[str, Any] | None = None
+    bad = f"is truncated or corrupt; `pldt-bench datasets verify {dataset_id}` checks it, delete it and rebuild"
     if npz.is_file():
         try:
             with np.load(npz, allow_pickle=False) as z:
                 header = json.loads(bytes(z["header"]).decode())
-        except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
-            raise DataError(
-                f"{npz} is truncated or corrupt ({exc}); delete it and rebuild"
-            ) from None
-        info = {"checksum": header.get("checksum"), "metadata": header.get("metadata", {})}
+        except (OSError, ValueError, KeyError, EOFError, TypeError, zipfile.BadZipFile,
+                RecursionError) as exc:  # fmt: skip
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:120]
+            raise DataError(f"{npz} {bad} ({first})") from None
+        meta = header.get("metadata", {}) if isinstance(header, dict) else None
+        if not isinstance(meta, dict):
+            raise DataError(f"{npz} {bad} (no header)")
+        info = {"checksum": header.get("checksum"), "metadata": meta}
     elif (d / MINARI_DIR / minari_io.METADATA_FILE).is_file():
         ours = minari_io.read_metadata(d / MINARI_DIR).get(minari_io.METADATA_KEY, {})
-        info = {"checksum": ours.get("checksum"), "metadata": ours.get("metadata", {})}
+        meta = ours.get("metadata", {}) if isinstance(ours, dict) else None
+        if not isinstance(meta, dict):
+            raise DataError(f"{d / MINARI_DIR / minari_io.METADATA_FILE} {bad}")
+        info = {"checksum": ours.get("checksum"), "metadata": meta}
     if info is not None:
         info["bytes"] = sum(p.stat().st_size for p in d.rglob("*") if p.is_file())
         info["has_minari"] = (d / MINARI_DIR).is_dir()
@@ -386,12 +423,12 @@ def _cpu_model() -> str:
 
 
 def _write_build_record(
-    spec: DatasetSpec, ep: EpisodeSet, wall_s: float, load: float | None
+    spec: DatasetSpec, ep: EpisodeSet, wall_s: float, load: float | None, d: Path | None = None
 ) -> None:
     """Record the end-to-end wall time of a build beside it (recipe, Minari copy and npz), and
     the machine it ran on: the one-minute load average at the start says whether it shared the
     CPUs."""
-    d = dataset_dir(spec.id)
+    d = dataset_dir(spec.id) if d is None else d
     if not d.is_dir():  # pragma: no cover - another process replaced it meanwhile
         return
     record = {
@@ -404,20 +441,47 @@ def _write_build_record(
 
 
 def _open(spec: DatasetSpec, *, progress: bool) -> EpisodeSet | None:
-    """The cached dataset, or None when absent; re-derives episodes.npz from the Minari copy."""
+    """The cached dataset, or None when absent; re-derives episodes.npz from the Minari copy.
+
+    The data is checked by the checksum of what was actually read (never a value stored beside
+    it): against the file's own header, the dataset id it was written for, and the card's pin."""
     d = dataset_dir(spec.id)
     npz = d / EPISODES_FILE
     if npz.is_file():
-        ep = EpisodeSet.load_npz(npz)
+        ep, checksum = EpisodeSet.load_npz_verified(npz)
     elif (d / MINARI_DIR / minari_io.METADATA_FILE).is_file():
         ep = minari_io.read_minari_data(d / MINARI_DIR, progress=progress)
+        checksum = ep.checksum()
+        stored = ep.metadata.get("checksum")
+        if stored is not None and stored != checksum:
+            raise DataError(
+                f"{d / MINARI_DIR}: the Minari data does not match the checksum it was written "
+                f"with (file corrupt or edited); rebuild with `pldt-bench datasets build {spec.id} "
+                "--force`"
+            )
         ep.save_npz(npz, compress=_compress(ep))  # atomic (temp file + rename)
     else:
         return None
-    # load_npz has verified the data against the checksum stored beside it.
-    checksum = ep.metadata.get("checksum") or ep.checksum()
-    _check_pinned(spec, str(checksum), ep.metadata)
+    _check_identity(spec, npz if npz.is_file() else d, checksum, ep.metadata)
+    _check_pinned(spec, checksum, ep.metadata)
     return ep
+
+
+def _check_identity(spec: DatasetSpec, where: Path, checksum: str, meta: Mapping[str, Any]) -> None:
+    """Cached data must say it is this dataset, and its recorded checksum must be its own."""
+    fix = f"delete {dataset_dir(spec.id)} and rebuild (`pldt-bench datasets build {spec.id}`)"
+    owner = meta.get("dataset_id")
+    if owner is not None and owner != spec.id:
+        raise DataError(f"{where} holds dataset {owner!r}, not {spec.id!r} (copied?); {fix}")
+    recorded = meta.get("checksum")
+    if recorded is not None and recorded != checksum:
+        raise DataError(
+            f"{where}: its data has checksum {checksum} but its provenance records {recorded} "
+            f"(edited or mixed up); {fix}"
+        )
+    origin = meta.get("origin", "card")
+    if not isinstance(origin, str) or not (origin == "card" or origin.startswith("import:")):
+        raise DataError(f"{where}: unknown origin {origin!r} in its provenance; {fix}")
 
 
 def _check_pinned(spec: DatasetSpec, checksum: str, meta: Mapping[str, Any]) -> None:
@@ -579,15 +643,67 @@ def _provenance(spec: DatasetSpec, task: TaskSpec, ep: EpisodeSet, origin: str) 
 
 
 def _sweep_stale(root: Path, dataset_id: str) -> None:
-    """Remove temporary build folders of `dataset_id` left by processes that died."""
-    for tmp in root.glob(f".tmp-{dataset_id}-*"):
+    """Remove the temporary build folders of `dataset_id` (with any ``replaced/`` copy inside)
+    left by processes that died (their pid is in the name; a live process's stays)."""
+    prefix = f".tmp-{dataset_id}-"
+    for tmp in root.glob(f"{prefix}*"):
+        pid, _, tag = tmp.name[len(prefix) :].partition("-")
+        if not pid.isdigit() or not tag or "-" in tag:
+            continue  # another dataset's (an id that extends this one)
         try:
-            pid = int(tmp.name[len(f".tmp-{dataset_id}-") :].split("-")[0])
-            os.kill(pid, 0)  # raises when no such process
+            os.kill(int(pid), 0)  # raises when no such process
         except ProcessLookupError:
             shutil.rmtree(tmp, ignore_errors=True)
-        except (ValueError, PermissionError):
+        except (OverflowError, PermissionError):
             continue
+
+
+def _sweep_if_free(dataset_id: str) -> None:
+    """Sweep a dataset's orphans when no other process is building it (also when it is
+    already built: an interrupted `build --force` leaves its old copy in a staging folder)."""
+    if not any(cache_root().glob(f".tmp-{dataset_id}-*")):
+        return
+    try:
+        with file_lock(_lock_path(dataset_id), f"dataset {dataset_id!r}"):
+            _sweep_stale(cache_root(), dataset_id)
+    except (LockHeld, OSError):
+        pass  # being built, or a read-only cache: nothing to sweep now
+
+
+def _lock_path(dataset_id: str) -> Path:
+    return cache_root() / f".lock-{dataset_id}"
+
+
+@contextlib.contextmanager
+def _build_lock(dataset_id: str) -> Iterator[None]:
+    """One build of a dataset at a time (across processes): a second one waits, saying so in
+    one line, then finds the data built. A lock of a killed process is free again at once
+    (flock), and its staging folder is swept."""
+    path = _lock_path(dataset_id)
+    try:
+        with file_lock(path, f"dataset {dataset_id!r}"):
+            _sweep_stale(cache_root(), dataset_id)
+            yield
+            return
+    except LockHeld as exc:
+        print(f"pldt-bench: dataset {dataset_id!r} is being built by {exc.owner}; waiting for it",
+              file=sys.stderr, flush=True)  # fmt: skip
+    with file_lock(path, f"dataset {dataset_id!r}", wait=True):
+        _sweep_stale(cache_root(), dataset_id)
+        yield
+
+
+def _check_space_for(spec: DatasetSpec, task: TaskSpec) -> None:
+    """Refuse a generated build the disk cannot hold, before the generation runs: the card
+    gives the size (steps x bytes per step, the Minari copy and episodes.npz both)."""
+    obs_space, act_space = task_spaces(task)
+    obs = int(np.prod(obs_space.shape or (1,)))
+    per_obs = 1 if obs_space.dtype == np.uint8 else 4
+    if per_obs == 1 and len(obs_space.shape or ()) == 3:  # stacked frames are stored once
+        obs //= int(obs_space.shape[0])
+    act = int(np.prod(getattr(act_space, "shape", ()) or (1,)))
+    per_step = obs * per_obs + act * 8 + 4 + 8
+    check_free_space(cache_root(), 2 * spec.n_steps * per_step + (16 << 20), f"dataset {spec.id!r}")
 
 
 def _install(
@@ -599,13 +715,15 @@ def _install(
     force: bool,
     progress: bool,
     accept_checksum: bool = False,
+    build: tuple[float, float | None] | None = None,
 ) -> EpisodeSet:
-    """Check `ep`, write it (and for generated data its Minari copy) into a temporary folder,
-    and rename that into place."""
+    """Check `ep`, write it (and for generated data its Minari copy, and the build record)
+    into a temporary folder, and rename that into place. A full or read-only disk is one line;
+    the temporary folder is removed whatever happens."""
     ep = _normalise(ep)
     obs_space, act_space = task_spaces(task)
     try:
-        ep.check_spaces(obs_space, act_space)
+        ep.check_spaces(obs_space, act_space, box_tolerance=ACTION_BOX_TOLERANCE)
     except DataError as exc:
         raise DataError(f"dataset {spec.id!r} does not fit task {task.id!r}: {exc}") from None
     checksum = ep.checksum()
@@ -617,32 +735,49 @@ def _install(
         prov.update(card_checksum=spec.checksum, accepted_mismatch=mismatch)
     ep = dataclasses.replace(ep, metadata=MappingProxyType(prov))
     root = cache_root()
-    root.mkdir(parents=True, exist_ok=True)
-    _sweep_stale(root, spec.id)
+    check_free_space(root, 2 * ep.nbytes + (16 << 20), f"dataset {spec.id!r}")
     tmp = root / f".tmp-{spec.id}-{os.getpid()}-{secrets.token_hex(4)}"
-    tmp.mkdir()
     final = dataset_dir(spec.id)
     try:
-        staged = tmp / spec.id
-        if origin == "card" and spec.generated:
-            ref = task.reference
-            minari_io.write_minari(
-                ep, spec.id, tmp, observation_space=obs_space, action_space=act_space,
-                ref_min_score=ref.min if ref.ready else None,
-                ref_max_score=ref.max if ref.ready else None,
-                description=spec.description,
-                algorithm_name=f"pldt-bench {spec.recipe}: {', '.join(spec.policies) or '-'}",
-                code_permalink=ep.metadata.get("git_revision") or "",
-            )  # fmt: skip
-        staged.mkdir(exist_ok=True)
-        ep.save_npz(staged / EPISODES_FILE, compress=_compress(ep))
-        if final.exists():
-            if not force:  # another process finished the same build first: keep theirs
-                return _open(spec, progress=progress) or ep
-            os.replace(final, tmp / "replaced")
-        os.replace(staged, final)
+        tmp.mkdir(parents=True)
+        return _stage(spec, task, ep, tmp, final, origin=origin, force=force,
+                      progress=progress, build=build)  # fmt: skip
+    except OSError as exc:
+        err = disk_error(exc, root)
+        if err is None:
+            raise
+        raise err from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _stage(
+    spec: DatasetSpec, task: TaskSpec, ep: EpisodeSet, tmp: Path, final: Path, *, origin: str,
+    force: bool, progress: bool, build: tuple[float, float | None] | None,
+) -> EpisodeSet:  # fmt: skip
+    """Write the dataset into `tmp` and rename it into place (the old copy moves into `tmp`,
+    which the caller removes)."""
+    obs_space, act_space = task_spaces(task)
+    staged = tmp / spec.id
+    if origin == "card" and spec.generated:
+        ref = task.reference
+        minari_io.write_minari(
+            ep, spec.id, tmp, observation_space=obs_space, action_space=act_space,
+            ref_min_score=ref.min if ref.ready else None,
+            ref_max_score=ref.max if ref.ready else None,
+            description=spec.description,
+            algorithm_name=f"pldt-bench {spec.recipe}: {', '.join(spec.policies) or '-'}",
+            code_permalink=ep.metadata.get("git_revision") or "",
+        )  # fmt: skip
+    staged.mkdir(exist_ok=True)
+    ep.save_npz(staged / EPISODES_FILE, compress=_compress(ep))
+    if build is not None:  # inside the staging folder: the data never appears without it
+        _write_build_record(spec, ep, time.perf_counter() - build[0], build[1], staged)
+    if final.exists():
+        if not force:  # another process finished the same build first: keep theirs
+            return _open(spec, progress=progress) or ep
+        os.replace(final, tmp / "replaced")
+    os.replace(staged, final)
     return ep
 
 

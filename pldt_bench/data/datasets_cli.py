@@ -140,11 +140,24 @@ def _card_dict(spec: DatasetSpec) -> dict[str, Any]:
     }  # fmt: skip
 
 
+def _cached_dict(info: dict[str, Any] | None) -> dict[str, Any] | None:
+    """What the cache holds (the data a task trains on), kept apart from the card's fields:
+    for imported data the card's size, seed and pinned checksum do not describe it."""
+    if info is None:
+        return None
+    meta = info["metadata"]
+    return {
+        "origin": str(meta.get("origin", "card")), "checksum": info["checksum"],
+        "n_steps": meta.get("n_steps"), "n_episodes": meta.get("n_episodes"),
+        "bytes": info["bytes"], "has_minari": info["has_minari"], "path": info["path"],
+    }  # fmt: skip
+
+
 def _list(args: argparse.Namespace) -> int:
     rows = []
     for spec in dataset_registry():
         status, info = _status(spec)
-        rows.append({**_card_dict(spec), "status": status,
+        rows.append({**_card_dict(spec), "status": status, "cached": _cached_dict(info),
                      "bytes": info["bytes"] if info else None})  # fmt: skip
     if args.json:
         json.dump(rows, sys.stdout, indent=1)
@@ -154,7 +167,12 @@ def _list(args: argparse.Namespace) -> int:
     print(f"{'dataset':<{width}}  {'source':<22} {'steps':>9}  status")
     for r in rows:
         how = r["source"] if r["source"] != "generated" else f"generated/{r['recipe']}"
-        steps = f"{r['n_steps']:,}" if r["n_steps"] else "all"
+        cached = r["cached"]
+        if cached is not None and cached["origin"] != "card":  # the imported data's, not the card's
+            how = cached["origin"]
+            steps = f"{cached['n_steps']:,}" if isinstance(cached["n_steps"], int) else "?"
+        else:
+            steps = f"{r['n_steps']:,}" if r["n_steps"] else "all"
         size = f", {r['bytes'] / 2**20:.0f} MiB" if r["bytes"] else ""
         print(f"{r['id']:<{width}}  {how:<22} {steps:>9}  {r['status']}{size}")
     print(f"cache: {cache.cache_root()}")
@@ -165,32 +183,42 @@ def _show(args: argparse.Namespace) -> int:
     spec, task = cache.resolve(args.id)
     status, info = _status(spec)
     out = {**_card_dict(spec), "status": status, "path": str(cache.dataset_dir(spec.id))}
+    cached = _cached_dict(info)
     if info is not None:
         meta = info["metadata"]
         out.update(
             built_checksum=info["checksum"], bytes=info["bytes"], has_minari=info["has_minari"],
             origin=meta.get("origin"), n_steps_built=meta.get("n_steps"),
-            n_episodes=meta.get("n_episodes"), provenance=meta,
+            n_episodes=meta.get("n_episodes"), provenance=meta, cached=cached,
         )  # fmt: skip
     if args.json:
         json.dump(out, sys.stdout, indent=1, default=str)
         print()
         return 0
-    if task is not None and task.dataset_id == spec.id:
-        print(f"task {task.id} trains on:")
+    imported = cached is not None and cached["origin"] != "card"
+    print(f"card {spec.id} ({spec.card_file})" + (
+        ": describes the data `datasets build` makes, NOT the imported data below"
+        if imported else ""))  # fmt: skip
     for key in ("id", "task", "source", "recipe", "policies", "components", "n_steps", "seed",
                 "params", "minari_id", "d4rl_file", "checksum", "description", "differences",
-                "card_file", "status", "path"):  # fmt: skip
+                "status", "path"):  # fmt: skip
         value = out[key]
         if key == "n_steps" and not value:
             value = "all the source holds"
         if value in (None, [], {}, "") or (key == "seed" and not spec.generated and not value):
             continue
-        print(f"  {key:<12} {value}")
-    if info is not None:
-        print(f"  {'built':<12} {out['n_steps_built']:,} steps in {out['n_episodes']:,} episodes,"
-              f" {info['bytes'] / 2**20:.1f} MiB, origin {out['origin']}")  # fmt: skip
-        print(f"  {'checksum':<12} {info['checksum']}")
+        label = "pinned" if key == "checksum" else key
+        print(f"  {label:<12} {value}")
+    if info is not None and cached is not None:
+        who = f"task {task.id} trains on" if task is not None else "cached data"
+        print(f"{who} ({'imported: ' + cached['origin'] if imported else 'built from the card'}):")
+        n_steps, n_eps = cached["n_steps"], cached["n_episodes"]
+        size = (f"{n_steps:,} steps in {n_eps:,} episodes" if isinstance(n_steps, int)
+                and isinstance(n_eps, int) else "size not recorded")  # fmt: skip
+        print(f"  {'data':<12} {size}, {info['bytes'] / 2**20:.1f} MiB")
+        same = "" if not spec.checksum else (
+            " (the card's pin)" if info["checksum"] == spec.checksum else " (NOT the card's pin)")  # fmt: skip
+        print(f"  {'checksum':<12} {info['checksum']}{same}")
         prov = out["provenance"]
         for key in ("git_revision", "versions", "policies", "path"):
             if prov.get(key):
@@ -206,7 +234,7 @@ def _build(args: argparse.Namespace) -> int:
     verb = "already in the cache" if present and not args.force else "built"
     record = cache.build_record(spec.id) if verb == "built" else None
     took = f" in {record['wall_s']:.0f} s" if record else ""
-    checksum = ep.metadata.get("checksum") or ep.checksum()
+    checksum = ep.checksum()  # of the data just built or loaded, never a stored value
     pinned = ""
     if spec.checksum:
         pinned = ", as the card pins" if checksum == spec.checksum else (
@@ -232,9 +260,17 @@ def _verify(args: argparse.Namespace) -> int:
         json.dump({**report.__dict__, "ok": True}, sys.stdout, indent=1)
         print()
         return 0
-    pinned = "matches the card" if report.pinned else "not pinned in the card yet"
-    if report.matches_card is False:
+    if report.origin != "card":
+        pinned = f"imported ({report.origin.split(':', 1)[-1]}), not made from the card" + (
+            "" if not report.pinned else (
+                "; the same data as the card pins" if report.checksum == report.pinned
+                else f"; NOT the card's pinned {report.pinned}"))  # fmt: skip
+    elif report.matches_card:
+        pinned = "matches the card"
+    elif report.matches_card is False:
         pinned = f"NOT the card's {report.pinned}: built with --accept-checksum"
+    else:
+        pinned = "not pinned in the card yet"
     minari = ", Minari copy matches" if report.minari_checked else ""
     print(f"{report.dataset_id}: ok ({report.n_steps:,} steps, {report.n_episodes:,} episodes, "
           f"{report.checksum}, {pinned}{minari})")  # fmt: skip
@@ -283,5 +319,5 @@ def _import(args: argparse.Namespace) -> int:
     )  # fmt: skip
     spec, _ = cache.resolve(args.id)
     print(f"{spec.id}: imported {ep.n_steps:,} steps, {ep.n_episodes:,} episodes into "
-          f"{cache.dataset_dir(spec.id)} ({ep.metadata.get('checksum')})")  # fmt: skip
+          f"{cache.dataset_dir(spec.id)} ({ep.checksum()})")  # fmt: skip
     return 0

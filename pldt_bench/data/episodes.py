@@ -203,9 +203,23 @@ class EpisodeSet:
                     f"{name} holds NaN or inf (first at row {row}); clean the source data"
                 )
 
-    def check_spaces(self, observation_space: Any, action_space: Any) -> None:
-        """Check the arrays against a task's Gymnasium spaces (shapes and discrete ranges)."""
+    def check_spaces(
+        self, observation_space: Any, action_space: Any, *, box_tolerance: float | None = None
+    ) -> None:
+        """Check the arrays against a task's Gymnasium spaces (shapes and discrete ranges).
+
+        With `box_tolerance` (what building and importing use), continuous actions must also
+        lie inside the action box, widened by that fraction of its width (rounding in a file
+        is fine; actions of another scale are not), and every array must hold real numbers."""
         import gymnasium as gym
+
+        for name in ("observations", "actions", "rewards"):
+            kind = getattr(self, name).dtype.kind
+            if kind not in "biuf":
+                raise DataError(
+                    f"{name} have dtype {getattr(self, name).dtype}, not real numbers; convert "
+                    "the source data to float (or integer actions) first"
+                )
 
         obs_shape = tuple(self.observations.shape[1:])
         want = tuple(observation_space.shape)
@@ -227,6 +241,21 @@ class EpisodeSet:
                     f"actions have shape {self.actions.shape[1:]} per step but the task's action "
                     f"space is {tuple(action_space.shape)}; is this the dataset of another task?"
                 )
+            if box_tolerance is not None:
+                low = np.asarray(action_space.low, dtype=np.float64)
+                high = np.asarray(action_space.high, dtype=np.float64)
+                slack = box_tolerance * np.where(np.isfinite(high - low), high - low, 0.0)
+                act = self.actions.astype(np.float64, copy=False)
+                outside = np.any((act < low - slack) | (act > high + slack), axis=-1)
+                n_out = int(outside.sum())
+                if n_out:
+                    first = int(np.argmax(outside))
+                    raise DataError(
+                        f"{n_out} of {self.n_steps} actions lie outside the task's action box "
+                        f"[{float(low.min()):g}, {float(high.max()):g}] (first at step {first}, "
+                        f"tolerance {box_tolerance:g} of its width); is this the task's data? "
+                        "If the values are only rounding, clip them to the box (np.clip) first"
+                    )
 
     # ---------------------------------------------------------------- views
     @property
@@ -348,30 +377,52 @@ class EpisodeSet:
     @classmethod
     def load_npz(cls, path: str | Path) -> EpisodeSet:
         """Read a file written by :meth:`save_npz`; verifies the stored checksum."""
+        return cls.load_npz_verified(path)[0]
+
+    @classmethod
+    def load_npz_verified(cls, path: str | Path) -> tuple[EpisodeSet, str]:
+        """:meth:`load_npz` and the checksum of the data actually read (which equals the one
+        stored in the file's header, or this raises): what a cache compares with a card."""
         path = Path(path)
+        bad = f"{path} is truncated or corrupt"
         try:
             with np.load(path, allow_pickle=False) as z:
+                if not hasattr(z, "files"):  # a bare .npy, not an archive
+                    raise ValueError("not an npz archive")
                 header = json.loads(bytes(z["header"]).decode())
                 arrays = {name: z[name] for name in cls._ARRAYS}
                 extras = {k[6:]: z[k] for k in z.files if k.startswith("extra/")}
         except FileNotFoundError:
             raise DataError(f"no dataset file at {path}; build it first") from None
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
-            raise DataError(
-                f"{path} is truncated or corrupt ({exc}); delete it and rebuild"
-            ) from None
-        if header.get("format") != "pldt-bench-episodeset":
-            raise DataError(f"{path} is not a pldt-bench episode file")
-        if header.get("format_version", 0) > FORMAT_VERSION:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError,
+                RecursionError, TypeError) as exc:  # fmt: skip
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+            raise DataError(f"{bad} ({first}); delete it and rebuild") from None
+        if not isinstance(header, dict) or header.get("format") != "pldt-bench-episodeset":
+            raise DataError(f"{path} is not a pldt-bench episode file; delete it and rebuild")
+        version, frame_stack = header.get("format_version", 0), header.get("frame_stack")
+        if not isinstance(version, int) or isinstance(version, bool):
+            raise DataError(f"{bad} (format_version {version!r}); delete it and rebuild")
+        if version > FORMAT_VERSION:
             raise DataError(f"{path} was written by a newer pldt-bench; upgrade the package")
-        out = cls(**arrays, frame_stack=int(header["frame_stack"]),
-                  extras=MappingProxyType(extras),
-                  metadata=MappingProxyType(header.get("metadata", {})))  # fmt: skip
-        if out.checksum() != header["checksum"]:
+        if isinstance(frame_stack, bool) or not isinstance(frame_stack, int):
+            raise DataError(f"{bad} (frame_stack {frame_stack!r}); delete it and rebuild")
+        metadata = header.get("metadata", {})
+        if not isinstance(metadata, dict):
+            raise DataError(f"{bad} (metadata is not an object); delete it and rebuild")
+        try:
+            out = cls(**arrays, frame_stack=frame_stack, extras=MappingProxyType(extras),
+                      metadata=MappingProxyType(metadata))  # fmt: skip
+            checksum = out.checksum()
+        except DataError as exc:
+            raise DataError(f"{path}: {exc}; delete it and rebuild") from None
+        except (TypeError, ValueError, IndexError, AttributeError) as exc:
+            raise DataError(f"{bad} ({type(exc).__name__}); delete it and rebuild") from None
+        if checksum != header.get("checksum"):
             raise DataError(
                 f"{path}: checksum mismatch (file corrupt or edited); delete it and rebuild"
             )
-        return out
+        return out, checksum
 
     def __repr__(self) -> str:
         return (

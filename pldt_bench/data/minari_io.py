@@ -207,11 +207,17 @@ def read_metadata(data_dir: str | Path) -> dict[str, Any]:
     """Minari's metadata.json of a dataset's ``data`` folder, or DataError naming the problem."""
     path = Path(data_dir) / METADATA_FILE
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        meta = json.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise DataError(f"{path.parent} is not a Minari dataset (no {METADATA_FILE})") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise DataError(f"{path} is corrupt ({exc}); restore the dataset folder") from None
+    except UnicodeDecodeError:
+        raise DataError(f"{path} is not UTF-8 text (corrupt); restore the dataset folder") from None
+    except (OSError, ValueError, RecursionError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        raise DataError(f"{path} is corrupt ({first}); restore the dataset folder") from None
+    if not isinstance(meta, dict):
+        raise DataError(f"{path} does not hold a JSON object (corrupt); restore the dataset folder")
+    return meta
 
 
 def _read_rows(dset: Any, out: np.ndarray, start: int = 0) -> None:
@@ -277,6 +283,32 @@ def read_minari_data(
         ) from None
     if n_total <= 0 or e_total <= 0:
         raise DataError(f"empty dataset: {data_dir} holds no episodes; collect or import data")
+    if e_total > n_total or n_total > 2**31:
+        raise DataError(
+            f"{data_dir / METADATA_FILE}: {e_total} episodes of {n_total} steps is impossible "
+            "(corrupt metadata); restore the dataset folder"
+        )
+    try:
+        return _read_checked(data_dir, meta, ours, obs_space, act_space, n_total, e_total,
+                             dict_keys, metadata, progress)  # fmt: skip
+    except DataError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, OSError, MemoryError,
+            RecursionError) as exc:  # fmt: skip
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        raise DataError(
+            f"{data_dir} is not a readable Minari dataset ({type(exc).__name__}: {first}); "
+            "restore the dataset folder"
+        ) from None
+
+
+def _read_checked(
+    data_dir: Path, meta: Mapping[str, Any], ours: Any, obs_space: Any, act_space: Any,
+    n_total: int, e_total: int, dict_keys: Sequence[str], metadata: Mapping[str, Any] | None,
+    progress: bool,
+) -> EpisodeSet:  # fmt: skip
+    if not isinstance(ours, dict):
+        raise DataError(f"{data_dir / METADATA_FILE}: {METADATA_KEY!r} is not an object")
     info = dict(metadata or {})
     info.setdefault("minari", _json_safe({k: meta[k] for k in _MINARI_FIELDS if k in meta}))
     if ours:

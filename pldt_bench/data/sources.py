@@ -90,6 +90,45 @@ def d4rl_dir() -> Path:
 _D4RL_REQUIRED = ("observations", "actions", "rewards", "terminals", "timeouts")
 
 
+def _real(f: Any, name: str, path: Path, ndim: int) -> np.ndarray:
+    """Dataset `name` of an hdf5 file as a real-valued array with at least `ndim` dims (steps
+    first); complex numbers (their imaginary part would be dropped), strings, compound and
+    scalar datasets are refused."""
+    import h5py
+
+    node = f[name]
+    if not isinstance(node, h5py.Dataset):
+        raise DataError(f"{path}: {name!r} is a group, not an array; is this a D4RL file?")
+    kind = node.dtype.kind
+    if kind not in "biuf":
+        what = {"c": "complex numbers", "S": "byte strings", "U": "strings", "O": "objects",
+                "V": "compound records"}.get(kind, f"dtype {node.dtype}")  # fmt: skip
+        raise DataError(
+            f"{path}: {name!r} holds {what}, not real numbers; convert it to float32 first"
+        )
+    if node.ndim < ndim:
+        raise DataError(
+            f"{path}: {name!r} has shape {node.shape}; expected {ndim} or more dimensions "
+            "(steps first)"
+        )
+    return np.asarray(node[()])
+
+
+def _flags(f: Any, name: str, path: Path) -> np.ndarray:
+    """A D4RL flag array (terminals, timeouts) as bools: booleans, or numbers that are 0 or 1
+    (a 0.5 would otherwise mark every such step an episode end)."""
+    arr = _real(f, name, path, ndim=1).reshape(-1)
+    if arr.dtype != np.bool_:
+        bad = ~np.isin(arr, (0, 1))
+        if bad.any():
+            first = int(np.argmax(bad))
+            raise DataError(
+                f"{path}: {name!r} holds {int(bad.sum())} values that are not 0/1 (first "
+                f"{arr[first]!r} at step {first}); flags must be booleans"
+            )
+    return arr.astype(bool)
+
+
 def read_d4rl_hdf5(path: str | Path, *, append_goal: bool = False) -> EpisodeSet:
     """Read a D4RL hdf5 file (``observations, actions, rewards, terminals, timeouts``).
 
@@ -121,13 +160,13 @@ def read_d4rl_hdf5(path: str | Path, *, append_goal: bool = False) -> EpisodeSet
                     if missing == ["timeouts"] else ""
                 )  # fmt: skip
                 raise DataError(f"{path} lacks the D4RL key {missing[0]!r}{hint}")
-            obs = f["observations"][()].astype(np.float32, copy=False)
-            act = f["actions"][()]
-            rew = f["rewards"][()].astype(np.float32, copy=False).reshape(-1)
-            terminals = f["terminals"][()].astype(bool).reshape(-1)
-            timeouts = f["timeouts"][()].astype(bool).reshape(-1)
+            obs = _real(f, "observations", path, ndim=2).astype(np.float32, copy=False)
+            act = _real(f, "actions", path, ndim=1)
+            rew = _real(f, "rewards", path, ndim=1).astype(np.float32, copy=False).reshape(-1)
+            terminals = _flags(f, "terminals", path)
+            timeouts = _flags(f, "timeouts", path)
             nxt = (
-                f["next_observations"][()].astype(np.float32, copy=False)
+                _real(f, "next_observations", path, ndim=2).astype(np.float32, copy=False)
                 if "next_observations" in f else None
             )  # fmt: skip
             goal = None
@@ -137,9 +176,10 @@ def read_d4rl_hdf5(path: str | Path, *, append_goal: bool = False) -> EpisodeSet
                         f"{path} has no 'infos/goal', which this goal-reaching task needs "
                         "appended to the observation; is it a Maze2D file?"
                     )
-                goal = f["infos/goal"][()].astype(np.float32, copy=False)
-    except OSError as exc:
-        raise DataError(f"{path} is truncated or corrupt ({exc}); fetch the file again") from None
+                goal = _real(f, "infos/goal", path, ndim=2).astype(np.float32, copy=False)
+    except (OSError, KeyError, TypeError, ValueError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        raise DataError(f"{path} is truncated or corrupt ({first}); fetch the file again") from None
     n = rew.shape[0]
     if n == 0:
         raise DataError(f"empty dataset: {path} holds no steps")
