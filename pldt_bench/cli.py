@@ -149,12 +149,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     return dispatch(build_parser().parse_args(argv))
 
 
+def _one_line(exc: BaseException) -> str:
+    """An error's message as the one line the CLI prints (a stray newline never splits it)."""
+    return " ".join(str(exc).split("\n")).strip()
+
+
 def dispatch(args: argparse.Namespace) -> int:
     """Run a parsed command: a user's mistake is one line on stderr and exit code 2."""
+    from pldt_bench.io import disk_error
+
     try:
         return int(args.func(args) or 0)
     except BenchError as exc:
-        print(f"pldt-bench: error: {exc}", file=sys.stderr)
+        print(f"pldt-bench: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full or read-only disk, no permission, a name too long
+        err = disk_error(exc)
+        if err is None:
+            raise
+        print(f"pldt-bench: error: {_one_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("pldt-bench: interrupted", file=sys.stderr)
