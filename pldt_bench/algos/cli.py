@@ -7,8 +7,9 @@ The package CLI calls :func:`register` with its subparsers; every command sets
     pldt-bench train --agent dt --task hopper-medium --seed 0 --steps 100000
     pldt-bench train --agent examples/my_agent/my_agent.toml --task hopper-medium --steps 50 \\
         --dataset-file my_data.npz --set lr=3e-4
-    pldt-bench evaluate RUN_DIR --task hopper-medium --episodes 10 --json
+    pldt-bench evaluate RUN_DIR --episodes 10 --json      # the task the run recorded
     pldt-bench agents show pldt
+    pldt-bench agents check examples/my_agent/my_agent.toml
 """
 
 from __future__ import annotations
@@ -57,8 +58,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--eval-every", type=int, help="evaluate every N updates (0: only at the end)")
     t.add_argument("--eval-episodes", type=int, help="episodes per evaluation")
     t.add_argument(
-        "--eval-max-steps", type=int, help="cap evaluation episodes at N steps (smoke runs)"
-    )
+        "--eval-max-steps", "--max-episode-steps", dest="eval_max_steps", type=int,
+        metavar="N", help="cap evaluation episodes at N steps (smoke runs)",
+    )  # fmt: skip
     t.add_argument(
         "--target-return", type=float, help="return to condition on (default: the task's)"
     )
@@ -81,7 +83,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     t.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     t.add_argument("--threads", type=int, help=_THREADS_HELP)
-    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument(
+        "--no-progress", action="store_true",
+        help="no training progress bar (a dataset build still says when it starts and ends)",
+    )  # fmt: skip
     t.add_argument("--json", action="store_true", help="print the result as JSON")
     t.set_defaults(func=_train)
 
@@ -92,13 +97,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "seeded episodes. Example: pldt-bench evaluate RUN_DIR --task hopper-medium --episodes 10",
     )
     e.add_argument("checkpoint", help="run dir, checkpoint folder, or <stem>[.json|.safetensors]")
-    e.add_argument("--task", required=True, help="task id the checkpoint was trained on")
+    e.add_argument(
+        "--task", help="task id (default: the task the checkpoint records it was trained on)"
+    )
     e.add_argument("--episodes", type=int, default=10, help="episodes (default 10)")
     e.add_argument("--seed", type=int, default=0, help="episode i is reset with SEED + i")
     e.add_argument(
         "--target-return", type=float, help="return to condition on (default: the task's)"
     )
-    e.add_argument("--max-episode-steps", type=int, help="cap episodes at N steps")
+    e.add_argument(
+        "--eval-max-steps", "--max-episode-steps", dest="max_episode_steps", type=int,
+        metavar="N", help="cap episodes at N steps (as train's --eval-max-steps)",
+    )  # fmt: skip
+    e.add_argument("--no-progress", action="store_true", help="accepted for symmetry: "
+                   "evaluate shows no progress bar")  # fmt: skip
     e.add_argument("--n-envs", type=int, help="environments at once (default: all episodes)")
     e.add_argument("--agent", help="card (name or path) of a user agent the checkpoint came from")
     e.add_argument("--device", default="cpu", help="torch device")
@@ -114,6 +126,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     show.add_argument("name", help="card name or path to a card .toml")
     show.add_argument("--json", action="store_true", help="print JSON")
     show.set_defaults(func=_agents, action="show")
+    chk = a_sub.add_parser(
+        "check",
+        help="check a plug-in agent: protocol, save/load, same seed → same weights (< 1 min)",
+        description="Import the card, check the Config, spaces, sampler, update and batched "
+        "policy on small synthetic data of the task's environment, then train a few steps "
+        "twice with seed 0 and once with seed 1 and say whether the same seed gives identical "
+        "weights and actions. Exit 0 when every check passes, 1 otherwise. Example: "
+        "pldt-bench agents check examples/my_agent/my_agent.toml",
+    )
+    chk.add_argument("card", help="card name or path to a card .toml")
+    chk.add_argument("--task", help="task id (default: a small task of the card's first family)")
+    chk.add_argument("--steps", type=int, default=20, help="updates per training run (default 20)")
+    chk.add_argument("--no-progress", action="store_true", help="accepted; the check prints lines")
+    chk.set_defaults(func=_agents_check)
 
 
 # ---------------------------------------------------------------------------- train
@@ -149,7 +175,19 @@ def _load_episodes(task: Any, dataset_file: str | None, progress: bool = True) -
             f"the dataset cache is not available in this installation; pass --dataset-file "
             f"with an EpisodeSet .npz for {task.id!r}"
         ) from None
-    return load_dataset(task.id, progress=progress)
+    from pldt_bench.data.cache import is_built
+
+    if progress or is_built(task.dataset_id):
+        return load_dataset(task.id, progress=progress)
+    # --no-progress hides the bar, not the fact that a build takes minutes.
+    import time
+
+    print(f"building dataset {task.dataset_id} for {task.id} (offline; this can take minutes)",
+          file=sys.stderr, flush=True)  # fmt: skip
+    t0 = time.perf_counter()
+    episodes = load_dataset(task.id, progress=False)
+    print(f"built {task.dataset_id} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return episodes
 
 
 def _default_run_dir(card_name: str, task_id: str, seed: int) -> Path:
@@ -162,6 +200,7 @@ def _train(args: argparse.Namespace) -> int:
     from pldt_bench.algos.cards import load_card, make_agent, parse_overrides
     from pldt_bench.catalog import get_task
     from pldt_bench.training import TrainConfig, train
+    from pldt_bench.training.trainer import preflight
 
     _set_threads(args.threads)
     card = load_card(args.agent)
@@ -182,12 +221,14 @@ def _train(args: argparse.Namespace) -> int:
         device=args.device, target_return=args.target_return,
         eval_max_episode_steps=args.eval_max_steps,
     )  # fmt: skip
-    cfg.check()  # before the (possibly long) dataset build
-    episodes = _load_episodes(task, args.dataset_file, progress=not args.no_progress)
-    agent = make_agent(card, task, episodes, args.seed, overrides, device=args.device)
     run_dir = (
         Path(args.run_dir) if args.run_dir else _default_run_dir(card.name, task.id, args.seed)
     )
+    # Budget, device, hyperparameters, action space, run dir: seconds, before the (possibly
+    # long) dataset build.
+    preflight(card, task, overrides, cfg, run_dir, resume=args.resume)
+    episodes = _load_episodes(task, args.dataset_file, progress=not args.no_progress)
+    agent = make_agent(card, task, episodes, args.seed, overrides, device=args.device)
     info = {
         "card": str(card.file) if card.file else card.name,
         "overrides": overrides,
@@ -233,6 +274,23 @@ def _checkpoint_stem(path: str) -> Path:
     return p
 
 
+def _recorded_task(stem: Path) -> str:
+    """The task a checkpoint records (its agent.json, else the run's run.json)."""
+    try:
+        recorded = json.loads(stem.with_suffix(".json").read_text())["task"]["task_id"]
+        return str(recorded)
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    for parent in list(stem.parents)[:4]:
+        run = parent / "run.json"
+        if run.exists():
+            try:
+                return str(json.loads(run.read_text())["task_id"])
+            except (ValueError, KeyError, TypeError):
+                break
+    raise BenchError(f"{stem} does not record its task; pass --task TASK")
+
+
 def _run_card(stem: Path) -> str | None:
     """The card a run was trained with, from the run.json above a checkpoint."""
     for parent in list(stem.parents)[:4]:
@@ -272,22 +330,32 @@ def _evaluate(args: argparse.Namespace) -> int:
     from pldt_bench.algos.base import TaskInfo, check_checkpoint_identity, config_from_mapping
     from pldt_bench.catalog import get_task
     from pldt_bench.evaluation import evaluate
+    from pldt_bench.training.trainer import check_device
 
     _set_threads(args.threads)
-    task = get_task(args.task)
     stem = _checkpoint_stem(args.checkpoint)
+    task = get_task(args.task or _recorded_task(stem))
     try:
         meta = json.loads(stem.with_suffix(".json").read_text())
     except ValueError as exc:
         raise BenchError(
             f"{stem.with_suffix('.json')} is not valid JSON ({exc}); retrain or restore it"
         ) from None
-    if meta.get("format") != "pldt-bench-agent":
+    if not isinstance(meta, dict) or meta.get("format") != "pldt-bench-agent":
         raise BenchError(f"{stem.with_suffix('.json')} is not a pldt-bench agent checkpoint")
     cls = _resolve_checkpoint_class(meta, stem, args.agent)
-    check_checkpoint_identity(meta, cls.name, task.id)
-    config = config_from_mapping(cls.Config, meta["config"], f"checkpoint {stem}")
-    agent = cls(TaskInfo.from_json(meta["task"]), config, int(meta.get("seed", 0)), args.device)
+    try:
+        check_checkpoint_identity(meta, cls.name, task.id)
+        config = config_from_mapping(cls.Config, meta["config"], f"checkpoint {stem}")
+        info = TaskInfo.from_json(meta["task"])
+        seed = int(meta.get("seed", 0))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise BenchError(
+            f"{stem.with_suffix('.json')} is incomplete or corrupt ({type(exc).__name__}: {exc}); "
+            "retrain or restore it"
+        ) from None
+    check_device(args.device)
+    agent = cls(info, config, seed, args.device)
     agent.load(stem)
     result = evaluate(
         agent, task, args.episodes, args.seed, args.target_return, args.n_envs,
@@ -368,6 +436,12 @@ def _agents(args: argparse.Namespace) -> int:
     print(render_table(["agent", "class", "families", "description"], rows))
     print(f"\n{len(cards)} agents. `pldt-bench agents show NAME` gives one in full.")
     return 0
+
+
+def _agents_check(args: argparse.Namespace) -> int:
+    from pldt_bench.algos.check import run_check
+
+    return run_check(args.card, args.task, args.steps)
 
 
 # ---------------------------------------------------------------------------- standalone

@@ -225,10 +225,12 @@ def _run(args: argparse.Namespace) -> int:
     print(
         f"suite {suite.name}: {out.already_complete + len(out.done)}/{out.total} runs complete "
         f"({out.already_complete} before, {len(out.done)} now), {len(out.failed)} failed; "
-        f"{out.evals_after} evaluations stored ({out.evals_after - out.evals_before} new)"
+        f"{out.evals_after} evaluations stored ({out.written} new from this process)"
     )
     for key, err in out.failed.items():
         print(f"  failed {key}: {err}")
+    for note in out.busy.values():  # another process holds these runs: one writer per run
+        print(f"  {note}")
     if not out.failed:
         where = f" --results {args.results}" if args.results else ""
         print(f"next: pldt-bench report {args.suite}{where}; "

@@ -132,6 +132,53 @@ class SuiteOutcome:
     """... and after."""
     seconds: float = 0.0
     """Wall time of the session."""
+    busy: dict[str, str] = field(default_factory=dict)
+    """Run key → one line: runs another process was running (left alone here)."""
+    written: int = 0
+    """Evaluations this session wrote (another process's, meanwhile, are not counted)."""
+
+
+def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path) -> None:
+    """The cheap checks of a suite session, before any dataset is built: every output folder
+    takes files, every run's device exists, and every agent handles its task's action space."""
+    import gymnasium as gym
+
+    from pldt_bench.algos.cards import load_card
+    from pldt_bench.data.cache import cache_root, is_built, resolve, task_spaces
+    from pldt_bench.io import check_writable
+    from pldt_bench.training.trainer import check_device
+
+    suites = {s.suite for s in todo}
+    for name in sorted(suites):
+        check_writable(results_root / name, "results")
+        check_writable(runs_root / name, "runs")
+
+    def unbuilt(s: RunSpec) -> bool:
+        try:
+            return s.dataset_file is None and not is_built(resolve(s.task_id)[0].id)
+        except BenchError:
+            return False  # reported by prepare_datasets
+
+    if any(unbuilt(s) for s in todo):
+        check_writable(cache_root(), "dataset cache")
+    seen: set[tuple[str, str, str]] = set()
+    for s in todo:
+        if (s.card, s.task_id, s.train.device) in seen:
+            continue
+        seen.add((s.card, s.task_id, s.train.device))
+        check_device(s.train.device)
+        cls = load_card(s.card).agent_class()
+        discrete = isinstance(task_spaces(s.task())[1], gym.spaces.Discrete)
+        if discrete and not getattr(cls, "supports_discrete", False):
+            raise BenchError(
+                f"run {s.key}: agent {cls.name!r} has no discrete-action variant and task "
+                f"{s.task_id!r} has discrete actions; drop the pair from the suite"
+            )
+        if not discrete and not getattr(cls, "supports_continuous", True):
+            raise BenchError(
+                f"run {s.key}: agent {cls.name!r} only handles discrete actions and task "
+                f"{s.task_id!r} is continuous; drop the pair from the suite"
+            )
 
 
 def run_suite(
@@ -168,6 +215,7 @@ def run_suite(
     if not todo:
         out.seconds = time.perf_counter() - t0
         return out
+    preflight_runs(todo, results_root, runs_root)  # seconds; before any dataset build
     if backend == "local" or address is None:  # workers share this machine's cache
         import sys
 
@@ -181,7 +229,11 @@ def run_suite(
         board.failed += 1
 
     def on_outcome(o: dict[str, Any]) -> None:
-        if o["status"] == "done":
+        out.written += int(o.get("written") or 0)
+        if o["status"] == "busy":
+            out.busy[o["key"]] = o.get("note") or f"run {o['key']} is busy elsewhere"
+            board.write(out.busy[o["key"]])
+        elif o["status"] == "done":
             out.done.append(o["key"])
         elif o["status"] == "failed":
             out.failed[o["key"]] = o["error"]

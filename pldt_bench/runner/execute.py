@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import time
 import traceback
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from pldt_bench.errors import BenchError
+from pldt_bench.io import LockHeld, disk_error, file_lock
 from pldt_bench.results import ResultsStore, RunFile, eval_record, read_run
 from pldt_bench.runner.suite import RunSpec
 
@@ -123,20 +125,25 @@ def _backfill(run_file: RunFile, spec: RunSpec, rdir: Path, base: dict[str, Any]
         return 0
     walls: dict[int, float] = {}
     if (rdir / "evals.csv").exists():
-        with open(rdir / "evals.csv", newline="", encoding="utf-8") as f:
-            for row in csv.DictReader(f):
+        text = (rdir / "evals.csv").read_bytes().decode("utf-8", "replace").replace("\0", "")
+        try:
+            for row in csv.DictReader(io.StringIO(text)):
                 try:
                     walls[int(row["step"])] = float(row["wall_time"])
                 except (KeyError, TypeError, ValueError):
                     continue
+        except csv.Error:
+            pass  # a corrupt log only loses the wall times
     have = run_file.read().steps_done
     added = 0
-    for line in jsonl.read_text(encoding="utf-8").splitlines():
+    for line in jsonl.read_bytes().decode("utf-8", "replace").splitlines():
         try:
             data = json.loads(line)
-            step = int(data["step"])
+            step = data["step"]
+            if isinstance(step, bool) or not isinstance(step, int):
+                continue
             result = EvalResult.from_json(data)
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, AttributeError):
             continue
         if step in have or step > spec.train.steps:
             continue
@@ -157,15 +164,37 @@ def run_one(
 ) -> dict[str, Any]:
     """Train and evaluate one run, resuming it; every evaluation goes into the store at once.
 
-    Returns ``{"key", "status": "done" | "skipped" | "failed", "seconds", "written", "records",
-    "error"}``: ``records`` are the evaluation lines this call wrote (a driver on another
-    machine merges them into its own store), ``error`` one line when the run failed (the
-    traceback is in the run dir's ``error.txt``)."""
+    Returns ``{"key", "status": "done" | "skipped" | "busy" | "failed", "seconds", "written",
+    "records", "error"}``: ``records`` are the evaluation lines this call wrote (a driver on
+    another machine merges them into its own store), ``error`` one line when the run failed (the
+    traceback is in the run dir's ``error.txt``). One process at a time runs a run: its run dir
+    is locked (``fcntl.flock``, pid and host recorded; a killed holder's lock is free at once),
+    and a run another process holds comes back ``"busy"`` with a one-line ``note``."""
+    rdir = run_dir(runs_root, spec)
+    lock = rdir.parent / f".{rdir.name}.lock"
+    try:
+        with file_lock(lock, f"run {spec.key}"):
+            return _run_one(spec, results_root, rdir, events, threads)
+    except LockHeld as exc:
+        # Another process (a second `pldt-bench run` of the suite) trains this run: one writer
+        # per run, so this process leaves it alone and says so.
+        note = f"run {spec.key} is being run by {exc.owner}; skipped here"
+        return {"key": spec.key, "status": "busy", "seconds": 0.0, "written": 0, "records": [],
+                "error": None, "note": note}  # fmt: skip
+    except OSError as exc:  # the runs folder itself cannot take the lock file
+        err = disk_error(exc, rdir.parent)
+        message = str(err) if err is not None else f"{type(exc).__name__}: {exc}"
+        return {"key": spec.key, "status": "failed", "seconds": 0.0, "written": 0,
+                "records": [], "error": message}  # fmt: skip
+
+
+def _run_one(
+    spec: RunSpec, results_root: str, rdir: Path, events: Any, threads: int | None
+) -> dict[str, Any]:
     t0 = time.perf_counter()
     key = spec.key
     put = events.put if events is not None else (lambda e: None)
     written: list[dict[str, Any]] = []
-    rdir = run_dir(runs_root, spec)
     try:
         if threads:
             import torch
@@ -245,8 +274,11 @@ def run_one(
     except (Exception, KeyboardInterrupt) as exc:
         if isinstance(exc, KeyboardInterrupt):
             raise
-        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        if not isinstance(exc, BenchError):
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        err = disk_error(exc) if isinstance(exc, OSError) else None
+        if err is not None:
+            message = str(err)
+        elif not isinstance(exc, BenchError):
             message = f"{type(exc).__name__}: {message}"
         try:
             rdir.mkdir(parents=True, exist_ok=True)
