@@ -524,6 +524,20 @@ def train(
         )
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    from pldt_bench.io import file_lock
+
+    # One trainer per run dir: a second one would prune the first's checkpoints.
+    with file_lock(run_dir / ".lock", f"run dir {run_dir}"):
+        return _train_locked(agent, episodes, task, cfg, run_dir, resume, progress, on_eval,
+                             run_info, on_progress, batch_size)  # fmt: skip
+
+
+def _train_locked(
+    agent: Agent, episodes: EpisodeSet, task: TaskSpec, cfg: TrainConfig, run_dir: Path,
+    resume: bool, progress: bool, on_eval: Callable[[int, EvalResult], None] | None,
+    run_info: Mapping[str, Any] | None, on_progress: Callable[[TrainProgress], None] | None,
+    batch_size: int,
+) -> TrainResult:  # fmt: skip
     identity = _identity(agent, task, cfg, episodes.checksum(), run_info or {})
 
     latest = _latest(run_dir) if resume else None
