@@ -452,7 +452,13 @@ def read_metadata(path_or_name: str | Path) -> dict[str, Any]:
         ) from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise DataError(f"{meta_path} is not a pldt-bench policy file (format != {FORMAT!r})")
-    if int(meta.get("format_version", 0)) > FORMAT_VERSION:
+    version = meta.get("format_version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise DataError(
+            f"{meta_path}: format_version is {version!r}, not an integer; restore it from git "
+            "or re-export the policy"
+        )
+    if version > FORMAT_VERSION:
         raise DataError(f"{meta_path} was written by a newer pldt-bench; upgrade the package")
     return meta
 
@@ -468,7 +474,8 @@ def load_policy(path_or_name: str | Path) -> BehaviourPolicy:
     fix = "re-export it or restore both files from git"
     if not weights.exists():
         raise DataError(f"policy weights {weights} are missing; {fix}")
-    want = meta.get("weights", {}).get("sha256", "")
+    weights_meta = meta.get("weights")
+    want = weights_meta.get("sha256", "") if isinstance(weights_meta, dict) else ""
     got = sha256_file(weights)
     if want != got:
         raise DataError(
@@ -487,7 +494,8 @@ def load_policy(path_or_name: str | Path) -> BehaviourPolicy:
         tensors = load_file(str(weights))
         state = {k: v.float() for k, v in tensors.items()}
         policy.load_state_dict(state, strict=True)
-    except (SafetensorError, RuntimeError, KeyError, TypeError, ValueError) as exc:
+    except (SafetensorError, RuntimeError, KeyError, TypeError, ValueError, AttributeError,
+            IndexError, OverflowError) as exc:  # fmt: skip
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise DataError(f"{weights} does not match {meta_path.name} ({first}); {fix}") from None
     return policy.eval()

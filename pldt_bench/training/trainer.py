@@ -629,9 +629,9 @@ def _loop(
         return elapsed_before + time.perf_counter() - t0
 
     if start == cfg.steps and (run_dir / "result.json").exists():  # already complete
-        done = _read_result(run_dir, start, resumed_from)
-        if done is not None:
-            return done
+        finished = _read_result(run_dir, start, resumed_from)
+        if finished is not None:
+            return finished
 
     tb = _tensorboard(run_dir, cfg.tensorboard)
     evals: list[tuple[int, EvalResult]] = []
