@@ -51,6 +51,18 @@ def disk_error(exc: OSError, folder: str | Path | None = None) -> BenchError | N
     return BenchError(f"cannot write {where}: {_DISK_FIXES[exc.errno]}")
 
 
+def disk_error_any(exc: BaseException, folder: str | Path | None = None) -> BenchError | None:
+    """:func:`disk_error` also for libraries that wrap the OS error in another exception
+    (h5py raises ValueError/RuntimeError whose text carries "errno = 28")."""
+    if isinstance(exc, OSError) and exc.errno is not None:
+        return disk_error(exc, folder)
+    text = str(exc)
+    for code in _DISK_FIXES:
+        if f"errno = {code}," in text or os.strerror(code) in text:
+            return disk_error(OSError(code, os.strerror(code)), folder)
+    return None
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically (creating parent folders).
 

@@ -55,7 +55,7 @@ from pldt_bench.io import (
     atomic_write_text,
     check_free_space,
     check_writable,
-    disk_error,
+    disk_error_any,
     file_lock,
 )
 from pldt_bench.paths import home
@@ -742,8 +742,8 @@ def _install(
         tmp.mkdir(parents=True)
         return _stage(spec, task, ep, tmp, final, origin=origin, force=force,
                       progress=progress, build=build)  # fmt: skip
-    except OSError as exc:
-        err = disk_error(exc, root)
+    except (OSError, ValueError, RuntimeError) as exc:  # h5py wraps ENOSPC in ValueError
+        err = disk_error_any(exc, root)
         if err is None:
             raise
         raise err from None
