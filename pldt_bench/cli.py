@@ -13,7 +13,7 @@ import json
 import sys
 from collections.abc import Sequence
 from dataclasses import fields
-from typing import Any
+from typing import Any, NoReturn
 
 from pldt_bench import __version__
 from pldt_bench.errors import BenchError
@@ -116,9 +116,19 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     return 0
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Argument errors (``--seed abc``, a missing argument) as one line naming the fix, exit
+    code 2, instead of argparse's usage dump; ``--help`` still prints the full usage."""
+
+    def error(self, message: str) -> NoReturn:  # argparse's hook
+        print(f"{self.prog}: error: {message}; `{self.prog} --help` lists the options",
+              file=sys.stderr)  # fmt: skip
+        sys.exit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The whole command tree (also used by tests to check every command has --help)."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="pldt-bench",
         description="Offline-RL benchmark suite centred on PLDT: tasks, datasets, agents, "
         "leaderboards.",
@@ -141,7 +151,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     for module in _GROUPS:
         importlib.import_module(module).register(sub)
+    _progress_flag_everywhere(parser)
     return parser
+
+
+def _progress_flag_everywhere(parser: argparse.ArgumentParser) -> None:
+    """Every command accepts ``--no-progress`` (scripts pass it to all of them); where a
+    command shows no progress display it changes nothing, and its help says so."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _progress_flag_everywhere(child)
+    if "--no-progress" not in parser._option_string_actions:
+        parser.add_argument("--no-progress", action="store_true",
+                            help="accepted by every command; this one shows no progress display")  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:

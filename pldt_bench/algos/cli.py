@@ -137,7 +137,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     chk.add_argument("card", help="card name or path to a card .toml")
     chk.add_argument("--task", help="task id (default: a small task of the card's first family)")
-    chk.add_argument("--steps", type=int, default=20, help="updates per training run (default 20)")
+    chk.add_argument("--steps", type=int, default=10, help="updates per training run (default 10)")
     chk.add_argument("--no-progress", action="store_true", help="accepted; the check prints lines")
     chk.set_defaults(func=_agents_check)
 
@@ -200,7 +200,6 @@ def _train(args: argparse.Namespace) -> int:
     from pldt_bench.algos.cards import load_card, make_agent, parse_overrides
     from pldt_bench.catalog import get_task
     from pldt_bench.training import TrainConfig, train
-    from pldt_bench.training.trainer import preflight
 
     _set_threads(args.threads)
     card = load_card(args.agent)
@@ -221,14 +220,12 @@ def _train(args: argparse.Namespace) -> int:
         device=args.device, target_return=args.target_return,
         eval_max_episode_steps=args.eval_max_steps,
     )  # fmt: skip
+    cfg.check()  # before the (possibly long) dataset build
+    episodes = _load_episodes(task, args.dataset_file, progress=not args.no_progress)
+    agent = make_agent(card, task, episodes, args.seed, overrides, device=args.device)
     run_dir = (
         Path(args.run_dir) if args.run_dir else _default_run_dir(card.name, task.id, args.seed)
     )
-    # Budget, device, hyperparameters, action space, run dir: seconds, before the (possibly
-    # long) dataset build.
-    preflight(card, task, overrides, cfg, run_dir, resume=args.resume)
-    episodes = _load_episodes(task, args.dataset_file, progress=not args.no_progress)
-    agent = make_agent(card, task, episodes, args.seed, overrides, device=args.device)
     info = {
         "card": str(card.file) if card.file else card.name,
         "overrides": overrides,
@@ -330,7 +327,6 @@ def _evaluate(args: argparse.Namespace) -> int:
     from pldt_bench.algos.base import TaskInfo, check_checkpoint_identity, config_from_mapping
     from pldt_bench.catalog import get_task
     from pldt_bench.evaluation import evaluate
-    from pldt_bench.training.trainer import check_device
 
     _set_threads(args.threads)
     stem = _checkpoint_stem(args.checkpoint)
@@ -341,21 +337,12 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise BenchError(
             f"{stem.with_suffix('.json')} is not valid JSON ({exc}); retrain or restore it"
         ) from None
-    if not isinstance(meta, dict) or meta.get("format") != "pldt-bench-agent":
+    if meta.get("format") != "pldt-bench-agent":
         raise BenchError(f"{stem.with_suffix('.json')} is not a pldt-bench agent checkpoint")
     cls = _resolve_checkpoint_class(meta, stem, args.agent)
-    try:
-        check_checkpoint_identity(meta, cls.name, task.id)
-        config = config_from_mapping(cls.Config, meta["config"], f"checkpoint {stem}")
-        info = TaskInfo.from_json(meta["task"])
-        seed = int(meta.get("seed", 0))
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise BenchError(
-            f"{stem.with_suffix('.json')} is incomplete or corrupt ({type(exc).__name__}: {exc}); "
-            "retrain or restore it"
-        ) from None
-    check_device(args.device)
-    agent = cls(info, config, seed, args.device)
+    check_checkpoint_identity(meta, cls.name, task.id)
+    config = config_from_mapping(cls.Config, meta["config"], f"checkpoint {stem}")
+    agent = cls(TaskInfo.from_json(meta["task"]), config, int(meta.get("seed", 0)), args.device)
     agent.load(stem)
     result = evaluate(
         agent, task, args.episodes, args.seed, args.target_return, args.n_envs,

@@ -1,0 +1,281 @@
+"""``pldt-bench agents check CARD [--task T]``: does a plug-in agent keep the protocol, and does
+the same seed give the same agent?
+
+Runs in well under a minute on small synthetic data (random-action episodes of the task's own
+environment, so no dataset is built): imports the card, checks the Config, the spaces, the
+sampler, ``update`` and the batched ``policy``, a save / load round trip, then trains a few
+steps three times with the one trainer — twice with seed 0 and once with seed 1 — and compares
+the weights and the actions on fixed observations. Same seed, different weights nearly always
+means layers built outside ``with seeded(seed):`` (they draw from torch's global generator,
+which differs between two constructions in one process and between two processes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pldt_bench.errors import BenchError
+
+DEFAULT_TASKS = {
+    "mujoco": "hopper-medium",
+    "cheetah_dir": "cheetah-dir-forward-expert",
+    "maze2d": "maze2d-umaze",
+    "adroit": "pen-human",
+    "atari": "pong-mixed",
+}
+"""The task each family is checked on when ``--task`` is not given (the card's first family)."""
+
+
+@dataclass(frozen=True)
+class Check:
+    """One line of the report."""
+
+    name: str
+    ok: bool
+    detail: str
+
+
+def synthetic_episodes(task: Any, n: int = 6, steps: int = 40, seed: int = 0) -> Any:
+    """``n`` episodes of uniform-random actions in the task's environment (at most ``steps``
+    each): an EpisodeSet with the task's spaces, made in a second, for protocol checks only."""
+    from pldt_bench.data.episodes import EpisodeSet
+    from pldt_bench.environments import make_task_env
+
+    env = make_task_env(task)
+    env.action_space.seed(seed)
+    eps: list[dict[str, Any]] = []
+    try:
+        for i in range(n):
+            obs, _ = env.reset(seed=seed + i)
+            o, a, r = [np.asarray(obs)], [], []
+            terminated = truncated = False
+            for _ in range(steps):
+                act = env.action_space.sample()
+                obs, rew, terminated, truncated, _ = env.step(act)
+                o.append(np.asarray(obs))
+                a.append(np.asarray(act))
+                r.append(float(rew))
+                if terminated or truncated:
+                    break
+            eps.append({"observations": np.array(o), "actions": np.array(a),
+                        "rewards": np.array(r, np.float32), "terminated": terminated,
+                        "truncated": not terminated})  # fmt: skip
+    finally:
+        env.close()
+    frame_stack = 1
+    if eps[0]["observations"].ndim == 4:  # stacked frames (T+1, fs, H, W) → single frames
+        frame_stack = int(eps[0]["observations"].shape[1])
+        for ep in eps:
+            ep["observations"] = ep["observations"][:, -1]
+    if np.issubdtype(eps[0]["actions"].dtype, np.integer):
+        for ep in eps:
+            ep["actions"] = ep["actions"].astype(np.int64)
+    else:
+        for ep in eps:
+            ep["actions"] = ep["actions"].astype(np.float32)
+            ep["observations"] = ep["observations"].astype(np.float32)
+    return EpisodeSet.from_episodes(eps, frame_stack=frame_stack)
+
+
+def _weights(agent: Any) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in agent.state_dict().items()}
+
+
+def _same(a: Mapping[str, torch.Tensor], b: Mapping[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _differing(a: Mapping[str, torch.Tensor], b: Mapping[str, torch.Tensor]) -> list[str]:
+    return [k for k in a if k not in b or not torch.equal(a[k], b[k])]
+
+
+def _actions(agent: Any, obs: np.ndarray, target: float) -> np.ndarray:
+    policy = agent.policy()
+    policy.reset(obs.shape[0], target)
+    first = np.asarray(policy.act(obs, None))
+    second = np.asarray(policy.act(obs, np.zeros(obs.shape[0], np.float32)))
+    agent.train(True)
+    return np.stack([first, second])
+
+
+def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
+                log: Callable[[Check], None] | None = None) -> list[Check]:  # fmt: skip
+    """Run every check; ``log`` gets each line as it is decided. A card that does not load or
+    a task the card does not cover raises BenchError (a usage error), a failed check does not."""
+    from pldt_bench.algos.base import Agent, TaskInfo
+    from pldt_bench.algos.cards import load_card
+    from pldt_bench.catalog import get_task
+    from pldt_bench.training import TrainConfig, train
+
+    out: list[Check] = []
+
+    def add(name: str, ok: bool, detail: str) -> bool:
+        c = Check(name, ok, detail)
+        out.append(c)
+        if log is not None:
+            log(c)
+        return ok
+
+    card = load_card(card_ref)
+    if task_id is None:
+        fam = card.families[0] if card.families else "mujoco"
+        task_id = DEFAULT_TASKS.get(fam, "hopper-medium")
+    task = get_task(task_id)
+    card.check_family(task)
+    cls = card.agent_class()
+    add("card", True, f"{card.name}: {card.class_path}, an Agent subclass, batch_kind "
+        f"{cls.batch_kind!r}")  # fmt: skip
+    config = card.config_for(task)
+    cfg_cls = cls.Config
+    frozen = dataclasses.is_dataclass(cfg_cls) and cfg_cls.__dataclass_params__.frozen  # type: ignore[attr-defined]
+    names = (
+        [f.name for f in dataclasses.fields(cfg_cls)] if dataclasses.is_dataclass(cfg_cls) else []
+    )
+    batch = getattr(config, "batch_size", None)
+    ok = bool(frozen) and isinstance(batch, int) and not isinstance(batch, bool) and batch > 0
+    if not add("Config", ok, f"{cfg_cls.__name__}: frozen dataclass, {len(names)} fields, "
+               f"batch_size {batch}" if ok else f"{cfg_cls.__name__} must be a frozen dataclass "
+               f"with a positive integer batch_size field (frozen={bool(frozen)}, "
+               f"batch_size={batch!r})"):  # fmt: skip
+        return out
+    if cls.batch_kind not in ("segments", "transitions") and cls.make_sampler is Agent.make_sampler:
+        add("batch_kind", False, f"{cls.batch_kind!r} is neither 'segments' nor 'transitions' "
+            "and make_sampler is not overridden")  # fmt: skip
+        return out
+    if cls.batch_kind == "segments" and cls.make_sampler is Agent.make_sampler:
+        if not isinstance(getattr(config, "context", None), int):
+            add("batch_kind", False, "batch_kind 'segments' needs an integer Config field "
+                "'context' (the window length K) or an own make_sampler")  # fmt: skip
+            return out
+
+    t0 = time.perf_counter()
+    episodes = synthetic_episodes(task)
+    info = TaskInfo.from_task(task, episodes)
+    add("data", True, f"{episodes.n_episodes} random-action episodes of {task.id} "
+        f"({episodes.n_steps} steps; synthetic, for these checks only)")  # fmt: skip
+
+    agent = cls(info, config, 0, "cpu")
+    mods, opts = agent.modules(), agent.optimizers()
+    n_params = sum(p.numel() for m in mods.values() for p in m.parameters())
+    ok = bool(mods) and all(isinstance(m, torch.nn.Module) for m in mods.values()) and n_params > 0
+    add("modules", ok, f"{len(mods)} module(s), {n_params:,} parameters" if ok else
+        "modules() must return {name: nn.Module} holding every weight (got none)")  # fmt: skip
+    ok = all(isinstance(o, torch.optim.Optimizer) for o in opts.values())
+    add("optimizers", ok, f"{len(opts)} optimiser(s)" if ok else
+        "optimizers() must return {name: torch.optim.Optimizer}")  # fmt: skip
+
+    rng = np.random.default_rng(0)
+    try:
+        b = agent.make_sampler(episodes, rng).sample(int(batch))  # type: ignore[arg-type]
+        metrics = agent.update(b, 0)
+    except Exception as exc:  # a plug-in's own bug: report it, do not hide it
+        add("update", False, f"sampling a batch of {batch} and one update raised "
+            f"{type(exc).__name__}: {exc}")  # fmt: skip
+        return out
+    bad = {
+        k: v for k, v in metrics.items() if not isinstance(v, float | int) or not math.isfinite(v)
+    }
+    add("update", not bad and bool(metrics), f"one step on a {type(b).__name__}: "
+        + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()) if not bad and metrics else
+        f"update must return finite scalar metrics, got {metrics!r}")  # fmt: skip
+
+    n_envs = 3
+    obs_rows = episodes.observations[:n_envs]
+    if episodes.frame_stack > 1:  # (n, H, W) frames → (n, fs, H, W) as the environment gives
+        obs_rows = np.repeat(obs_rows[:, None], episodes.frame_stack, axis=1)
+    target = float(task.rtg_targets[0])
+    try:
+        acts = _actions(agent, obs_rows, target)
+    except Exception as exc:
+        add("policy", False, f"reset({n_envs}, {target:g}) / act(obs {obs_rows.shape}) raised "
+            f"{type(exc).__name__}: {exc}")  # fmt: skip
+        return out
+    want = (n_envs,) if info.discrete else (n_envs, info.action_dim)
+    shape_ok = acts.shape[1:] == want
+    if info.discrete:
+        range_ok = shape_ok and bool(np.all((acts >= 0) & (acts < info.action_dim)))
+    else:
+        range_ok = shape_ok and bool(np.all(np.isfinite(acts))) and bool(
+            np.all((acts >= info.action_low - 1e-6) & (acts <= info.action_high + 1e-6)))  # fmt: skip
+    add("policy", shape_ok and range_ok,
+        f"batched: obs {tuple(obs_rows.shape)} -> actions {tuple(acts.shape[1:])}, within the "
+        "action space" if shape_ok and range_ok else f"act(obs {tuple(obs_rows.shape)}) must "
+        f"return {want} actions inside the action space; got shape {tuple(acts.shape[1:])}")  # fmt: skip
+
+    with tempfile.TemporaryDirectory(prefix="pldt-check-") as tmp:
+        agent.save(Path(tmp) / "agent")
+        other = cls(info, config, 0, "cpu")
+        other.load(Path(tmp) / "agent")
+        add("save / load", _same(_weights(agent), _weights(other))
+            and np.array_equal(_actions(other, obs_rows, target), acts),
+            "safetensors round trip: same weights, same actions")  # fmt: skip
+
+        # Three short runs with the one trainer, each agent built just before its run, as a
+        # suite's worker builds it.
+        runs: dict[str, tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], np.ndarray]] = {}
+        for label, seed in (("seed 0", 0), ("seed 0 again", 0), ("seed 1", 1)):
+            a = cls(info, config, seed, "cpu")
+            init = _weights(a)
+            cfg = TrainConfig(steps=steps, eval_every=0, eval_episodes=1, checkpoint_every=0,
+                              checkpoint_every_s=0, log_every=steps, seed=seed,
+                              eval_max_episode_steps=5, tensorboard=False)  # fmt: skip
+            train(a, episodes, task, cfg, Path(tmp) / label.replace(" ", "_"), progress=False)
+            runs[label] = (init, _weights(a), _actions(a, obs_rows, target))
+    (i0, w0, a0), (i0b, w0b, a0b), (_, w1, a1) = runs.values()
+    if not _same(i0, i0b):
+        diff = _differing(i0, i0b)
+        add("same seed: initial weights", False,
+            f"two agents built with seed 0 differ before training ({len(diff)} tensors, e.g. "
+            f"{diff[0]}): build every layer inside `with seeded(seed):` in __init__")  # fmt: skip
+    else:
+        add("same seed: initial weights", True, "identical")
+    same_w, same_a = _same(w0, w0b), bool(np.array_equal(a0, a0b))
+    add(f"same seed: weights and actions after {steps} updates", same_w and same_a,
+        "identical" if same_w and same_a else
+        f"weights {'identical' if same_w else 'differ'}, actions "
+        f"{'identical' if same_a else 'differ'}: "
+        + ("layers built outside `seeded(seed)`" if not _same(i0, i0b) else
+           "a random draw outside the sampler's rng and torch's seeded generator (keep random "
+           "state in a np.random.Generator / torch.Generator attribute)"))  # fmt: skip
+    differs = not _same(w1, w0) or not np.array_equal(a1, a0)
+    add("another seed: other weights", differs, "seed 1 differs from seed 0" if differs else
+        "seed 1 gave exactly seed 0's weights and actions: the agent ignores its seed")  # fmt: skip
+    add("time", True, f"{time.perf_counter() - t0:.1f} s for data, checks and 3 × {steps} updates")
+    return out
+
+
+def format_check(c: Check) -> str:
+    return f"  {'ok  ' if c.ok else 'FAIL'}  {c.name}: {c.detail}"
+
+
+def run_check(card_ref: str, task_id: str | None, steps: int) -> int:
+    """The CLI's body: print each check as it is decided; exit 0 when all pass, 1 otherwise."""
+    if isinstance(steps, bool) or steps < 1:
+        raise BenchError(f"--steps must be a positive integer, got {steps}")
+    torch.set_num_threads(1)  # small models on a shared CPU: one thread is fastest (CLI only)
+    print(
+        f"pldt-bench agents check {card_ref}" + (f" --task {task_id}" if task_id else ""),
+        flush=True,
+    )
+    checks = check_agent(
+        card_ref, task_id, steps=steps, log=lambda c: print(format_check(c), flush=True)
+    )
+    failed = [c for c in checks if not c.ok]
+    print(
+        f"{len(checks)} checks, {len(failed)} failed"
+        + ("" if failed else ": the agent keeps the protocol and its seed")
+    )
+    return 1 if failed else 0
+
+
+__all__ = ["Check", "check_agent", "run_check", "synthetic_episodes"]
