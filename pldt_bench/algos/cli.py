@@ -200,6 +200,7 @@ def _train(args: argparse.Namespace) -> int:
     from pldt_bench.algos.cards import load_card, make_agent, parse_overrides
     from pldt_bench.catalog import get_task
     from pldt_bench.training import TrainConfig, train
+    from pldt_bench.training.trainer import preflight
 
     _set_threads(args.threads)
     card = load_card(args.agent)
@@ -220,12 +221,14 @@ def _train(args: argparse.Namespace) -> int:
         device=args.device, target_return=args.target_return,
         eval_max_episode_steps=args.eval_max_steps,
     )  # fmt: skip
-    cfg.check()  # before the (possibly long) dataset build
-    episodes = _load_episodes(task, args.dataset_file, progress=not args.no_progress)
-    agent = make_agent(card, task, episodes, args.seed, overrides, device=args.device)
     run_dir = (
         Path(args.run_dir) if args.run_dir else _default_run_dir(card.name, task.id, args.seed)
     )
+    # Budget, device, hyperparameters, action space, run dir: seconds, before the (possibly
+    # long) dataset build.
+    preflight(card, task, overrides, cfg, run_dir, resume=args.resume)
+    episodes = _load_episodes(task, args.dataset_file, progress=not args.no_progress)
+    agent = make_agent(card, task, episodes, args.seed, overrides, device=args.device)
     info = {
         "card": str(card.file) if card.file else card.name,
         "overrides": overrides,
@@ -327,6 +330,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from pldt_bench.algos.base import TaskInfo, check_checkpoint_identity, config_from_mapping
     from pldt_bench.catalog import get_task
     from pldt_bench.evaluation import evaluate
+    from pldt_bench.training.trainer import check_device
 
     _set_threads(args.threads)
     stem = _checkpoint_stem(args.checkpoint)
@@ -337,12 +341,21 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise BenchError(
             f"{stem.with_suffix('.json')} is not valid JSON ({exc}); retrain or restore it"
         ) from None
-    if meta.get("format") != "pldt-bench-agent":
+    if not isinstance(meta, dict) or meta.get("format") != "pldt-bench-agent":
         raise BenchError(f"{stem.with_suffix('.json')} is not a pldt-bench agent checkpoint")
     cls = _resolve_checkpoint_class(meta, stem, args.agent)
-    check_checkpoint_identity(meta, cls.name, task.id)
-    config = config_from_mapping(cls.Config, meta["config"], f"checkpoint {stem}")
-    agent = cls(TaskInfo.from_json(meta["task"]), config, int(meta.get("seed", 0)), args.device)
+    try:
+        check_checkpoint_identity(meta, cls.name, task.id)
+        config = config_from_mapping(cls.Config, meta["config"], f"checkpoint {stem}")
+        info = TaskInfo.from_json(meta["task"])
+        seed = int(meta.get("seed", 0))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise BenchError(
+            f"{stem.with_suffix('.json')} is incomplete or corrupt ({type(exc).__name__}: {exc}); "
+            "retrain or restore it"
+        ) from None
+    check_device(args.device)
+    agent = cls(info, config, seed, args.device)
     agent.load(stem)
     result = evaluate(
         agent, task, args.episodes, args.seed, args.target_return, args.n_envs,
