@@ -19,6 +19,13 @@ DQN-style Atari training (Dopamine, d3rlpy's Atari reproductions).
 
 Bootstrapping stops only at ``terminated``, never at truncation. ``update``'s ``step`` is the
 0-based update index; it schedules bc_steps and target updates.
+
+Speed (issue 17), each change exact up to float rounding and drawing the same random numbers
+in the same order (tests/test_cql_equivalence.py keeps the previous computation to compare
+against): the twin critics run as one ensemble with a hand-written backward, in row passes
+that stay in cache; the actor network runs once at s and once at s′ and every sampled action
+reuses those outputs; the actor's loss reads the critics' weights detached (no critic weight
+gradients that the next zero_grad would discard); one backward for all losses; fused Adam.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from pldt_bench.algos.base import Agent, Policy, Sampler, TaskInfo, seeded
 from pldt_bench.algos.bc import FeedForwardPolicy, mlp, state_features
@@ -152,7 +160,13 @@ class TanhGaussianActor(nn.Module):
         self, obs: torch.Tensor, generator: torch.Generator
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """A reparameterised sample per observation: actions (..., act_dim), log π (...,)."""
-        mean, log_std = self._mean_log_std(obs)
+        return self.sample(*self._mean_log_std(obs), generator)
+
+    def sample(
+        self, mean: torch.Tensor, log_std: torch.Tensor, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised sample of N(mean, σ) squashed: actions (..., act_dim), log π (...,);
+        draws ``mean.shape`` normals from ``generator``, as ``forward`` does."""
         noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         u = mean + log_std.exp() * noise
         return self.offset + self.scale * torch.tanh(u), self._log_prob(u, mean, log_std)
@@ -168,8 +182,19 @@ class TanhGaussianActor(nn.Module):
         return self.offset + self.scale * torch.tanh(self._mean_log_std(obs)[0])
 
 
+ROWS_PER_PASS = 1024
+"""Rows the critic ensemble computes at once. CQL scores (3n + 1)·B state-actions (7 936 at
+batch 256): in one pass each layer's activations (8 MB per critic) leave the cache before the
+next layer reads them; in passes of ~1 000 rows the same update ran 1.2x faster on the
+development machine (AMD EPYC, one core), about d3rlpy's pass size (B·n rows)."""
+
+
 class TwinQ(nn.Module):
-    """Two critics Q_i(s, a) = MLP([s, a]) built by the same function (so of the same depth)."""
+    """Two critics Q_i(s, a) = MLP([s, a]) built by the same function (so of the same depth).
+
+    Each critic keeps its own ``nn.Sequential`` (q1, q2: the parameters, their init and the
+    checkpoint keys), but both run as one ensemble on their stacked weights (:class:`_EnsembleMLP`):
+    the same numbers as running q1 and q2 one after the other, with fewer passes over memory."""
 
     def __init__(self, task: TaskInfo, cfg: CQLConfig) -> None:
         super().__init__()
@@ -181,11 +206,94 @@ class TwinQ(nn.Module):
             )
 
         self.q1, self.q2 = critic(), critic()
+        self.layers = [
+            (a, b)
+            for a, b in zip(self.q1, self.q2, strict=True)
+            if isinstance(a, nn.Linear) and isinstance(b, nn.Linear)
+        ]
 
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """obs (..., obs_dim), actions (..., act_dim) → (2, ...) both critics' values."""
+    def forward(
+        self, obs: torch.Tensor, actions: torch.Tensor, weight_grads: bool = True
+    ) -> torch.Tensor:
+        """obs (..., obs_dim), actions (..., act_dim) → (2, ...) both critics' values.
+
+        ``weight_grads=False`` reads the weights detached: gradients flow to the inputs only
+        (the actor's loss, which steps the actor alone, needs no critic weight gradients)."""
         x = torch.cat([obs, actions], dim=-1)
-        return torch.stack([self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)])
+        lead = x.shape[:-1]
+        params = []
+        for a, b in self.layers:
+            w = torch.stack([a.weight.t(), b.weight.t()])  # (2, in, out)
+            bias = torch.stack([a.bias, b.bias]).unsqueeze(1)  # (2, 1, out)
+            params += [w, bias] if weight_grads else [w.detach(), bias.detach()]
+        # Rows in passes of ROWS_PER_PASS, each through all layers (forward, then backward):
+        # a pass's activations stay in cache between its layers (see ROWS_PER_PASS).
+        x = x.reshape(1, -1, x.shape[-1])  # (1, N, in)
+        parts = [_EnsembleMLP.apply(c, *params) for c in x.split(ROWS_PER_PASS, dim=1)]
+        h = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)  # (2, N, 1)
+        return h.view(2, *lead)
+
+
+class _EnsembleMLP(torch.autograd.Function):
+    """An ensemble of ReLU MLPs, layer by layer over all members (``_bmm``), with a
+    hand-written backward.
+
+    forward(x (1 or E, N, in), w_1 (E, in, h), b_1 (E, 1, h), …, w_L, b_L) → (E, N, out):
+    h_l = relu(h_{l−1} w_l + b_l), no ReLU after the last layer. What autograd through
+    ``baddbmm`` / ``relu`` computes, with fewer passes over the (E, N, h) activations: the bias
+    and ReLU are one in-place pass after the GEMM (``_add_relu_``), and the backward masks each
+    layer's input gradient in place instead of allocating a new tensor for it (allocating and
+    first-touching these 8-16 MB buffers cost as much as the pass itself on the development
+    machine). Gradients of x are computed only when asked for."""
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, *params: torch.Tensor) -> torch.Tensor:
+        ws, bs = params[0::2], params[1::2]
+        E, last = ws[0].shape[0], len(ws) - 1
+        hs, h = [], x
+        for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+            hs.append(h)
+            z = _bmm(h.expand(E, -1, -1), w)  # (E, N, out)
+            h = torch.ops.aten._add_relu_(z, b) if i < last else z.add_(b)
+        ctx.save_for_backward(*hs, *ws)
+        ctx.n_layers = len(ws)
+        return h
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, dy: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        saved, L = ctx.saved_tensors, ctx.n_layers
+        hs, ws = saved[:L], saved[L:]
+        E = ws[0].shape[0]
+        grads: list[torch.Tensor | None] = [None] * (2 * L)
+        dx = None
+        dz = dy.contiguous()  # (E, N, out) gradient at layer l's pre-activation
+        for i in reversed(range(L)):
+            if ctx.needs_input_grad[1 + 2 * i]:
+                grads[2 * i] = _bmm(hs[i].expand(E, -1, -1).transpose(1, 2), dz)
+                grads[2 * i + 1] = dz.sum(1, keepdim=True)
+            if i == 0:
+                if ctx.needs_input_grad[0]:
+                    dx = _bmm(dz, ws[0].transpose(1, 2))
+                    dx = dx if hs[0].shape[0] == E else dx.sum(0, keepdim=True)
+                break
+            dh = _bmm(dz, ws[i].transpose(1, 2))  # (E, N, in)
+            # × relu'(z_{l−1}): zero where layer l − 1's output is 0, in place.
+            dz = torch.ops.aten.threshold_backward.grad_input(dh, hs[i], 0.0, grad_input=dh)
+        return (dx, *grads)
+
+
+def _bmm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``torch.bmm(a, b)`` for a small ensemble, one ``mm`` per member into one output: the
+    same products; on one CPU core torch's bmm ran the critics' thin GEMMs (the 256 → 1 head,
+    its gradients) 3-7x slower than mm, and the square ones no faster. A contraction over one
+    element (the head's input gradient, an outer product) is a broadcast product."""
+    if a.shape[2] == 1:
+        return a * b  # (E, N, 1) × (E, 1, out)
+    out = a.new_empty(a.shape[0], a.shape[1], b.shape[2])
+    for e in range(a.shape[0]):
+        torch.mm(a[e], b[e], out=out[e])
+    return out
 
 
 class DiscreteQ(nn.Module):
@@ -198,6 +306,14 @@ class DiscreteQ(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.head(self.features(obs))  # (B, n_actions)
+
+
+def adam(params: Any, lr: float) -> torch.optim.Adam:
+    """Adam with torch's fused kernel on CPU / CUDA (the same update up to float rounding, one
+    pass over all parameters instead of a loop of small ops per tensor)."""
+    params = list(params)
+    fused = all(p.device.type in ("cpu", "cuda") for p in params)
+    return torch.optim.Adam(params, lr=lr, fused=fused or None)
 
 
 @torch.no_grad()
@@ -234,7 +350,7 @@ class CQL(Agent):
                 self.critic = TwinQ(task, cfg).to(d)
         if task.discrete:
             self.q_target = copy.deepcopy(self.q).requires_grad_(False)
-            self.opts = {"q": torch.optim.Adam(self.q.parameters(), lr=cfg.q_lr)}
+            self.opts = {"q": adam(self.q.parameters(), cfg.q_lr)}
             return
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         # log α (SAC temperature, init 0) and log α′ (Lagrange CQL weight, init 1), CORL's inits.
@@ -243,15 +359,13 @@ class CQL(Agent):
         self.log_alphas.to(d)
         self.target_entropy = -float(task.action_dim)
         self.opts = {
-            "actor": torch.optim.Adam(self.actor.parameters(), lr=cfg.policy_lr),
-            "critic": torch.optim.Adam(self.critic.parameters(), lr=cfg.q_lr),
+            "actor": adam(self.actor.parameters(), cfg.policy_lr),
+            "critic": adam(self.critic.parameters(), cfg.q_lr),
         }
         if cfg.auto_entropy:
-            self.opts["alpha"] = torch.optim.Adam([self.log_alphas["log_alpha"]], lr=cfg.policy_lr)
+            self.opts["alpha"] = adam([self.log_alphas["log_alpha"]], cfg.policy_lr)
         if cfg.cql_lagrange:
-            self.opts["alpha_prime"] = torch.optim.Adam(
-                [self.log_alphas["log_alpha_prime"]], lr=cfg.q_lr
-            )
+            self.opts["alpha_prime"] = adam([self.log_alphas["log_alpha_prime"]], cfg.q_lr)
 
     def modules(self) -> dict[str, nn.Module]:
         if self.task.discrete:
@@ -283,24 +397,36 @@ class CQL(Agent):
         return r * self.reward_scale  # (B,)
 
     @torch.no_grad()
-    def td_target(self, b: Any, alpha: float = 0.0) -> torch.Tensor:
+    def td_target(
+        self,
+        b: Any,
+        alpha: float = 0.0,
+        next_dist: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         """(B,) r + γ·(1 − terminated)·V_target(s′); a truncated step still bootstraps.
 
         Continuous: V(s′) = min of the target critics at a′ ~ π(s′) (or the max over
-        cql_n_actions samples, cql_max_target_backup), minus α·log π if backup_entropy.
+        cql_n_actions samples, cql_max_target_backup), minus α·log π if backup_entropy;
+        ``next_dist``: π's (mean, log σ) at s′ (B, act_dim) each, when already computed.
         Discrete: Double DQN, the target net's value of the online net's argmax (d3rlpy)."""
         cfg, nxt = self.config, b.next_observations
         if self.task.discrete:
             best = self.q(nxt).argmax(-1, keepdim=True)  # (B, 1)
             v_next = self.q_target(nxt).gather(1, best).squeeze(1)
         elif cfg.cql_max_target_backup:
-            nxt_n = nxt.unsqueeze(1).expand(-1, cfg.cql_n_actions, -1)  # (B, n, obs_dim)
-            a, log_pi = self.actor(nxt_n, self.gen)
+            n = cfg.cql_n_actions
+            nxt_n = nxt.unsqueeze(1).expand(-1, n, -1)  # (B, n, obs_dim)
+            mean, log_std = next_dist or self.actor._mean_log_std(nxt)
+            a, log_pi = self.actor.sample(
+                mean.unsqueeze(1).expand(-1, n, -1),
+                log_std.unsqueeze(1).expand(-1, n, -1),
+                self.gen,
+            )
             v_n = self.critic_target(nxt_n, a).min(0).values  # (B, n)
             v_next, idx = v_n.max(-1)
             log_pi = log_pi.gather(1, idx[:, None]).squeeze(1)
         else:
-            a, log_pi = self.actor(nxt, self.gen)
+            a, log_pi = self.actor.sample(*(next_dist or self.actor._mean_log_std(nxt)), self.gen)
             v_next = self.critic_target(nxt, a).min(0).values  # (B,)
         if not self.task.discrete and cfg.backup_entropy:
             v_next = v_next - alpha * log_pi
@@ -339,8 +465,14 @@ class CQL(Agent):
         B, A, n = act.shape[0], act.shape[1], cfg.cql_n_actions
         log_alpha = self.log_alphas["log_alpha"]
 
+        # π's (mean, log σ) at s (with gradients, for the actor's loss) and at s′: every action
+        # below is drawn from these two, the actor network runs on 2B states, not (2 + 2n)B.
+        dist = self.actor._mean_log_std(obs)  # (B, A) each
+        with torch.no_grad():
+            dist_next = self.actor._mean_log_std(nxt)
+
         # ---- actor and SAC temperature, against the critics as they are before this update
-        pi, log_pi = self.actor(obs, gen)  # (B, A), (B,)
+        pi, log_pi = self.actor.sample(*dist, gen)  # (B, A), (B,)
         if cfg.auto_entropy:
             alpha_loss = -(log_alpha * (log_pi.detach() + self.target_entropy)).mean()
             alpha = log_alpha.exp().item() * cfg.alpha_multiplier
@@ -349,15 +481,20 @@ class CQL(Agent):
         if step < cfg.bc_steps:
             policy_loss = (alpha * log_pi - self.actor.log_prob(obs, act)).mean()
         else:
-            policy_loss = (alpha * log_pi - self.critic(obs, pi).min(0).values).mean()
+            q_pi = self.critic(obs, pi, weight_grads=False).min(0).values  # (B,)
+            policy_loss = (alpha * log_pi - q_pi).mean()
 
         # ---- critics: TD error + CQL penalty
-        target = self.td_target(b, alpha)  # (B,)
+        target = self.td_target(b, alpha, dist_next)  # (B,)
         # Q at n uniform actions, n actions of π(·|s) and n of π(·|s′) (all scored at s), and
         # at the data action, in one pass: (B, 3n + 1, ·).
         low, high = self.task.action_low, self.task.action_high
-        with torch.no_grad():
-            a_pi, logp_pi = self.actor(torch.stack([obs, nxt], 1).repeat_interleave(n, 1), gen)
+        with torch.no_grad():  # n draws at each of s and s′: (B, 2n, A), s's first
+            mean, log_std = (
+                torch.stack([d.detach(), e], 1).repeat_interleave(n, 1)
+                for d, e in zip(dist, dist_next, strict=True)
+            )
+            a_pi, logp_pi = self.actor.sample(mean, log_std, gen)
         a_rand = low + (high - low) * torch.rand((B, n, A), generator=gen, device=obs.device)
         actions = torch.cat([a_rand, a_pi, act[:, None]], dim=1)  # (B, 3n + 1, A)
         q_all = self.critic(obs[:, None].expand(-1, 3 * n + 1, -1), actions)  # (2, B, 3n + 1)
@@ -387,16 +524,19 @@ class CQL(Agent):
             cql_loss = cfg.cql_alpha * gap.sum()
         critic_loss = td_loss + cql_loss
 
-        # ---- steps (every loss above was computed from the pre-update networks)
-        for name, loss in (("alpha", alpha_loss), ("actor", policy_loss), ("critic", critic_loss)):
-            if name in self.opts:
-                self.opts[name].zero_grad(set_to_none=True)
-                loss.backward()
-                self.opts[name].step()
+        # ---- steps (every loss above was computed from the pre-update networks). Each loss
+        # reaches only its own parameters (log α; the actor, through detached critic weights;
+        # the critics; log α′), so one backward of their sum gives each its own gradient.
+        total = policy_loss + critic_loss
+        if cfg.auto_entropy:
+            total = total + alpha_loss
         if cfg.cql_lagrange:
-            self.opts["alpha_prime"].zero_grad(set_to_none=True)
-            alpha_prime_loss.backward()
-            self.opts["alpha_prime"].step()
+            total = total + alpha_prime_loss
+        for opt in self.opts.values():
+            opt.zero_grad(set_to_none=True)
+        total.backward()
+        for opt in self.opts.values():
+            opt.step()
         return {
             "loss": critic_loss.item(), "td_loss": td_loss.item(), "cql_loss": cql_loss.item(),
             "cql_penalty": gap.mean().item(), "policy_loss": policy_loss.item(),
