@@ -31,3 +31,22 @@ def _isolated_home(
     """No test touches the user's real cache: PLDT_BENCH_HOME points at a fresh temp dir."""
     if "PLDT_BENCH_HOME_KEEP" not in os.environ:
         monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path_factory.mktemp("pldt-home")))
+
+
+# ---------------------------------------------------------------------------- fuzzing (issue 14)
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--fuzz-long",
+        action="store_true",
+        help="run the long fuzz profile (1,000 mutated inputs per parser/loader, >= 10,000 in "
+        "all; minutes) instead of CI's bounded one",
+    )
+
+
+@pytest.fixture(scope="session")
+def fuzz_cases(request: pytest.FixtureRequest) -> int:
+    """Mutated inputs per parser/loader: CI's bounded profile, or --fuzz-long's."""
+    env = os.environ.get("PLDT_FUZZ_CASES")
+    if env:
+        return int(env)
+    return 1000 if request.config.getoption("--fuzz-long") else 40

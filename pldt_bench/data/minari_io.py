@@ -276,9 +276,10 @@ def read_minari_data(
         obs_space = deserialize_space(meta["observation_space"])
         act_space = deserialize_space(meta["action_space"])
         n_total, e_total = int(meta["total_steps"]), int(meta["total_episodes"])
-    except (KeyError, TypeError, ValueError) as exc:
+    except Exception as exc:  # minari's deserialiser raises many kinds
         raise DataError(
-            f"{data_dir / METADATA_FILE} lacks the spaces or sizes Minari records ({exc!r}); "
+            f"{data_dir / METADATA_FILE} lacks the spaces or sizes Minari records "
+            f"({type(exc).__name__}: {str(exc)[:120]}); "
             "restore the dataset folder"
         ) from None
     if n_total <= 0 or e_total <= 0:

@@ -41,6 +41,7 @@ callers that want SB3's numbers.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 from collections.abc import Mapping
@@ -126,6 +127,21 @@ class PolicySpec:
             raise DataError(
                 f"continuous policy needs {self.n_actions} action bounds, got "
                 f"{len(self.action_low)} low / {len(self.action_high)} high"
+            )
+        numbers = [*self.action_low, *self.action_high, *self.log_std_bounds]
+        numbers += [] if self.obs_clip is None else [self.obs_clip]
+        if not all(
+            isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+            for x in numbers
+        ) or any(lo > hi for lo, hi in zip(self.action_low, self.action_high, strict=False)):
+            raise DataError(
+                "policy spec has non-finite or inverted action bounds, log-std bounds or "
+                "observation clip; restore the policy's JSON from git or re-export it"
+            )
+        if not all(isinstance(h, int) and not isinstance(h, bool) and 0 < h <= 1 << 16
+                   for h in (*self.hidden, self.n_actions, *self.obs_shape)):  # fmt: skip
+            raise DataError(
+                f"bad policy layer sizes: hidden {self.hidden}, {self.n_actions} actions"
             )
 
 

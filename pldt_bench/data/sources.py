@@ -12,6 +12,7 @@ from __future__ import annotations
 import gzip
 import os
 import re
+import tokenize
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
@@ -253,8 +254,17 @@ def _npy_header(f: Any, path: Path) -> tuple[tuple[int, ...], np.dtype]:
             shape, fortran, dtype = npy.read_array_header_1_0(f)
         else:
             shape, fortran, dtype = npy.read_array_header_2_0(f)
-    except (ValueError, OSError, EOFError, zlib.error) as exc:
-        raise DataError(f"{path} is not a gzipped .npy array ({exc}); fetch it again") from None
+    except (
+        ValueError,
+        OSError,
+        EOFError,
+        zlib.error,
+        SyntaxError,
+        TypeError,
+        tokenize.TokenError,
+    ) as exc:  # numpy parses the header as a Python literal
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        raise DataError(f"{path} is not a gzipped .npy array ({first}); fetch it again") from None
     if fortran or dtype.hasobject:
         raise DataError(f"{path}: unexpected array layout (Fortran order or objects)")
     return tuple(shape), dtype
