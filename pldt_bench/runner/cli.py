@@ -349,12 +349,50 @@ def _leaderboard(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------- quickstart
+QUICKSTART_BANNER = "\n".join([
+    "=" * 78,
+    "TINY-BUDGET NUMBERS: every agent trained for a few hundred updates on one small task.",
+    "They show that data, training, evaluation, storage and statistics work end to end;",
+    "they do not say which agent is better (2 seeds: every comparison below says \"too few",
+    "runs to compare\"). For that: pldt-bench run cpu-leaderboard.",
+    "=" * 78,
+])  # fmt: skip
+"""What the quickstart prints above its tables; its verdicts agree (``verdict`` never says
+"beats" below 3 runs per task)."""
+
+
+def quickstart_text(store: Any, suite: Any) -> str:
+    """What the quickstart prints after its runs: the banner, then the suite's report (1000
+    bootstrap resamples, seeded: the same store gives the same text)."""
+    from pldt_bench.report import render_markdown
+    from pldt_bench.report.summary import aggregates, collect
+
+    res = collect(suite, store)
+    return QUICKSTART_BANNER + "\n\n" + render_markdown(res, aggregates(res, reps=1000))
+
+
+def readme_excerpt(output: str) -> str:
+    """The README's excerpt of a quickstart's output: the banner, the final-evaluation table,
+    the verdicts and the closing line (tests/test_quickstart_readme.py keeps them in step)."""
+    lines = output.splitlines()
+    banner = QUICKSTART_BANNER.splitlines()[1:-1]
+    start = lines.index(next(x for x in lines if x.startswith("## Final evaluation"))) + 2
+    table = []
+    for x in lines[start:]:
+        if not x.startswith("|"):
+            break
+        table.append(x)
+    head = next(i for i, x in enumerate(lines) if x.startswith("## Probability of improvement"))
+    verdicts = [x for x in lines[head:] if x.startswith("- ")]
+    verdicts = verdicts[: next((i for i, x in enumerate(verdicts) if "P(" not in x), len(verdicts))]
+    took = next(x for x in lines if x.startswith("quickstart took"))
+    return "\n".join([*banner, "...", *table, "...", *verdicts, "...", took])
+
+
 def _quickstart(args: argparse.Namespace) -> int:
     import time
 
     from pldt_bench.paths import home
-    from pldt_bench.report import render_markdown
-    from pldt_bench.report.summary import aggregates, collect
     from pldt_bench.results import ResultsStore
     from pldt_bench.runner.driver import run_suite
     from pldt_bench.runner.suite import load_suite
@@ -370,17 +408,8 @@ def _quickstart(args: argparse.Namespace) -> int:
           f"at a tiny budget, {args.workers} workers; everything under {root}", flush=True)  # fmt: skip
     out = run_suite(suite, workers=args.workers, results_root=results, runs_root=runs,
                     progress=not args.no_progress)  # fmt: skip
-    res = collect(suite, ResultsStore(results))
-    agg = aggregates(res, reps=1000)
-    text = render_markdown(res, agg)
     print()
-    print("=" * 78)
-    print("TINY-BUDGET NUMBERS: every agent trained for a few hundred updates on one small task.")
-    print("They show that data, training, evaluation, storage and statistics work end to end;")
-    print("they do not say which agent is better. For that: pldt-bench run cpu-leaderboard.")
-    print("=" * 78)
-    print()
-    print(text)
+    print(quickstart_text(ResultsStore(results), suite))
     print(f"quickstart took {time.perf_counter() - t0:.0f} s; full report: "
           f"pldt-bench report {args.suite} --results {results}")  # fmt: skip
     for key, err in out.failed.items():
