@@ -352,7 +352,7 @@ def test_corrupt_trainer_pt_is_one_line(
         content = buf.getvalue()
     assert isinstance(content, bytes)
     (ckpt / "trainer.pt").write_bytes(content)
-    (ckpt / "manifest.json").unlink()  # so the loader itself, not the manifest, meets it
+    (ckpt / "manifest.json").unlink(missing_ok=True)  # the loader itself meets it, not the manifest
     pointer = run / "checkpoints" / "latest.json"
     pointer.write_text(json.dumps({"step": 10, "dir": "step_00000010"}))
     with pytest.raises(BenchError) as info:

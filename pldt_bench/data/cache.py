@@ -35,6 +35,7 @@ import shutil
 import subprocess
 import sys
 import time
+import tokenize
 import zipfile
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -373,7 +374,7 @@ def entry_info(dataset_id: str) -> dict[str, Any] | None:
             with np.load(npz, allow_pickle=False) as z:
                 header = json.loads(bytes(z["header"]).decode())
         except (OSError, ValueError, KeyError, EOFError, TypeError, zipfile.BadZipFile,
-                RecursionError) as exc:  # fmt: skip
+                RecursionError, SyntaxError, tokenize.TokenError) as exc:  # fmt: skip
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:120]
             raise DataError(f"{npz} {bad} ({first})") from None
         meta = header.get("metadata", {}) if isinstance(header, dict) else None

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import tokenize
 import zipfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -395,7 +396,7 @@ class EpisodeSet:
         except FileNotFoundError:
             raise DataError(f"no dataset file at {path}; build it first") from None
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError,
-                RecursionError, TypeError) as exc:  # fmt: skip
+                RecursionError, TypeError, SyntaxError, tokenize.TokenError) as exc:  # fmt: skip
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
             raise DataError(f"{bad} ({first}); delete it and rebuild") from None
         if not isinstance(header, dict) or header.get("format") != "pldt-bench-episodeset":
