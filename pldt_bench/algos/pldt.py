@@ -184,21 +184,22 @@ class InnerLSTM(nn.Module):
         - the sub-block embedding and layer 0's input projection are one linear map
           (W_ih (W_p x + b_p) + b_ih + b_hh = (W_ih W_p) x + …): a patch_dim → 4C GEMM instead
           of patch_dim → C → 4C;
-        - the recurrence is one autograd Function with a hand-written backward
-          (:class:`_LSTMRecurrence`), which skips h_0 W_hh (h_0 = 0) and keeps elementwise
-          passes few, where autograd over nn.LSTM's ops costs about twice as much on a CPU."""
-        lstm, C = self.lstm, self.lstm.hidden_size
-        order = _gate_order(C, x.device)
-        h = x
+        - each layer is one autograd Function with a hand-written backward
+          (:class:`_LSTMLayer`): it skips h_0 W_hh (h_0 = 0), writes every step into buffers
+          allocated once, and computes the input weights' gradient in the orientation a thin
+          (patch_dim-wide) GEMM runs fast in — where autograd over nn.LSTM's ops costs about
+          twice as much on a CPU."""
+        lstm = self.lstm
+        order = _gate_order(lstm.hidden_size, x.device)
+        h = x.transpose(0, 1).contiguous()  # (S, N, patch_dim): time-major, each step contiguous
         for layer in range(lstm.num_layers):
             w_ih, w_hh = getattr(lstm, f"weight_ih_l{layer}"), getattr(lstm, f"weight_hh_l{layer}")
             bias = getattr(lstm, f"bias_ih_l{layer}") + getattr(lstm, f"bias_hh_l{layer}")
             if layer == 0:  # fold the sub-block embedding into the input projection
                 bias = torch.addmv(bias, w_ih, self.patch.bias)
                 w_ih = w_ih @ self.patch.weight
-            gx = nn.functional.linear(h, w_ih[order], bias[order])  # (N, S, 4C)
-            h = _LSTMRecurrence.apply(gx, w_hh[order].t())  # (N, S, C)
-        return h[:, -1]
+            h = _LSTMLayer.apply(h, w_ih[order].t(), bias[order], w_hh[order].t())  # (S, N, C)
+        return h[-1]
 
 
 def _gate_order(hidden: int, device: torch.device) -> torch.Tensor:
@@ -208,71 +209,78 @@ def _gate_order(hidden: int, device: torch.device) -> torch.Tensor:
     return torch.cat([i, i + hidden, i + 3 * hidden, i + 2 * hidden])
 
 
-class _LSTMRecurrence(torch.autograd.Function):
-    """LSTM recurrence over pre-computed input projections, h_0 = c_0 = 0.
+class _LSTMLayer(torch.autograd.Function):
+    """One LSTM layer over time-major inputs, h_0 = c_0 = 0.
 
-    forward(gx (N, S, 4H) with gates ordered (i, f, o, g), w_hh_t (H, 4H)) → hs (N, S, H):
-    g_t = gx_t + h_{t-1} w_hh_t; i, f, o = σ(·); g = tanh(·); c_t = f c_{t-1} + i g;
-    h_t = o tanh(c_t) — nn.LSTM's equations. The backward is written out by hand (once
-    differentiable): the same gradients as autograd through those ops, in fewer passes."""
+    forward(x (S, N, P), w_ih_t (P, 4H), bias (4H,), w_hh_t (H, 4H), gates ordered (i, f, o, g))
+    → hs (S, N, H): g_t = x_t w_ih_t + b + h_{t-1} w_hh_t; i, f, o = σ(·); g = tanh(·);
+    c_t = f c_{t-1} + i g; h_t = o tanh(c_t) — nn.LSTM's equations. The backward is written
+    out by hand (once differentiable): the same gradients as autograd through those ops, in
+    fewer passes, every step's gates, cells and gradients in buffers allocated once (fresh
+    per-step tensors cost more than the arithmetic here: page faults on a shared VM)."""
 
     @staticmethod
-    def forward(ctx: Any, gx: torch.Tensor, w_hh_t: torch.Tensor) -> torch.Tensor:
-        N, S, G = gx.shape
+    def forward(
+        ctx: Any, x: torch.Tensor, w_ih_t: torch.Tensor, bias: torch.Tensor, w_hh_t: torch.Tensor
+    ) -> torch.Tensor:
+        S, N, _ = x.shape
+        G = w_hh_t.shape[1]
         H = G // 4
-        hs = gx.new_empty(N, S, H)
-        acts, tcs, cs = [], [], []
-        h = c = None
+        acts = x.new_empty(S, N, G)  # the activated gates of every step
+        cs, tcs, hs = (x.new_empty(S, N, H) for _ in range(3))  # c_t, tanh(c_t), h_t
         for t in range(S):
-            g = gx[:, t].clone() if h is None else torch.addmm(gx[:, t], h, w_hh_t)
+            g = torch.addmm(bias, x[t], w_ih_t, out=acts[t])
+            if t > 0:
+                g.addmm_(hs[t - 1], w_hh_t)
             g[:, : 3 * H].sigmoid_()
             g[:, 3 * H :].tanh_()
             i, f, o, gg = g[:, :H], g[:, H : 2 * H], g[:, 2 * H : 3 * H], g[:, 3 * H :]
-            c = i * gg if c is None else torch.addcmul(i * gg, f, c)
-            tc = torch.tanh(c)
-            h = torch.mul(o, tc, out=hs[:, t])
-            acts.append(g)
-            tcs.append(tc)
-            cs.append(c)
-        ctx.save_for_backward(w_hh_t, hs, *acts, *tcs, *cs)
-        ctx.steps = S
+            c = torch.mul(i, gg, out=cs[t])
+            if t > 0:
+                c.addcmul_(f, cs[t - 1])
+            torch.mul(o, torch.tanh(c, out=tcs[t]), out=hs[t])
+        ctx.save_for_backward(x, w_ih_t, w_hh_t, hs, acts, tcs, cs)
         return hs
 
     @staticmethod
     @once_differentiable
-    def backward(ctx: Any, dhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        w_hh_t, hs, *rest = ctx.saved_tensors
-        S = ctx.steps
-        acts, tcs, cs = rest[:S], rest[S : 2 * S], rest[2 * S :]
-        N, _, H = hs.shape
-        dgx = dhs.new_empty(N, S, 4 * H)
-        dw = torch.zeros_like(w_hh_t)
-        dh: torch.Tensor | None = None
-        dc: torch.Tensor | None = None
+    def backward(ctx: Any, dhs: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        x, w_ih_t, w_hh_t, hs, acts, tcs, cs = ctx.saved_tensors
+        S, N, H = hs.shape
+        dgx = acts.new_empty(S, N, 4 * H)  # ∂/∂(pre-activation gates) of every step
+        dw_hh = torch.zeros_like(w_hh_t)
+        dh, dh_sum, dct, dc = (hs.new_empty(N, H) for _ in range(4))
         for t in reversed(range(S)):
             g, tc = acts[t], tcs[t]
             i, f, o, gg = g[:, :H], g[:, H : 2 * H], g[:, 2 * H : 3 * H], g[:, 3 * H :]
-            dh_t = dhs[:, t] if dh is None else dhs[:, t] + dh
-            d = dgx[:, t]  # written gate by gate: d(activation), then × its derivative
+            # ∂/∂h_t: from the output, plus (before the last step) from step t + 1
+            dh_t = dhs[t] if t == S - 1 else torch.add(dhs[t], dh, out=dh_sum)
+            d = dgx[t]  # written gate by gate: d(activation), then × its derivative
             torch.mul(dh_t, tc, out=d[:, 2 * H : 3 * H])  # ∂h/∂o
-            dct = torch.ops.aten.tanh_backward(dh_t * o, tc)  # ∂h/∂c: one fused pass
-            if dc is not None:
+            torch.mul(dh_t, o, out=dct)
+            torch.ops.aten.tanh_backward.grad_input(dct, tc, grad_input=dct)  # ∂h/∂c
+            if t < S - 1:
                 dct += dc
             torch.mul(dct, gg, out=d[:, :H])  # ∂c/∂i
             if t > 0:
                 torch.mul(dct, cs[t - 1], out=d[:, H : 2 * H])  # ∂c/∂f
+                torch.mul(dct, f, out=dc)
             else:
                 d[:, H : 2 * H].zero_()  # c_0 = 0
             torch.mul(dct, i, out=d[:, 3 * H :])  # ∂c/∂g
-            dc = dct * f
             # × σ' and tanh' in place, with autograd's own fused kernels
             sig = d[:, : 3 * H]
             torch.ops.aten.sigmoid_backward.grad_input(sig, g[:, : 3 * H], grad_input=sig)
             torch.ops.aten.tanh_backward.grad_input(d[:, 3 * H :], gg, grad_input=d[:, 3 * H :])
             if t > 0:  # h_0 = 0: no recurrent term at the first step
-                dw.addmm_(hs[:, t - 1].t(), d)
-                dh = d @ w_hh_t.t()
-        return dgx, dw
+                dw_hh.addmm_(hs[t - 1].t(), d)
+                torch.mm(d, w_hh_t.t(), out=dh)
+        d2 = dgx.view(S * N, 4 * H)
+        # x^T·d (P × 4H), not (d^T·x)^T: a GEMM with 4H outputs per row, not P (10x faster here).
+        dw_ih = x.reshape(S * N, -1).t() @ d2 if ctx.needs_input_grad[1] else None
+        db = d2.sum(0) if ctx.needs_input_grad[2] else None
+        dx = (d2 @ w_ih_t.t()).view(S, N, -1) if ctx.needs_input_grad[0] else None
+        return dx, dw_ih, db, dw_hh
 
 
 # ---------------------------------------------------------------------------- the network
