@@ -76,3 +76,14 @@ def test_cli_without_results_is_one_line(tmp_path: Path, capsys: pytest.CaptureF
     assert main(["budget-study", "--results", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no results for suite 'budget-study'" in err[0]
+
+
+def test_plot_draws_every_task_panel(tmp_path: Path) -> None:
+    from pldt_bench.report.budget import budget_plot
+
+    cs = {
+        ("dt", "hopper-medium-expert"): _curve([10, 30, 31, 32], [1, 1, 1, 1]),
+        ("bc", "hopper-medium"): _curve([20, 21, 22], [2, 2, 2]),
+    }
+    out = budget_plot(cs, ["dt", "bc"], tmp_path / "curves.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -183,6 +183,54 @@ def summary_table(cs: Mapping[tuple[str, str], Curve], agents: Sequence[str]) ->
     return "\n".join(lines)
 
 
+def budget_plot(cs: Mapping[tuple[str, str], Curve], agents: Sequence[str], path: Path) -> Path:
+    """One panel per task: each agent's seed mean (line) with ± one seed std (band), the end of
+    each flat window marked (filled marker), and the medium level of a medium-expert task
+    (dashed). x is updates, so agents with longer budgets (BC) simply run further right."""
+    from pldt_bench.report.plots import _plt, _save
+
+    plt = _plt()
+    tasks = list(dict.fromkeys(t for _, t in cs))
+    fig, axes = plt.subplots(
+        1, len(tasks), figsize=(max(4.8 * len(tasks), 7.5), 4.2), squeeze=False, sharey=False
+    )
+    cmap = plt.get_cmap("tab10")
+    styles = {a: ("-" if "2x" not in a else "--") for a in agents}
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for i, agent in enumerate(agents):
+            c = cs.get((agent, task))
+            if c is None:
+                continue
+            x, m = np.array(c.steps), np.array(c.mean)
+            sd = np.nan_to_num(np.array(c.std))
+            color = cmap(i % 10)
+            ax.plot(x, m, styles[agent], color=color, label=agent, lw=1.5)
+            ax.fill_between(x, m - sd, m + sd, color=color, alpha=0.12, lw=0)
+            flat = [j for j in range(len(x)) if flat_at(c, j)]
+            ax.plot(x[flat], m[flat], "o", color=color, ms=4)
+        level = medium_level(task)
+        if level is not None:
+            ax.axhline(level, color="grey", ls=":", lw=1.2, label="medium level (data)")
+        ax.set_title(task)
+        ax.set_xlabel("updates")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("normalised score (mean ± std over seeds)")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    seen = dict(zip(labels, handles, strict=True))
+    for ax in axes[0][1:]:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            seen.setdefault(lab, h)
+    fig.legend(seen.values(), seen.keys(), loc="lower center", ncol=min(5, len(seen)),
+               fontsize=8, frameon=False)  # fmt: skip
+    fig.suptitle("budget study: a dot ends three evaluations that agree within the seeds' spread",
+                 fontsize=10)  # fmt: skip
+    fig.tight_layout(rect=(0, 0.1, 1, 0.95))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _save(fig, path)
+    plt.close(fig)
+    return path
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m pldt_bench.report.budget",
@@ -191,6 +239,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("suite", help="suite name whose results to read (e.g. budget-study)")
     p.add_argument("--results", default="results", help="results root (default: results)")
+    p.add_argument("--plot", help="also draw the curves into this PNG file")
     args = p.parse_args(argv)
     try:
         store = ResultsStore(Path(args.results))
@@ -203,6 +252,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for task in dict.fromkeys(t for _, t in cs):
             print(f"\n### {task}\n")
             print(curve_table(cs, task, agents))
+        if args.plot:
+            print(f"\nplot: {budget_plot(cs, agents, Path(args.plot))}")
     except BenchError as e:
         print(f"pldt-bench: error: {e}", file=sys.stderr)
         return 2
