@@ -33,6 +33,7 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 T = TypeVar("T")
 FAMILIES = ("mujoco", "cheetah_dir", "maze2d", "adroit", "atari")
+DISCRETE_FAMILIES = ("atari",)  # families whose action space is Discrete (the others: Box)
 SCORE_KINDS = ("d4rl", "atari_gamer", "measured")
 VARIANTS = ("delayed",)
 # Wrapper names a catalogue may use; the classes live in pldt_bench.environments.wrappers.
@@ -137,6 +138,12 @@ class TaskSpec:
     def gym_id(self) -> str:
         """The id registered with Gymnasium: ``pldt_bench/<task id>``."""
         return f"pldt_bench/{self.id}"
+
+    @property
+    def discrete_actions(self) -> bool:
+        """True when the task's action space is Discrete (the Atari family; every other family
+        is a Box): known without making the environment, for the cheap checks."""
+        return self.family in DISCRETE_FAMILIES
 
     @property
     def delayed(self) -> bool:

@@ -141,10 +141,8 @@ class SuiteOutcome:
 def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path) -> None:
     """The cheap checks of a suite session, before any dataset is built: every output folder
     takes files, every run's device exists, and every agent handles its task's action space."""
-    import gymnasium as gym
-
     from pldt_bench.algos.cards import load_card
-    from pldt_bench.data.cache import cache_root, is_built, resolve, task_spaces
+    from pldt_bench.data.cache import cache_root, is_built, resolve
     from pldt_bench.io import check_writable
     from pldt_bench.training.trainer import check_device
 
@@ -168,7 +166,7 @@ def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path)
         seen.add((s.card, s.task_id, s.train.device))
         check_device(s.train.device)
         cls = load_card(s.card).agent_class()
-        discrete = isinstance(task_spaces(s.task())[1], gym.spaces.Discrete)
+        discrete = s.task().discrete_actions
         if discrete and not getattr(cls, "supports_discrete", False):
             raise BenchError(
                 f"run {s.key}: agent {cls.name!r} has no discrete-action variant and task "

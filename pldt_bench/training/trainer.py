@@ -159,11 +159,7 @@ def preflight(
     cfg.check()
     card.config_for(task, overrides)  # unknown hyperparameters, wrong types, family
     cls = card.agent_class()
-    import gymnasium as gym
-
-    from pldt_bench.data.cache import task_spaces
-
-    discrete = isinstance(task_spaces(task)[1], gym.spaces.Discrete)
+    discrete = task.discrete_actions  # no environment made: seconds matter here
     if discrete and not getattr(cls, "supports_discrete", False):
         raise BenchError(
             f"agent {cls.name!r} has no discrete-action variant; task {task.id!r} has discrete "
