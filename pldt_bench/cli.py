@@ -24,6 +24,7 @@ _GROUPS = (
     "pldt_bench.zoo.cli",
     "pldt_bench.algos.cli",
     "pldt_bench.runner.cli",
+    "pldt_bench.bench",
 )
 
 

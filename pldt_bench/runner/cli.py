@@ -273,12 +273,33 @@ def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
             except BenchError:
                 parts.append(f"{ident} (unknown)")
         print("datasets: " + ", ".join(parts))
-    est = estimate_seconds(suite, todo)
+    # Per-agent costs: this machine's stored `pldt-bench bench` of this suite where there is
+    # one, else what the suite states (measured wherever its author measured them).
+    from dataclasses import replace
+
+    from pldt_bench.bench import suite_estimates
+
+    n_eval = todo[0].train.eval_episodes if todo else 10
+    measured, bench_source = suite_estimates(suite.name, n_eval)
+    agents = tuple(
+        replace(a, ms_per_step=measured[a.id][0], eval_s=measured[a.id][1])
+        if a.id in measured else a
+        for a in suite.agents
+    )  # fmt: skip
+    for a in agents:
+        where = bench_source if a.id in measured else f"stated in suite {suite.name}"
+        cost = "not stated" if a.ms_per_step is None else (
+            f"{a.ms_per_step:.1f} ms/step, {a.eval_s or 0.0:.1f} s/evaluation"
+        )  # fmt: skip
+        print(f"estimate for {a.id}: {cost} ({where})")
+    if not measured:
+        print("(`pldt-bench bench --suite SUITE --save` measures them on this machine)")
+    est = estimate_seconds(replace(suite, agents=agents), todo)
     if est is None:
         print("cost: not stated for every agent (ms_per_step / eval_s in the suite)")
     else:
-        print(f"estimated cost: {est / 3600:.1f} CPU-hours (the suite's measured ms_per_step and "
-              f"eval_s); with --workers {workers}: about {fmt_seconds(est / max(workers, 1))} wall time")  # fmt: skip
+        print(f"estimated cost: {est / 3600:.1f} CPU-hours (from the per-agent estimates above); "
+              f"with --workers {workers}: about {fmt_seconds(est / max(workers, 1))} wall time")  # fmt: skip
     return 0
 
 

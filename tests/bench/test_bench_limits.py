@@ -1,0 +1,77 @@
+"""`pldt-bench bench` (issue 17 §1, §4): the figures it reports are consistent with each other
+(ratios, never timed assertions), its FLOP count sees every GEMM, and `run --dry-run` takes its
+estimates from a stored bench of this machine, saying so."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from pldt_bench import bench
+from pldt_bench.cli import main
+
+
+@pytest.fixture(scope="module")
+def quick() -> dict:
+    return bench.run_bench(
+        "hopper-medium", ["cpu-leaderboard"], cards=False, agents=["bc", "dt", "pldt", "cql"],
+        quick=True,
+    )  # fmt: skip
+
+
+def test_quick_bench_reports_every_agent_with_consistent_figures(quick: dict) -> None:
+    rows = {r["agent"]: r for r in quick["rows"]}
+    assert set(rows) == {"bc", "dt", "pldt", "cql"}
+    assert quick["peak_gflops"]["fp32"] > 0
+    for r in rows.values():
+        assert r["settings"] == "cpu-leaderboard"
+        assert r["gflop_per_update"] > 0 and r["ms_per_update"] > 0
+        # the derived columns follow from the measured ones
+        assert r["gflops"] == pytest.approx(r["gflop_per_update"] / r["ms_per_update"] * 1000)
+        assert r["fraction_of_peak"] == pytest.approx(r["gflops"] / quick["peak_gflops"]["fp32"])
+        assert 0 < r["sample_fraction"] < 1
+        assert r["eval"]["10"]["gflop_per_step"] > 0
+    # PLDT computes DT's transformer plus a prompt and the InnerLSTM at the same settings
+    assert rows["pldt"]["config"]["n_layer"] == rows["dt"]["config"]["n_layer"]
+    assert rows["pldt"]["gflop_per_update"] > 1.2 * rows["dt"]["gflop_per_update"]
+    text = bench.render(quick)
+    assert "GEMM peak: fp32" in text and quick["cpu"] in text
+    json.dumps(quick)  # JSON-able as it is
+
+
+def test_flop_count_includes_in_place_addmm() -> None:
+    a, b, c = torch.ones(4, 5), torch.ones(5, 6), torch.zeros(4, 6)
+    assert bench.count_flops(lambda: c.addmm_(a, b)) == 2 * 4 * 5 * 6
+    assert bench.count_flops(lambda: torch.mm(a, b, out=c)) == 2 * 4 * 5 * 6
+
+
+def test_dry_run_uses_this_machines_stored_bench(
+    quick: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["run", "cpu-leaderboard", "--dry-run", "--results", str(tmp_path)]
+    assert main(args) == 0
+    before = capsys.readouterr().out
+    assert "estimate for dt: 60.0 ms/step" in before and "stated in suite" in before
+    stored = dict(quick, quick=False)  # quick figures are never stored by the CLI
+    for r in stored["rows"]:
+        r["ms_per_update"], r["sample_ms"] = 1000.0, 0.0  # make the estimate easy to predict
+    bench.save(stored)
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "estimate for dt: 1000.0 ms/step" in out and "`pldt-bench bench` on this machine" in out
+    assert "estimate for gdt: 86.0 ms/step" in out  # not benched: the suite's figure stays
+    assert "estimated cost:" in out and out != before
+
+
+def test_bench_cli_refuses_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--quick", "--save"]) == 2
+    assert main(["bench", "--task", "hoper-medium", "--quick"]) == 2
+    assert main(["bench", "--suite", "no-such-suite", "--quick"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("pldt-bench: error:") for line in err)
+    with pytest.raises(SystemExit) as exit_:
+        main(["bench", "--help"])
+    assert exit_.value.code == 0
