@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pldt_bench.errors import BenchError
+from pldt_bench.io import read_json_object
 
 # Kept here, not in train.py, so that building the CLI does not import torch and SB3.
 ALGORITHMS = ("SAC", "TD3", "DQN")
@@ -195,7 +196,7 @@ def _list(args: argparse.Namespace) -> int:
         parked = [p for p in sorted(parked_dir("x").parent.glob("*/state.json"))
                   if p.parent.name not in local_names]  # fmt: skip
         for state_path in local + parked:
-            s = json.loads(state_path.read_text())
+            s = read_json_object(state_path, fix="delete or restore that run's state.json")
             best = s.get("best") or {}
             status = "parked" if state_path in parked else s.get("status", "?")
             print(
@@ -290,7 +291,7 @@ def _park(args: argparse.Namespace) -> int:
 
     out = park_run(args.run, args.out)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
-    state = json.loads((out / "state.json").read_text())
+    state = read_json_object(out / "state.json")
     print(f"parked {args.run} at step {state['parked']['steps']} in {out} ({size / 2**20:.1f} MiB)")
     return 0
 

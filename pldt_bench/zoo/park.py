@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from pldt_bench.errors import DataError
-from pldt_bench.io import jsonable, sha256_file
+from pldt_bench.io import jsonable, read_json_object, sha256_file
 from pldt_bench.paths import catalog_dir
 
 FORMAT = "pldt-bench-parked-run"
@@ -124,7 +124,7 @@ def restore_model(model: Any, directory: Path) -> dict[str, Any]:
     import torch
     from safetensors.torch import load_file
 
-    info = json.loads((directory / "checkpoint.json").read_text())
+    info = read_json_object(directory / "checkpoint.json", fix="park the run again")
     weights = directory / "checkpoint.safetensors"
     if info.get("format") != FORMAT:
         raise DataError(f"{directory}/checkpoint.json is not a parked zoo run; park it again")
@@ -213,7 +213,7 @@ def copy_parked(parked: Path, run: Path) -> dict[str, Any]:
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(parked, tmp)
     os.replace(tmp, run)
-    return json.loads((run / "state.json").read_text())
+    return read_json_object(run / "state.json", fix="park the run again")
 
 
 def refill(model: Any, steps: int, on_step: Any = None) -> None:

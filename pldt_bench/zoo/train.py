@@ -393,7 +393,7 @@ def _read_json(path: Path) -> Any:
         return json.loads(path.read_text())
     except FileNotFoundError:
         raise DataError(f"{path} is missing; start the run without --resume") from None
-    except json.JSONDecodeError as exc:
+    except ValueError as exc:  # bad JSON, or bytes that are not UTF-8
         raise DataError(f"{path} is corrupt ({exc}); delete the run folder to restart") from None
 
 
