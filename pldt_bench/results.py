@@ -16,8 +16,11 @@ appending, then flushed and fsynced before the run goes on, so a killed run lose
 evaluation it was doing. A kill in the middle of a write leaves a torn last line: readers skip
 it, and the next writer cuts it off before appending. The same (run, step) is never written
 twice (a resumed run re-does the evaluations after its last checkpoint; the store keeps the
-first copy, which is identical: training and evaluation are seeded). One process writes a run
-file at a time (the runner hands each run to one worker).
+first copy, which is identical: training and evaluation are seeded). A second line for a stored
+(run, step) with *different* results is an error naming both lines; a malformed line is
+reported with file and line and skipped, and only files at a run's place are read (a stray copy
+is reported, never counted). One process writes a run file at a time (the runner hands each run
+to one worker and locks its run dir).
 """
 
 from __future__ import annotations
