@@ -322,3 +322,44 @@ def test_data_table_says_when_a_behaviour_policy_has_no_score(monkeypatch) -> No
                         lambda name: unscored.get(str(name)) or real(name))  # fmt: skip
     got = leaderboard._behaviour(dataset_registry(), "hopper-medium-expert-v0")
     assert got == ["hopper-medium (no measured score)", "hopper-expert (no measured score)"]
+
+
+def test_learning_curves_axis_follows_the_budgets(tmp_path: Path, monkeypatch) -> None:
+    """Budgets within 2x share the update-step axis (budget-study: 10k and 20k updates);
+    further apart, x is the fraction of each agent's budget and the legend gives the budget;
+    an agent with nothing stored is named under the figure; eight agents all get an entry."""
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+    from pldt_bench.report.plots import learning_curves
+
+    labels: list[str] = []
+    legends: list[list[str]] = []
+    notes: list[str] = []
+    monkeypatch.setattr(Axes, "set_xlabel", lambda self, text, **kw: labels.append(text))
+    original_legend, original_text = Figure.legend, Figure.text
+    monkeypatch.setattr(Figure, "legend", lambda self, h, lab, **kw: (legends.append(list(lab)), original_legend(self, h, lab, **kw))[1])  # fmt: skip
+    monkeypatch.setattr(Figure, "text", lambda self, x, y, s, **kw: (notes.append(s), original_text(self, x, y, s, **kw))[1])  # fmt: skip
+    agents = [f"a{i}" for i in range(8)]
+    body = "".join(f'\n[[agent]]\nid = "{a}"\ncard = "bc"\n' for a in agents)
+    for name, long_steps, want in (("near", 200, "update step"),
+                                   ("far", 500, "fraction of the agent's update budget")):  # fmt: skip
+        path = tmp_path / f"{name}.toml"
+        path.write_text(f'name = "{name}"\ntasks = ["hopper-medium"]\nseeds = [0, 1]\n'
+                        f"[budget]\nsteps = 100\neval_every = 50\n{body}")  # fmt: skip
+        st = ResultsStore(tmp_path / name)
+        for spec in expand(load_suite(path)):
+            if spec.agent_id == "a7":
+                continue  # nothing stored: named in the note
+            steps = long_steps if spec.agent_id == "a0" else 100
+            _write(
+                st, spec.suite, spec.key, spec.config_hash, spec.task_id, steps, 10.0 + spec.seed
+            )
+        labels.clear()
+        assert learning_curves(collect(load_suite(path), st), tmp_path / f"{name}.png") is not None
+        assert labels == [want]
+    assert legends[0] == agents[:7]
+    assert legends[1][0] == "a0 (500 updates)" and legends[1][1] == "a1 (100 updates)"
+    assert [n for n in notes if n.startswith("no stored")] == [
+        "no stored evaluation, not drawn: a7"
+    ] * 2

@@ -62,16 +62,19 @@ def _budgets(res: SuiteResults) -> dict[str, int]:
 
 
 def _k(n: int) -> str:
+    """2500 → '2.5k', 20000 → '20k', 300 → '300'."""
     return f"{n / 1000:g}k" if n >= 1000 and n % 100 == 0 else str(n)
 
 
 def learning_curves(res: SuiteResults, path: Path) -> Path | None:
-    """One panel per task: every agent's mean score over seeds (line) and its spread (band:
-    ±1 std over seeds; min-max with 2 seeds). When the agents' update budgets differ by more
+    """One panel per task: every agent's mean score over the seeds evaluated at each step (line)
+    and its spread (band: ±1 std over seeds; min-max with 2 seeds). When the agents' update budgets differ by more
     than 2x, x is the fraction of each agent's own budget (so a 10k-update agent does not
     squeeze 2.5k-update agents into a quarter of the axis); otherwise x is the update step.
     An agent with no curve on any task is named in a note under the figure."""
     plt = _plt()
+    from matplotlib.ticker import FuncFormatter
+
     tasks = [t for t in res.tasks if any(c.curves for (a, tt), c in res.cells.items() if tt == t)]
     if not tasks:
         return None
@@ -80,7 +83,7 @@ def learning_curves(res: SuiteResults, path: Path) -> Path | None:
     ncols = min(3, len(tasks))
     nrows = -(-len(tasks) // ncols)
     many = len(res.agents) > 5
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, (3.6 if many else 3.2) * nrows),
+    fig, axes = plt.subplots(nrows, ncols, figsize=((6.0 if many else 4.6) * ncols, (4.4 if many else 3.2) * nrows),
                              squeeze=False)  # fmt: skip
     colors = _colors(res.agents)
     styles = {a: _STYLES[(i // 10 + i) % len(_STYLES)] if many else "-"
@@ -91,27 +94,31 @@ def learning_curves(res: SuiteResults, path: Path) -> Path | None:
             c = res.cell(a, t)
             if c is None or not c.curves:
                 continue
-            steps = sorted(set.intersection(*(set(s for s, _ in cur) for cur in c.curves.values())))
+            # Every evaluated step, over the seeds evaluated there (a seed still running
+            # shortens no other seed's curve).
+            steps = sorted(set().union(*(set(s for s, _ in cur) for cur in c.curves.values())))
             if not steps:
                 continue
-            vals = np.array(
-                [[dict(cur)[s] for s in steps] for cur in c.curves.values()]
-            )  # (seeds, steps)
-            m = vals.mean(0)
-            lo, hi = (
-                (vals.min(0), vals.max(0)) if len(vals) == 2 else (m - vals.std(0), m + vals.std(0))
-            )
+            per = [[dict(cur)[s] for cur in c.curves.values() if s in dict(cur)] for s in steps]
+            m = np.array([np.mean(v) for v in per])
+            if len(c.curves) == 2:
+                lo, hi = np.array([min(v) for v in per]), np.array([max(v) for v in per])
+            else:
+                sd = np.array([np.std(v) for v in per])
+                lo, hi = m - sd, m + sd
             x = np.array(steps, dtype=float) / (budgets[a] if relative else 1)
             ax.plot(
                 x, m, label=a, color=colors[a], ls=styles[a], marker="o", markersize=2.5, lw=1.4
             )
-            ax.fill_between(x, lo, hi, color=colors[a], alpha=0.15, lw=0)
+            ax.fill_between(x, lo, hi, color=colors[a], alpha=0.1 if many else 0.15, lw=0)
             drawn.add(a)
         raw = any(c.raw for (a, tt), c in res.cells.items() if tt == t)
         ax.set_title(t, fontsize=10)
         ax.set_xlabel("fraction of the agent's update budget" if relative else "update step")
         ax.set_ylabel("return" if raw else "normalised score")
         ax.grid(alpha=0.3)
+        if not relative:  # 10000 12500 15000 run into each other; 10k 12.5k 15k do not
+            ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: _k(int(v)) if v else "0"))
     for ax in list(axes.flat)[len(tasks) :]:
         ax.axis("off")
     seen: dict[str, object] = {}  # every agent drawn anywhere, not only in the first panel
