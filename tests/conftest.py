@@ -38,7 +38,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption(
         "--fuzz-long",
         action="store_true",
-        help="run the long fuzz profile (1,000 mutated inputs per parser/loader, >= 10,000 in "
+        help="run the long fuzz profile (1,000 mutated inputs per parser/loader, 11,000 in "
         "all; minutes) instead of CI's bounded one",
     )
 

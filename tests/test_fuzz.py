@@ -8,7 +8,7 @@ passes validation; never another exception (a traceback at the CLI), never a han
 has a 20 s alarm), never a partial file left behind (no ``.tmp`` file in the case's folder).
 
 CI runs the bounded profile (40 cases per kind); ``pytest tests/test_fuzz.py --fuzz-long`` runs
-1,000 per kind (12,000 in all). A failure prints the kind, seed and exception to reproduce it:
+1,000 per kind (11 kinds: 11,000 in all). A failure prints the kind, seed and exception to reproduce it:
 ``PLDT_FUZZ_CASES=<seed+1> pytest tests/test_fuzz.py -k <kind>``.
 """
 
