@@ -328,6 +328,17 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _results_label(results: Path) -> str:
+    """How a board names its results root: ``results/`` for the checkout's committed store
+    (the committed boards' wording), the full path otherwise."""
+    from pldt_bench.runner.driver import repo_root
+
+    repo = repo_root()
+    if repo is not None and results.resolve() == (repo / "results").resolve():
+        return "results/"
+    return f"{results.resolve()}/"
+
+
 def _leaderboard(args: argparse.Namespace) -> int:
     from pldt_bench.report.leaderboard import write_leaderboard, write_suite_leaderboard
     from pldt_bench.results import ResultsStore
@@ -337,7 +348,9 @@ def _leaderboard(args: argparse.Namespace) -> int:
     suite = _suite(args) if args.suite else None
     results = read_root(suite.name if suite else None, args.results)
     store = ResultsStore(results)
-    label = f"{results.name}/"
+    # The whole board keeps naming its root by folder name (`results/`, also for a copy of the
+    # committed store); a suite's board names where its results really are.
+    label = f"{results.name}/" if suite is None else _results_label(results)
     if suite is not None and not store.runs(suite.name):
         raise BenchError(
             f"no results for suite {suite.name!r} under {results}; run `pldt-bench run "
@@ -357,8 +370,15 @@ def _leaderboard(args: argparse.Namespace) -> int:
         from pldt_bench.paths import home
 
         folder = Path(args.out) if args.out else home() / "leaderboards" / suite.name
-        path = write_suite_leaderboard(suite, store, folder, reps=args.reps,
-                                       results_label=label, plots=not args.no_plots)  # fmt: skip
+        path = write_suite_leaderboard(
+            suite,
+            store,
+            folder,
+            reps=args.reps,
+            results_label=label,
+            plots=not args.no_plots,
+            command=f"pldt-bench leaderboard {args.suite}",
+        )
     print(f"wrote {path}")
     if args.html:
         from pldt_bench.report.site import write_site
