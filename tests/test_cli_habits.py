@@ -1,0 +1,53 @@
+"""CLI habits (issue 16 §6): a bad argument type is one line, not a usage dump; every command
+accepts --no-progress; train and evaluate share --eval-max-steps; a dataset build under
+--no-progress still says that it runs."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from pldt_bench.cli import build_parser, main
+
+
+def test_bad_argument_type_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["train", "--agent", "bc", "--task", "hopper-medium", "--seed", "abc"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["pldt-bench train: error: argument --seed: invalid int value: 'abc'; "
+                   "`pldt-bench train --help` lists the options"]  # fmt: skip
+
+
+def _leaves(parser: argparse.ArgumentParser):  # type: ignore[no-untyped-def]
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    yield parser
+    for action in subs:
+        for child in action.choices.values():
+            yield from _leaves(child)
+
+
+def test_every_command_takes_no_progress_and_the_same_eval_cap() -> None:
+    parsers = list(_leaves(build_parser()))[1:]
+    assert len(parsers) > 15
+    assert all("--no-progress" in p._option_string_actions for p in parsers)
+    for verb in ("train", "evaluate"):
+        p = next(x for x in parsers if x.prog == f"pldt-bench {verb}")
+        assert {"--eval-max-steps", "--max-episode-steps"} <= set(p._option_string_actions)
+
+
+def test_dataset_build_is_announced_under_no_progress(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from pldt_bench.algos import cli as algos_cli
+    from pldt_bench.catalog import get_task
+    from pldt_bench.data import cache
+
+    seen: list[bool] = []
+    monkeypatch.setattr(cache, "is_built", lambda dataset_id: False)
+    monkeypatch.setattr(cache, "load_dataset", lambda task_id, progress=True: seen.append(progress))
+    algos_cli._load_episodes(get_task("hopper-medium"), None, progress=False)
+    err = capsys.readouterr().err
+    assert seen == [False]
+    assert "building dataset hopper-medium-v0 for hopper-medium" in err and "built " in err
