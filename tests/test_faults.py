@@ -548,13 +548,24 @@ def test_read_only_file_system_is_one_line(
     monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
+    """Traceback before: a read-only home or results folder in build (after the whole
+    generation), train, report and leaderboard."""
     mnt = tmp_path / "ro"
-    if not _mount_tmpfs(mnt, "1m", ro=True):
-        pytest.skip("cannot mount a read-only tmpfs here (needs root and CAP_SYS_ADMIN)")
+    if not _mount_tmpfs(mnt, "8m"):
+        pytest.skip("cannot mount a tmpfs here (needs root and CAP_SYS_ADMIN)")
     try:
-        monkeypatch.setenv("PLDT_BENCH_HOME", str(mnt))
-        rc, err = cli("datasets", "build", "hopper-medium-v0", "--quiet", capsys=capsys)
-        assert rc == 2 and err.count("\n") == 1 and "read-only" in err and str(mnt) in err
+        shutil.copytree(ROOT / "results" / "quick", mnt / "results" / "quick")
+        if subprocess.run(["mount", "-o", "remount,ro", str(mnt)]).returncode != 0:
+            pytest.skip("cannot remount the tmpfs read-only")
+        monkeypatch.setenv("PLDT_BENCH_HOME", str(mnt / "home"))
+        results = str(mnt / "results")
+        for argv in (["datasets", "build", "hopper-medium-v0", "--quiet"],
+                     ["train", "--agent", "bc", "--task", "hopper-medium", "--steps", "5"],
+                     ["report", "quick", "--results", results],
+                     ["leaderboard", "quick", "--results", results]):  # fmt: skip
+            rc, err = cli(*argv, capsys=capsys)
+            assert rc == 2 and err.count("\n") == 1 and "read-only" in err, (argv, err)
+            assert str(mnt) in err
     finally:
         subprocess.run(["umount", "-l", str(mnt)], check=False)
 
