@@ -84,16 +84,23 @@ class SelfAttention(nn.Module):
         is then (B, 1, T, P + T)."""
         B, T, C = x.shape
         H, D = self.n_head, C // self.n_head
-        q, k, v = self.qkv(x).split(C, dim=2)
-        q, k, v = (t.view(B, T, H, D).transpose(1, 2) for t in (q, k, v))
+        relational = self.relation is not None and relations is not None
+        if rows is None or relational:  # (the relation bias needs every token's query)
+            q, k, v = self.qkv(x).split(C, dim=2)
+        else:  # queries only at the rows asked for; keys and values at every token
+            w, b = self.qkv.weight, self.qkv.bias
+            q = F.linear(x[:, rows], w[:C], b[:C])  # (B, Tq, C)
+            k, v = F.linear(x, w[C:], b[C:]).split(C, dim=2)
+        q = q.view(B, q.shape[1], H, D).transpose(1, 2)
+        k, v = (t.view(B, T, H, D).transpose(1, 2) for t in (k, v))
         if prefix_kv is not None:
             k, v = torch.cat([prefix_kv[0], k], dim=2), torch.cat([prefix_kv[1], v], dim=2)
             T = k.shape[2]
-        relational = self.relation is not None and relations is not None
+        rows_q = rows if relational else None  # the query rows still to select
         dropout = self.dropout if self.training else 0.0
         if dropout == 0.0 and not relational:  # evaluation: SDPA's fused CPU / GPU kernels
             if rows is not None:
-                q, allowed = q[:, :, rows], allowed[:, :, rows]
+                allowed = allowed[:, :, rows]
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)  # (B, H, Tq, D)
         else:
             # The math SDPA runs here on a CPU (attention dropout; a float bias), written out:
@@ -104,7 +111,9 @@ class SelfAttention(nn.Module):
             if relational:
                 bias = bias + self._relation_bias(q, k, relations)  # type: ignore[arg-type]
             if rows is not None:
-                q, bias = q[:, :, rows], bias[:, :, rows]
+                bias = bias[:, :, rows]
+            if rows_q is not None:
+                q = q[:, :, rows_q]
             Tq = q.shape[2]
             att = torch.baddbmm(
                 bias.expand(B, H, Tq, T).reshape(B * H, Tq, T),
