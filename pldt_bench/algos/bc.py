@@ -123,6 +123,15 @@ class FeedForwardPolicy:
 
 
 # ---------------------------------------------------------------------------- agent
+def adam(params: Any, lr: float) -> torch.optim.Adam:
+    """Adam with torch's fused kernel on CPU / CUDA: the same update up to float rounding, one
+    pass over all parameters instead of a loop of small ops per tensor (BC's step is small
+    enough for that loop to show: issue 17)."""
+    params = list(params)
+    fused = all(p.device.type in ("cpu", "cuda") for p in params)
+    return torch.optim.Adam(params, lr=lr, fused=fused or None)
+
+
 class BC(Agent):
     """Behaviour cloning (MSE for continuous actions, cross-entropy for discrete)."""
 
@@ -135,7 +144,7 @@ class BC(Agent):
         super().__init__(task, config, seed, device)
         with seeded(seed):  # module init draws from torch's default generator
             self.net = BCNet(task, config).to(self.device)
-        self.opt = torch.optim.Adam(self.net.parameters(), lr=config.lr)
+        self.opt = adam(self.net.parameters(), config.lr)
 
     def modules(self) -> dict[str, nn.Module]:
         return {"net": self.net}

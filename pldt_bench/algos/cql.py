@@ -42,7 +42,7 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from pldt_bench.algos.base import Agent, Policy, Sampler, TaskInfo, seeded
-from pldt_bench.algos.bc import FeedForwardPolicy, mlp, state_features
+from pldt_bench.algos.bc import FeedForwardPolicy, adam, mlp, state_features
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError
 
@@ -306,14 +306,6 @@ class DiscreteQ(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.head(self.features(obs))  # (B, n_actions)
-
-
-def adam(params: Any, lr: float) -> torch.optim.Adam:
-    """Adam with torch's fused kernel on CPU / CUDA (the same update up to float rounding, one
-    pass over all parameters instead of a loop of small ops per tensor)."""
-    params = list(params)
-    fused = all(p.device.type in ("cpu", "cuda") for p in params)
-    return torch.optim.Adam(params, lr=lr, fused=fused or None)
 
 
 @torch.no_grad()
