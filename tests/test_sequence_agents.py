@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +16,7 @@ from pldt_bench.algos.gdt import EDGES, GDT, GDTConfig, graph_relations
 from pldt_bench.algos.pldt import PLDT, InnerLSTM, PLDTConfig
 from pldt_bench.algos.transformer import SelfAttention, StepEmbedder, attention_mask, interleave
 from pldt_bench.data.episodes import EpisodeSet
-from pldt_bench.data.samplers import SegmentSampler
+from pldt_bench.data.samplers import PromptBatch, SegmentSampler
 
 torch.set_num_threads(1)
 TASK = TaskInfo("toy", (5,), 2, False, 50, 10.0, (20.0,))
@@ -490,3 +490,45 @@ def test_fused_adamw_gives_the_same_weights_as_the_per_parameter_loop() -> None:
         assert torch.allclose(p, pb[name], rtol=0, atol=1e-6), name
         moved += int(not torch.equal(p, make(DT, DTConfig).net.state_dict()[name]))
     assert moved > 10
+
+
+@pytest.mark.parametrize("trim", [True, False])
+def test_pldt_policy_reuses_window_features_with_the_same_actions(trim: bool) -> None:
+    # Evaluation extracts only the newest state of each sliding window (pldt._WindowFeatures);
+    # every action must equal the network's on the whole window, extracted afresh.
+    model = make(PLDT, PLDTConfig, n_layer=2)
+    model.make_sampler(toy_episodes(), np.random.default_rng(0))
+    policy = model.policy()
+    policy.trim_padding = trim
+    net, calls, extracted = model.net, [], []
+    seen_extract = net.extractor.forward
+
+    def count(states):  # type: ignore[no-untyped-def]
+        extracted.append(states.shape[1])
+        return seen_extract(states)
+
+    net.extractor.forward = count  # type: ignore[method-assign]
+    inner = policy.forward
+
+    def record(states, actions, rtg, timesteps, mask, last_only=False):  # type: ignore[no-untyped-def]
+        out = inner(states, actions, rtg, timesteps, mask, last_only=last_only)
+        calls.append((states.clone(), actions.clone(), rtg.clone(), timesteps.clone(),
+                      mask.clone(), out))  # fmt: skip
+        return out
+
+    policy.forward = record
+    policy.reset(3, 20.0)
+    rng = np.random.default_rng(1)
+    K = SMALL["context"]
+    for step in range(K + 4):
+        obs = rng.normal(size=(3, 5)).astype(np.float32)
+        policy.act(obs, None if step == 0 else rng.normal(size=3).astype(np.float32))
+    assert extracted[0] >= 1 and extracted[1:] == [1] * (K + 3)  # one new column per step
+    prompt = model.eval_prompts["default"].to_torch()
+    with torch.no_grad():
+        for states, actions, rtg, timesteps, mask, out in calls:
+            n = states.shape[0]
+            p = PromptBatch(**{f.name: getattr(prompt, f.name).expand(n, *getattr(prompt, f.name).shape[1:])
+                               for f in fields(PromptBatch)})  # fmt: skip
+            ref = net(states, actions, rtg, timesteps, mask, p, last_only=True)
+            torch.testing.assert_close(out, ref, rtol=0, atol=1e-6)

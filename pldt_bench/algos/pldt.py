@@ -306,10 +306,10 @@ class PLDTNet(nn.Module):
         self.head = action_head(cfg.n_embd, task.action_dim, task.discrete)
 
     def _extract(
-        self, states: torch.Tensor, prompt: PromptBatch[torch.Tensor] | None
+        self, states: torch.Tensor | None, prompt: PromptBatch[torch.Tensor] | None
     ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """InnerLSTM features of the main states (global scope) and of the prompt states, or
-        None where the linear embedding is used instead.
+        """InnerLSTM features of the main states (global scope; ``states`` None: not wanted)
+        and of the prompt states, or None where the linear embedding is used instead.
 
         One extractor call for both: identical prompt rows (training draws prompts from a few
         trajectories — top_return: 5 — and evaluation expands one prompt to every environment)
@@ -319,7 +319,7 @@ class PLDTNet(nn.Module):
         if self.extractor is None:
             return None, None
         parts, n_main = [], 0
-        if self.cfg.extractor_scope == "global":
+        if self.cfg.extractor_scope == "global" and states is not None:
             parts.append(states.reshape(-1, *states.shape[2:]))
             n_main = parts[0].shape[0]
         inverse = None
@@ -331,7 +331,7 @@ class PLDTNet(nn.Module):
         if not parts:
             return None, None
         feats = self.extractor.features(parts[0] if len(parts) == 1 else torch.cat(parts))
-        main_feat = feats[:n_main].view(*states.shape[:2], -1) if n_main else None
+        main_feat = feats[:n_main].view(*states.shape[:2], -1) if n_main else None  # type: ignore[union-attr]
         p_feat = None
         if inverse is not None:
             p_feat = feats[n_main:].view(-1, Kp, feats.shape[-1])[inverse]  # (B, K′, C)
@@ -347,6 +347,7 @@ class PLDTNet(nn.Module):
         prompt: PromptBatch[torch.Tensor] | None = None,  # K′ steps; required when use_prompt
         last_only: bool = False,  # evaluation: only the newest step's action is needed
         share_prompt: bool | None = None,  # None: in evaluation, or with cfg.share_prompt_prefix
+        state_features: torch.Tensor | None = None,  # (B, K, C) the InnerLSTM's, if computed
     ) -> torch.Tensor:
         cfg = self.cfg
         use_prompt = self.prompt_embed is not None
@@ -360,7 +361,11 @@ class PLDTNet(nn.Module):
             assert prompt is not None
             first, index = _distinct_rows(prompt)
             prompt = PromptBatch(**{f.name: getattr(prompt, f.name)[first] for f in fields(prompt)})
-        main_feat, p_feat = self._extract(states, prompt if use_prompt else None)
+        main_feat, p_feat = self._extract(
+            states if state_features is None else None, prompt if use_prompt else None
+        )
+        if state_features is not None:
+            main_feat = state_features
         r, s, a = self.embed(returns_to_go, None if main_feat is not None else states, actions,
                              timesteps, state_emb=main_feat)  # fmt: skip
         tokens = interleave(r, s, a)
@@ -388,6 +393,35 @@ class PLDTNet(nn.Module):
             prefix = (self.embed_ln(p_tokens), attention_mask(prompt.mask, 3), index)
             h = self.transformer(self.embed_ln(tokens), allowed, out_rows=rows, prefix=prefix)
         return self.head(h)  # outputs at the main s_t tokens → (B, K, act)
+
+
+class _WindowFeatures:
+    """Evaluation: the InnerLSTM features of the previous window, so that each step extracts
+    only the state it has not seen. A state's feature depends on that state alone, and the
+    window slides by one step (or grows by one while episodes are younger than K), so when
+    the new window's first columns equal the old one's last — compared, never assumed — their
+    features are the old ones: the same actions for ~1/K of the extraction work."""
+
+    def __init__(self, extractor: InnerLSTM) -> None:
+        self.extractor = extractor
+        self.states: torch.Tensor | None = None  # (n, w, *obs) the previous window
+        self.feats: torch.Tensor | None = None  # (n, w, C) its features
+
+    def __call__(self, states: torch.Tensor) -> torch.Tensor:
+        """(n, w, *obs) → (n, w, C)."""
+        w, old = states.shape[1], self.states
+        keep = w - 1  # columns the previous window may already hold
+        if (
+            old is not None and self.feats is not None and keep >= 1
+            and old.shape[0] == states.shape[0] and old.shape[1] >= keep
+            and torch.equal(states[:, :keep], old[:, old.shape[1] - keep :])
+        ):  # fmt: skip
+            new = self.extractor(states[:, keep:])  # (n, 1, C)
+            feats = torch.cat([self.feats[:, self.feats.shape[1] - keep :], new], dim=1)
+        else:
+            feats = self.extractor(states)
+        self.states, self.feats = states.clone(), feats
+        return feats
 
 
 def _distinct_rows(prompt: PromptBatch[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -540,6 +574,8 @@ class PLDT(Agent):
                 )
             prompt = self.eval_prompts[key].to_torch(self.device)
         net = self.net
+        global_lstm = net.extractor is not None and self.config.extractor_scope == "global"
+        cache = _WindowFeatures(net.extractor) if global_lstm else None  # type: ignore[arg-type]
 
         def forward(states, actions, rtg, timesteps, mask, last_only=False):  # type: ignore[no-untyped-def]
             n = states.shape[0]
@@ -547,7 +583,9 @@ class PLDT(Agent):
                 **{f.name: getattr(prompt, f.name).expand(n, *getattr(prompt, f.name).shape[1:])
                    for f in fields(PromptBatch)}
             )  # fmt: skip
-            return net(states, actions, rtg, timesteps, mask, p, last_only=last_only)
+            feats = None if cache is None else cache(states)
+            return net(states, actions, rtg, timesteps, mask, p, last_only=last_only,
+                       state_features=feats)  # fmt: skip
 
         return SequencePolicy(forward, self.task, self.config.context, self.device)
 
