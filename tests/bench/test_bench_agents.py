@@ -1,15 +1,16 @@
 """Update-step speed of the sequence agents at the issue's configuration: K = 20, 128-d,
 batch 64, 1 head, one torch thread, HalfCheetah-sized data (obs 17, act 6).
 
-Targets (issue 5, "Speed"), recorded in ``benchmark.extra_info``, never asserted (timings on a
-shared machine are not pass/fail material):
+Targets (issue 17, replacing issue 5's), recorded in ``benchmark.extra_info``, never asserted
+(timings on a shared machine are not pass/fail material):
 
-- PLDT update step <= 1.3x DT's (3 layers). PLDT's matmul work alone is 1.33x DT's (16.2 vs
-  12.2 GFLOP per step, torch's FlopCounterMode: 15 prompt tokens on 60, and the InnerLSTM over
-  4 sub-blocks of every state), so the default, row-by-row training stays above the target;
-  ``share_prompt_prefix = true`` (each distinct prompt through the transformer once; rows that
-  share a prompt share its dropout masks) comes to about 1.3x.
-- DT vs d3rlpy 2.8.1: ``benchmarks/compare_dt_speed.py`` (d3rlpy needs its own venv).
+- PLDT's extra time over DT no larger than its extra FLOPs: the PLDT/DT time ratio within 10 %
+  of the FLOP ratio (matmul FLOPs, ``pldt_bench.bench.count_flops``), by default and exactly.
+  ``time/flop`` in extra_info is that quotient (target <= 1.1). ``share_prompt_prefix = true``
+  computes fewer FLOPs (each distinct prompt through the transformer once; rows that share a
+  prompt share its dropout masks, so it is not exact under dropout and stays off by default).
+- DT vs d3rlpy 2.8.1: ``benchmarks/compare_dt_speed.py``; CQL: ``benchmarks/compare_cql_speed.py``.
+- Every agent against this machine's GEMM peak: ``pldt-bench bench``.
 
 Run with ``python -m pytest tests/bench/test_bench_agents.py --benchmark-enable -s``; with
 benchmarks disabled (the default addopts) each test runs once as a smoke test.
@@ -26,6 +27,7 @@ import pytest
 from pldt_bench.algos.base import TaskInfo
 from pldt_bench.algos.dt import DT, DTConfig
 from pldt_bench.algos.pldt import PLDT, PLDTConfig
+from pldt_bench.bench import count_flops
 from pldt_bench.data.episodes import EpisodeSet
 
 TASK = TaskInfo("bench", (17,), 6, False, 1000, 1000.0, (12000.0,))
@@ -90,10 +92,14 @@ def test_pldt_over_dt_ratio(benchmark, data: EpisodeSet) -> None:  # type: ignor
                 cpu[k].append(c)
 
     benchmark.pedantic(alternate, rounds=1, iterations=1)
+    batches = {k: samplers[k].sample(64) for k in names}
+    flops = {k: count_flops(lambda k=k: agents[k].update(batches[k], 0)) for k in names}
     info = {}
     for k in names[1:]:
         info[f"{k}/dt-3 wall"] = float(np.median(np.array(wall[k]) / np.array(wall["dt-3"])))
         info[f"{k}/dt-3 cpu"] = float(np.median(np.array(cpu[k]) / np.array(cpu["dt-3"])))
+        info[f"{k}/dt-3 flops"] = flops[k] / flops["dt-3"]
+        info[f"{k} time/flop"] = info[f"{k}/dt-3 cpu"] / info[f"{k}/dt-3 flops"]
     info.update({f"{k} ms cpu": float(np.median(v)) for k, v in cpu.items()})
     benchmark.extra_info.update(info)
     print("\n" + ", ".join(f"{k} {v:.2f}" for k, v in info.items()))
