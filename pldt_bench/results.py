@@ -269,7 +269,9 @@ class ResultsStore:
         if not self.root.is_dir():
             return []
         return sorted(
-            p.name for p in self.root.iterdir() if p.is_dir() and any(p.rglob(f"*{SUFFIX}"))
+            p.name
+            for p in self.root.iterdir()
+            if p.is_dir() and not p.name.startswith(".") and any(p.rglob(f"*{SUFFIX}"))
         )
 
     def runs(self, suite: str, *, report: bool = True) -> dict[str, RunRecords]:

@@ -231,6 +231,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"  failed {key}: {err}")
     for note in out.busy.values():  # another process holds these runs: one writer per run
         print(f"  {note}")
+    for note in out.superseded:  # trained on data the cards no longer pin: redone
+        print(f"  stale, redone: {note}")
     if not out.failed:
         where = f" --results {args.results}" if args.results else ""
         print(f"next: pldt-bench report {args.suite}{where}; "
@@ -250,7 +252,11 @@ def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
     states = plan(runs, ResultsStore(results), runs_dir)
     rows = []
     for s in states:
-        if s.complete:
+        if s.stale:
+            state = (
+                f"stale: trained on {s.stale.split(':')[-1][:12]}, the card pins other data; reruns"
+            )
+        elif s.complete:
             state = "complete"
         elif s.evals_stored or s.checkpoint_step:
             state = f"partial: {s.evals_stored} evals, checkpoint at {s.checkpoint_step or 0}"

@@ -56,24 +56,75 @@ class RunState:
     """The final evaluation is stored."""
     checkpoint_step: int | None
     """Step of the run dir's last checkpoint (a crashed run resumes there), if any."""
+    stale: str = ""
+    """The dataset checksum the stored results were trained on, when the task's card now pins
+    another (the data was rebuilt): the run is redone (see :func:`supersede`). Empty: current."""
 
 
 def plan(runs: Sequence[RunSpec], store: ResultsStore, runs_root: str | Path) -> list[RunState]:
-    """The state of every run; a results file of another configuration is refused."""
+    """The state of every run; a results file of another configuration is refused. A run
+    whose stored results were trained on data other than what its card pins now is *stale*:
+    it counts as not done, whatever the store holds."""
     import json
 
     out = []
     for spec in runs:
         steps = check_store(store.run_file(spec.suite, spec.key), spec)
+        stale = stale_checksum(store, spec) if steps else ""
         pointer = run_dir(runs_root, spec) / "checkpoints" / "latest.json"
         ckpt = None
-        if pointer.exists():
+        if pointer.exists() and not stale:
             try:
                 ckpt = int(json.loads(pointer.read_text())["step"])
-            except (ValueError, KeyError, TypeError):
+            except (ValueError, KeyError, TypeError, OSError):
                 ckpt = None
-        out.append(RunState(spec, len(steps), spec.train.steps in steps, ckpt))
+        if stale:
+            out.append(RunState(spec, 0, False, None, stale))
+        else:
+            out.append(RunState(spec, len(steps), spec.train.steps in steps, ckpt))
     return out
+
+
+def stale_checksum(store: ResultsStore, spec: RunSpec) -> str:
+    """The dataset checksum a run's stored results record, if the task's dataset card now pins
+    another one; '' when they agree, when the card pins none, or for a suite's own data file."""
+    if spec.dataset_file is not None:
+        return ""
+    from pldt_bench.data.cache import resolve
+
+    try:
+        pinned = resolve(spec.task_id)[0].checksum
+    except BenchError:
+        return ""  # an unknown task is reported where the run needs its data
+    if not pinned:
+        return ""
+    records = store.read(spec.suite, spec.key)
+    stored = {str(e.get("dataset_checksum")) for e in records.evals if e.get("dataset_checksum")}
+    if records.header is not None and records.header.get("dataset_checksum"):
+        stored.add(str(records.header["dataset_checksum"]))
+    old = sorted(c for c in stored if c != pinned)
+    return old[0] if old else ""
+
+
+SUPERSEDED = ".superseded"
+"""Folder under a results root where stale results files are kept (never read as a suite)."""
+
+
+def supersede(store: ResultsStore, state: RunState, runs_root: str | Path) -> Path:
+    """Move a stale run's results file out of the suite (into ``<root>/.superseded/<suite>/``,
+    named with the old checksum, so nothing is lost) and drop its run dir, whose checkpoints
+    were trained on the old data. Returns where the file went."""
+    import os
+    import shutil
+
+    spec = state.spec
+    src = store.run_path(spec.suite, spec.key)
+    old = state.stale.split(":")[-1][:12]
+    dest = store.root / SUPERSEDED / spec.suite / f"{spec.key}.{old}.jsonl"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(src, dest)
+    shutil.rmtree(run_dir(runs_root, spec), ignore_errors=True)
+    return dest
 
 
 def datasets_needed(specs: Sequence[RunSpec]) -> dict[str, list[str]]:
@@ -136,6 +187,8 @@ class SuiteOutcome:
     """Run key → one line: runs another process was running (left alone here)."""
     written: int = 0
     """Evaluations this session wrote (another process's, meanwhile, are not counted)."""
+    superseded: list[str] = field(default_factory=list)
+    """One line per stale run whose results were moved aside to be redone on the current data."""
 
 
 def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path) -> None:
@@ -214,6 +267,12 @@ def run_suite(
         out.seconds = time.perf_counter() - t0
         return out
     preflight_runs(todo, results_root, runs_root)  # seconds; before any dataset build
+    for state in states:
+        if state.stale:
+            dest = supersede(store, state, runs_root)
+            out.superseded.append(f"{state.spec.key}: trained on {state.stale}; kept as {dest}")
+    if out.superseded:
+        out.evals_before = out.evals_after = store.count(suite.name)
     if backend == "local" or address is None:  # workers share this machine's cache
         import sys
 

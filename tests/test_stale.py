@@ -1,0 +1,64 @@
+"""Results trained on data that the task's card no longer pins are stale: the plan counts them
+as not done, and the runner moves them aside (never deletes them) before redoing them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pldt_bench.data.cache import resolve
+from pldt_bench.results import ResultsStore
+from pldt_bench.runner import expand, load_suite
+from pldt_bench.runner.driver import SUPERSEDED, plan, supersede
+from pldt_bench.runner.execute import run_dir
+
+SUITE = """
+name = "stale"
+tasks = ["hopper-medium"]
+seeds = [0]
+[budget]
+steps = 20
+eval_every = 10
+eval_episodes = 2
+[[agent]]
+card = "bc"
+"""
+
+
+def _store_run(store: ResultsStore, spec, checksum: str) -> Path:  # type: ignore[no-untyped-def]
+    path = store.run_path(spec.suite, spec.key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fmt = {"format": "pldt-bench-result", "format_version": 1, "run": spec.key}
+    lines = [{**fmt, "kind": "run", "config_hash": spec.config_hash, "dataset_checksum": checksum}]
+    for step in (10, 20):
+        lines.append({**fmt, "kind": "eval", "step": step, "steps": 20, "score": 1.0, "returns": [1.0],
+                      "config_hash": spec.config_hash, "dataset_checksum": checksum})  # fmt: skip
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    return path
+
+
+def test_results_on_other_data_are_stale_and_moved_aside(tmp_path: Path) -> None:
+    (tmp_path / "stale.toml").write_text(SUITE)
+    (spec,) = expand(load_suite(tmp_path / "stale.toml"))
+    pinned = resolve("hopper-medium")[0].checksum
+    assert pinned
+    store = ResultsStore(tmp_path / "results")
+    runs = tmp_path / "runs"
+
+    _store_run(store, spec, pinned)
+    (state,) = plan([spec], store, runs)
+    assert state.complete and not state.stale  # trained on the pinned data: done
+
+    old = "sha256:" + "ab" * 32
+    path = _store_run(store, spec, old)
+    (state,) = plan([spec], store, runs)
+    assert state.stale == old and not state.complete and state.evals_stored == 0
+    rdir = run_dir(runs, spec)
+    rdir.mkdir(parents=True)
+    kept = supersede(store, state, runs)
+    assert not path.exists() and not rdir.exists()  # redone from scratch on the current data
+    assert kept == store.root / SUPERSEDED / "stale" / f"{spec.key}.{'ab' * 6}.jsonl"
+    assert json.loads(kept.read_text().splitlines()[1])["dataset_checksum"] == old
+    assert store.suites() == []  # the kept copy is never read as a suite
+    (state,) = plan([spec], store, runs)
+    assert not state.stale and not state.complete
