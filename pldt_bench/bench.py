@@ -386,7 +386,8 @@ def suite_estimates(suite_name: str, eval_episodes: int, folder: Path | None = N
             data["max_episode_steps"] * per_step / 1000,
         )
     source = (
-        f"`pldt-bench bench` on this machine ({data['cpu']}, {data['measured_at']}, {data['task']})"
+        f"`pldt-bench bench` on this machine: {data['cpu']}, {data['measured_at']}, "
+        f"{data['task']} shapes"
     )
     return out, source
 

@@ -185,7 +185,7 @@ class TanhGaussianActor(nn.Module):
 ROWS_PER_PASS = 1024
 """Rows the critic ensemble computes at once. CQL scores (3n + 1)·B state-actions (7 936 at
 batch 256): in one pass each layer's activations (8 MB per critic) leave the cache before the
-next layer reads them; in passes of ~1 000 rows the same update ran 1.2x faster on the
+next layer reads them; in passes of ~1 000 rows the critics ran 1.1-1.2x faster on the
 development machine (AMD EPYC, one core), about d3rlpy's pass size (B·n rows)."""
 
 
