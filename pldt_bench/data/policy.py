@@ -40,6 +40,7 @@ callers that want SB3's numbers.
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import math
 import os
@@ -203,10 +204,12 @@ class Evaluation:
 def package_versions() -> dict[str, str]:
     """Versions of the packages that shape a trained policy (recorded in provenance)."""
     out = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
+    # Read from the installed metadata, not by importing: importing gymnasium_robotics prints
+    # its Adroit notice on every task, HalfCheetah's too (the same version strings either way).
     for mod in ("stable_baselines3", "gymnasium", "mujoco", "gymnasium_robotics", "ale_py"):
         try:
-            out[mod] = __import__(mod).__version__
-        except Exception:  # optional packages: absence is recorded by omission
+            out[mod] = importlib.metadata.version(mod)
+        except importlib.metadata.PackageNotFoundError:  # optional: absence recorded by omission
             continue
     return out
 
