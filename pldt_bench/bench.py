@@ -7,7 +7,9 @@ What it measures, on one torch thread (issue 17 §1):
 - per agent and settings (the cards' for the task, and each ``--suite``'s): milliseconds per
   update (this thread's CPU time, the steadier figure on a shared machine; wall beside it), the
   update's matmul FLOPs (torch's ``FlopCounterMode``), GFLOP/s and the fraction of the fp32
-  peak; the batch sampler's time as a fraction of a step;
+  peak; the update's matmuls replayed alone at their own shapes (``gemm_ms``: what the update
+  would cost if nothing but its GEMMs took time) and their share of the update; the batch
+  sampler's time as a fraction of a step;
 - the evaluation policy's time per batched step at 10 and 50 environments, its FLOPs and
   fraction of peak (sequence models with a full K-step window), and the raw environment step
   of the same 10 environments (random actions), for comparison.
@@ -98,6 +100,58 @@ def count_flops(fn: Callable[[], Any]) -> float:
     return float(counter.get_total_flops())
 
 
+def gemm_ms(fn: Callable[[], Any], reps: int = 3) -> float:
+    """CPU ms that the matmuls of one ``fn()`` take on their own: each matmul it dispatches
+    (mm, addmm, addmm_, bmm, baddbmm) is recorded with its operands' shapes and strides, then
+    replayed alone on fresh tensors of that layout (median of ``reps``). Against the measured
+    time of ``fn`` it says how much of it is GEMM at the rate a GEMM of that shape runs on this
+    CPU, and how much is everything else (small ops, allocation, Python, the optimizer)."""
+    import torch
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    aten = torch.ops.aten
+    kinds = {aten.mm, aten.addmm, aten.addmm_, aten.bmm, aten.baddbmm}
+    calls: list[tuple[Any, list[Any]]] = []
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+            if func.overloadpacket in kinds:
+                layout = [
+                    (a.shape, a.stride(), a.dtype) if isinstance(a, torch.Tensor) else a
+                    for a in args
+                ]
+                calls.append((func.overloadpacket, layout))
+            return func(*args, **(kwargs or {}))
+
+    with Record():
+        fn()
+    total = 0.0
+    with torch.no_grad():
+        for op, layout in calls:
+            args = [
+                _like(*x)
+                if isinstance(x, tuple) and len(x) == 3 and isinstance(x[0], torch.Size)
+                else x
+                for x in layout
+            ]
+            op(*args)  # warm-up
+            times = []
+            for _ in range(reps):
+                start = time.thread_time()
+                op(*args)
+                times.append(time.thread_time() - start)
+            total += float(np.median(times))
+    return 1000 * total
+
+
+def _like(shape: Any, stride: Any, dtype: Any) -> Any:
+    """A tensor of this shape, stride (expanded dimensions included) and dtype, random."""
+    import torch
+
+    size = 1 + sum((n - 1) * st for n, st in zip(shape, stride, strict=True) if n > 0)
+    return torch.rand(size).to(dtype).as_strided(shape, stride)
+
+
 # ---------------------------------------------------------------------------- one agent
 @dataclasses.dataclass(frozen=True)
 class Row:
@@ -109,6 +163,7 @@ class Row:
     ms_per_update: float
     ms_per_update_wall: float
     gflop_per_update: float
+    gemm_ms: float
     sample_ms: float
     eval: dict[str, dict[str, float]]
 
@@ -164,6 +219,7 @@ def bench_agent(
         agent.update(sampler.sample(batch_size), next(step))
     batch = sampler.sample(batch_size)
     flops = count_flops(lambda: agent.update(batch, next(step)))
+    gemm = gemm_ms(lambda: agent.update(batch, next(step)))
     batches = [sampler.sample(batch_size) for _ in range(steps)]
     it = iter(batches)
     ms, ms_wall = _median_times(lambda: agent.update(next(it), next(step)), steps)
@@ -183,7 +239,7 @@ def bench_agent(
             e_ms, _ = _median_times(lambda: policy.act(obs, reward), max(steps, 3))  # noqa: B023
             out[str(n)] = {"ms_per_step": e_ms, "gflop_per_step": e_flops / 1e9}
     cfg = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
-    return Row(label, settings, cfg, ms, ms_wall, flops / 1e9, sample_ms, out)
+    return Row(label, settings, cfg, ms, ms_wall, flops / 1e9, gemm, sample_ms, out)
 
 
 def env_step_ms(spec: Any, n_envs: int, steps: int) -> float:
@@ -295,7 +351,8 @@ def _row_json(r: Row, peak: float) -> dict[str, Any]:
         "agent": r.agent, "settings": r.settings, "config": r.config,
         "ms_per_update": r.ms_per_update, "ms_per_update_wall": r.ms_per_update_wall,
         "gflop_per_update": r.gflop_per_update, "gflops": r.gflops(),
-        "fraction_of_peak": r.gflops() / peak, "sample_ms": r.sample_ms,
+        "fraction_of_peak": r.gflops() / peak, "gemm_ms": r.gemm_ms,
+        "gemm_share": r.gemm_ms / r.ms_per_update, "sample_ms": r.sample_ms,
         "sample_fraction": r.sample_ms / (r.sample_ms + r.ms_per_update), "eval": ev,
     }  # fmt: skip
 
@@ -315,9 +372,14 @@ def render(result: dict[str, Any]) -> str:
         + ", ".join(f"{n} envs {result['env_step_ms'][n]:.2f} ms" for n in envs)
         + ")",
         "ms = this thread's CPU time, median; on a shared machine compare rows, not runs.",
+        "GEMM ms: the update's matmuls replayed alone at their own shapes; GEMM share = GEMM ms "
+        "/ ms/update (the rest is not GEMM: small ops, allocation, Python, optimizer).",
         "",
     ]
-    headers = ["agent", "settings", "ms/update", "wall", "GFLOP", "GFLOP/s", "% peak", "sample"]
+    headers = [
+        "agent", "settings", "ms/update", "wall", "GFLOP", "GFLOP/s", "% peak", "GEMM ms",
+        "GEMM share", "sample",
+    ]  # fmt: skip
     for n in envs:
         headers += [f"eval ms@{n}", f"%peak@{n}"]
     rows = []
@@ -325,7 +387,7 @@ def render(result: dict[str, Any]) -> str:
         cells = [
             r["agent"], r["settings"], f"{r['ms_per_update']:.1f}", f"{r['ms_per_update_wall']:.1f}",
             f"{r['gflop_per_update']:.3f}", f"{r['gflops']:.1f}", f"{100 * r['fraction_of_peak']:.0f}",
-            f"{100 * r['sample_fraction']:.0f}%",
+            f"{r['gemm_ms']:.1f}", f"{100 * r['gemm_share']:.0f}%", f"{100 * r['sample_fraction']:.0f}%",
         ]  # fmt: skip
         for n in envs:
             e = r["eval"].get(n)

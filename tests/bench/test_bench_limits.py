@@ -33,6 +33,9 @@ def test_quick_bench_reports_every_agent_with_consistent_figures(quick: dict) ->
         assert r["gflops"] == pytest.approx(r["gflop_per_update"] / r["ms_per_update"] * 1000)
         assert r["fraction_of_peak"] == pytest.approx(r["gflops"] / quick["peak_gflops"]["fp32"])
         assert 0 < r["sample_fraction"] < 1
+        assert r["gemm_ms"] > 0 and r["gemm_share"] == pytest.approx(
+            r["gemm_ms"] / r["ms_per_update"]
+        )
         assert r["eval"]["10"]["gflop_per_step"] > 0
     # PLDT computes DT's transformer plus a prompt and the InnerLSTM at the same settings
     assert rows["pldt"]["config"]["n_layer"] == rows["dt"]["config"]["n_layer"]
@@ -46,6 +49,18 @@ def test_flop_count_includes_in_place_addmm() -> None:
     a, b, c = torch.ones(4, 5), torch.ones(5, 6), torch.zeros(4, 6)
     assert bench.count_flops(lambda: c.addmm_(a, b)) == 2 * 4 * 5 * 6
     assert bench.count_flops(lambda: torch.mm(a, b, out=c)) == 2 * 4 * 5 * 6
+
+
+def test_gemm_replay_sees_every_matmul_and_nothing_else() -> None:
+    a, b = torch.ones(64, 64), torch.ones(64, 64).t()  # a transposed operand, replayed as such
+    calls = []
+
+    def work() -> None:
+        calls.append(1)
+        torch.mm(a, b).relu_().sum()
+
+    assert bench.gemm_ms(lambda: (a + b).exp()) == 0.0  # no matmul, no GEMM time
+    assert bench.gemm_ms(work) > 0 and calls == [1]  # fn runs once; its matmul replayed apart
 
 
 def test_dry_run_uses_this_machines_stored_bench(
