@@ -597,3 +597,17 @@ def test_cheap_checks_run_before_the_dataset(
         assert rc == 2 and err.count("\n") == 1 and match in err, err
         assert took < 5, f"{task}: refused after {took:.1f} s"
         print(f"{toml} on {task}: refused in {took:.2f} s in-process")
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf", "9223372036854775807"])
+def test_a_non_finite_or_absurd_hyperparameter_is_refused(tmp_path: Path, value: str) -> None:
+    """lr = nan or batch_size = 2^63 - 1 in a suite's `set` is one line naming the field, at load."""
+    from pldt_bench.runner import load_suite
+
+    field = "batch_size" if value.isdigit() else "lr"
+    (tmp_path / "s.toml").write_text(
+        f'name = "s"\ntasks = ["hopper-medium"]\nseeds = [0]\n[[agent]]\ncard = "bc"\n'
+        f"set = {{ {field} = {value} }}\n"
+    )
+    with pytest.raises(BenchError, match=f"hyperparameter '{field}'"):
+        load_suite(tmp_path / "s.toml")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -163,6 +164,16 @@ def config_from_mapping(config_cls: type, values: Mapping[str, Any], where: str)
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise BenchError(
                     f"{where}: hyperparameter {name!r} must be a number, got {value!r}"
+                )
+            if isinstance(value, float) and not math.isfinite(value):
+                raise BenchError(
+                    f"{where}: hyperparameter {name!r} = {value!r} is not a finite number; "
+                    "give a real value"
+                )
+            if isinstance(default, int) and isinstance(value, int) and abs(value) > 2**31 - 1:
+                raise BenchError(
+                    f"{where}: hyperparameter {name!r} = {value} is out of range (at most "
+                    f"{2**31 - 1:,}); give a size this machine can hold"
                 )
             value = type(default)(value) if isinstance(default, float) else value
         if isinstance(default, tuple) and isinstance(value, list):
