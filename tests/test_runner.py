@@ -233,7 +233,7 @@ def test_kill_9_mid_suite_loses_and_duplicates_nothing(tmp_path: Path) -> None:
            str(tmp_path / "results"), "--runs-dir", str(tmp_path / "runs"), "--no-progress"]  # fmt: skip
     env = {**os.environ, "PLDT_BENCH_HOME": str(tmp_path / "home")}
     proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)  # fmt: skip
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
     deadline = time.time() + 120
     try:
         while _count(tmp_path / "results")[0] < 5:
@@ -286,13 +286,14 @@ def test_a_stopped_driver_takes_its_workers_with_it(tmp_path: Path, sig: int) ->
     """SIGTERM stops the driver like Ctrl-C, workers included; after a SIGKILL of the driver
     alone the workers notice and exit. Either way nothing trains on unseen, so a rerun never
     trains a run twice, and what was stored stays."""
-    suite = tiny_suite(tmp_path / "s", name="stopme", steps=4000, every=20)
+    # Four seeds: eight runs on two workers, so runs are still queued when the signal comes.
+    suite = tiny_suite(tmp_path / "s", name="stopme", steps=4000, every=20, seeds="[0, 1, 2, 3]")
     cmd = [sys.executable, "-m", "pldt_bench.cli", "run", str(suite), "--workers", "2",
            "--results", str(tmp_path / "results"), "--runs-dir", str(tmp_path / "runs"),
            "--no-progress"]  # fmt: skip
     env = {**os.environ, "PLDT_BENCH_HOME": str(tmp_path / "home")}
     proc = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)  # fmt: skip
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
     workers: list[int] = []
     try:
         deadline = time.time() + 120
@@ -302,7 +303,9 @@ def test_a_stopped_driver_takes_its_workers_with_it(tmp_path: Path, sig: int) ->
             time.sleep(0.05)
         workers = _pool_workers(proc.pid)
         os.kill(proc.pid, sig)
-        proc.wait(timeout=30)
+        _, err = proc.communicate(timeout=30)
+        if sig == signal.SIGTERM:  # a clean stop: one line, no traceback from the pool's thread
+            assert "Traceback" not in err and "interrupted" in err, err
         deadline = time.time() + 15
         while any(_alive(w) for w in workers) and time.time() < deadline:
             time.sleep(0.1)

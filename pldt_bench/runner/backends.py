@@ -127,8 +127,9 @@ def run_local(
 
             signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
             try:  # a second Ctrl-C must not cut the clean-up short
-                for f in pending:
-                    f.cancel()
+                # Futures are not cancelled: the pool marks the unstarted ones broken once its
+                # workers are gone, and CPython 3.11's pool thread raised InvalidStateError
+                # (a traceback on stderr) setting that on a future already cancelled.
                 workers_now = getattr(pool, "_processes", None) or {}  # pid -> Process (CPython)
                 for proc in list(workers_now.values()):
                     proc.terminate()
