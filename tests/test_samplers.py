@@ -290,6 +290,17 @@ def test_last_window_excludes_the_final_step(prompts: EpisodeSet) -> None:
     np.testing.assert_array_equal(batch.indices[:, -1], ends - 2)
 
 
+def test_first_window_is_the_trajectory_opening(prompts: EpisodeSet) -> None:
+    sampler = PromptSampler(
+        prompts, SCALE, np.random.default_rng(1), K=2, selection="random", window="first"
+    )
+    batch = sampler.sample(100)
+    starts = prompts.offsets[:-1][prompts.episode_index[batch.indices[:, 0]]]
+    np.testing.assert_array_equal(batch.indices[:, 0], starts)
+    np.testing.assert_array_equal(batch.indices[:, 1], starts + 1)
+    np.testing.assert_array_equal(batch.timesteps[:, 0], 0)
+
+
 def test_random_window_stays_inside_and_admits_exactly_k_steps(prompts: EpisodeSet) -> None:
     sampler = PromptSampler(
         prompts, SCALE, np.random.default_rng(2), K=2, selection="random", window="random"
@@ -323,7 +334,7 @@ def test_prompt_errors(prompts: EpisodeSet) -> None:
     with pytest.raises(UnknownIdError, match="top_return"):
         PromptSampler(prompts, SCALE, rng, K=2, selection="best")
     with pytest.raises(UnknownIdError):
-        PromptSampler(prompts, SCALE, rng, K=2, window="first")
+        PromptSampler(prompts, SCALE, rng, K=2, window="middle")
     with pytest.raises(BenchError, match="positive integer"):
         PromptSampler(prompts, SCALE, rng, K=0)
     with pytest.raises(DataError, match="single prompt set"):

@@ -94,7 +94,8 @@ class PLDTConfig(DTConfig):
     prompt_top_k: int = 5
     """How many highest-return trajectories 'top_return' draws training prompts from."""
     prompt_window: str = "last"
-    """Which K′ steps of the prompt trajectory: 'last' (before its final step) or 'random'."""
+    """Which K′ steps of the prompt trajectory: 'last' (before its final step), 'first' or
+    'random' (a uniform window)."""
     prompt_dataset: str = ""
     """Dataset id to draw prompts from ('' = the training set), e.g. 'hopper-expert-v0'."""
     prompt_return: str = "rtg"
@@ -111,7 +112,7 @@ class PLDTConfig(DTConfig):
         for name, allowed in (
             ("extractor", ("lstm", "none")), ("extractor_scope", ("global", "local")),
             ("extractor_variant", ("paper", "reference")), ("prompt_selection", SELECTIONS),
-            ("prompt_window", ("last", "random")), ("prompt_return", ("rtg", "reward")),
+            ("prompt_window", ("last", "first", "random")), ("prompt_return", ("rtg", "reward")),
         ):  # fmt: skip
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")

@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 PAD_SIDES = ("left", "right")
 SAMPLE_BY = ("length", "episode")
 SELECTIONS = ("top_return", "random", "lowest_return")
-WINDOWS = ("last", "random")
+WINDOWS = ("last", "first", "random")
 
 
 # ---------------------------------------------------------------------------- batches
@@ -293,7 +293,7 @@ class _PromptPool:
     """One prompt source: its eligible trajectories ranked by return, and their windows."""
 
     def __init__(self, ep: EpisodeSet, steps: _Steps, K: int, window: str, label: str) -> None:
-        # "last" needs K steps before the final one; "random" K steps anywhere.
+        # "last" needs K steps before the final one; "first" and "random" K steps anywhere.
         need = K + 1 if window == "last" else K
         eligible = np.flatnonzero(ep.lengths >= need)
         if eligible.size == 0:
@@ -311,6 +311,8 @@ class _PromptPool:
         if self.window == "last":
             # mxu34/prompt-dt get_prompt and YTL7/PLDT: si = T - K - 1, the final step excluded.
             first = off[episode + 1] - K - 1
+        elif self.window == "first":  # the trajectory's opening K steps (issue 13's ablation)
+            first = off[episode].copy()
         else:
             first = off[episode] + rng.integers(0, self.ep.lengths[episode] - K + 1)
         length = np.full(episode.shape, K)
@@ -338,7 +340,8 @@ class PromptSampler:
       second highest, … (cycling past the end). Deterministic; reproduces YTL7/PLDT's defect.
 
     Which steps (``window``): ``"last"`` (default): the K′ steps before the final step (both
-    reference codes: ``si = max(0, T - K′ - 1)``); ``"random"``: a uniform K′-step window inside
+    reference codes: ``si = max(0, T - K′ - 1)``); ``"first"``: its first K′ steps (before a
+    Hopper that falls has begun to fall); ``"random"``: a uniform K′-step window inside
     the trajectory. Trajectories too short for a full window (T < K′ + 1 for "last", T < K′ for
     "random") are skipped — never padded — and do not count in the ranking; if none is long
     enough, a DataError says so. Return-to-go in prompts is taken over the whole trajectory (as
