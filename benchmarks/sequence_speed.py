@@ -54,7 +54,7 @@ def evaluation(rounds: int) -> None:
     from test_bench_evaluator import MAX_STEPS, N_ENVS, RandomPolicy, raw_rate
     from test_bench_evaluator import TASK as HOPPER
 
-    from pldt_bench.algos.cards import make_agent
+    from pldt_bench.algos.registry import make_agent
     from pldt_bench.evaluation import evaluate
 
     dt = make_agent("dt", HOPPER, None, 0)

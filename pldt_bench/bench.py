@@ -21,12 +21,10 @@ Timings on a shared machine drift with its load: compare rows of one run (ratios
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import platform
 import re
-import sys
 import time
 from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
@@ -35,7 +33,9 @@ from typing import Any
 
 import numpy as np
 
+from pldt_bench.algos.registry import agent_class, config_for
 from pldt_bench.errors import BenchError
+from pldt_bench.text import render_table
 
 BENCH_FORMAT = 1
 EVAL_ENVS = (10, 50)
@@ -210,8 +210,8 @@ def bench_agent(
     """Time one agent's update, sampler and evaluation policy (see the module docstring)."""
     import torch
 
-    config = card.config_for(spec, overrides)
-    agent = card.agent_class()(info, config, 0)
+    config = config_for(card, spec, overrides)
+    agent = agent_class(card)(info, config, 0)
     batch_size = int(getattr(config, "batch_size", 64))
     sampler = agent.make_sampler(episodes, np.random.default_rng(0))
     step = iter(range(10**9))
@@ -280,10 +280,10 @@ def run_bench(
     import torch
 
     from pldt_bench.algos.base import TaskInfo
-    from pldt_bench.algos.cards import list_cards, load_card
     from pldt_bench.catalog import get_task
+    from pldt_bench.catalog.agents import list_cards, load_card
     from pldt_bench.precision import native_bf16
-    from pldt_bench.runner.suite import load_suite
+    from pldt_bench.runner.runs import load_suite
 
     if steps < 1:
         raise BenchError(f"--steps must be a positive integer, got {steps}")
@@ -359,7 +359,6 @@ def _row_json(r: Row, peak: float) -> dict[str, Any]:
 
 def render(result: dict[str, Any]) -> str:
     """The one table (plus its header lines) that ``pldt-bench bench`` prints."""
-    from pldt_bench.cli import render_table
 
     peak = result["peak_gflops"]
     bf16 = "not native (refused)" if peak["bf16"] is None else f"{peak['bf16']:.1f} GFLOP/s"
@@ -455,46 +454,3 @@ def suite_estimates(suite_name: str, eval_episodes: int, folder: Path | None = N
 
 
 # ---------------------------------------------------------------------------- the command
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `bench` to the main CLI."""
-    b = subparsers.add_parser(
-        "bench",
-        help="time every agent on this machine against its GEMM peak (one table, JSON out)",
-        description="Measure this CPU's one-thread fp32 GEMM peak (bf16 only where native), then "
-        "each agent's update (ms, FLOPs, GFLOP/s, fraction of peak, sampling share) at the "
-        "cards' and the suites' settings, and its evaluation policy at 10 and 50 envs. "
-        "Example: pldt-bench bench --suite cpu-leaderboard --json bench.json --save",
-    )
-    b.add_argument("--task", default="hopper-medium", help="task whose shapes the data take")
-    b.add_argument("--suite", action="append", default=None, metavar="SUITE",
-                   help="also time each agent at this suite's settings (repeatable; default "
-                   "cpu-leaderboard)")  # fmt: skip
-    b.add_argument("--no-cards", action="store_true", help="skip the cards' own settings")
-    b.add_argument("--agent", action="append", default=[], metavar="ID",
-                   help="only this agent id (repeatable)")  # fmt: skip
-    b.add_argument("--steps", type=int, default=8, help="timed updates per row (default 8)")
-    b.add_argument("--quick", action="store_true",
-                   help="a few seconds per agent: small GEMMs, 2 steps, 10 envs (a smoke test; "
-                   "never saved)")  # fmt: skip
-    b.add_argument("--json", metavar="PATH", help="also write the figures as JSON here")
-    b.add_argument("--save", action="store_true",
-                   help="store the figures for this machine; `run --dry-run` then estimates "
-                   "costs from them")  # fmt: skip
-    b.set_defaults(func=_cmd)
-
-
-def _cmd(args: argparse.Namespace) -> int:
-    out = Path(args.json) if args.json else None
-    if out is not None and not out.parent.is_dir():
-        raise BenchError(f"--json {out}: folder {out.parent} does not exist")
-    if args.save and args.quick:
-        raise BenchError("--quick figures are not saved (too few steps): drop --save or --quick")
-    suites = ["cpu-leaderboard"] if args.suite is None else args.suite
-    result = run_bench(args.task, suites, not args.no_cards, args.agent, args.steps, args.quick)
-    print(render(result))
-    if out is not None:
-        out.write_text(json.dumps(result, indent=2, default=str) + "\n", encoding="utf-8")
-        print(f"wrote {out}", file=sys.stderr)
-    if args.save:
-        print(f"saved {save(result)}", file=sys.stderr)
-    return 0

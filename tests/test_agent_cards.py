@@ -8,15 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from pldt_bench.algos.cards import (
-    list_cards,
-    load_card,
-    make_agent,
-    parse_overrides,
-    read_card,
-)
 from pldt_bench.algos.dt import DT, DTConfig
+from pldt_bench.algos.registry import agent_class, config_for, make_agent, parse_overrides
 from pldt_bench.catalog import FAMILIES, get_task, registry
+from pldt_bench.catalog.agents import list_cards, load_card, read_card
 from pldt_bench.errors import BenchError
 
 FIRST_TASK = {f: registry().family(f)[0] for f in FAMILIES}
@@ -46,11 +41,11 @@ def test_shipped_cards_resolve_for_every_family() -> None:
     assert list_cards() == ["bc", "cql", "dt", "gdt", "pldt"]
     for name in list_cards():
         card = load_card(name)
-        cls = card.agent_class()
+        cls = agent_class(card)
         assert cls.name == name and card.citation and card.description
         for family in card.families:
             task = FIRST_TASK[family]
-            config = card.config_for(task)  # every table's names are the Config's fields
+            config = config_for(card, task)  # every table's names are the Config's fields
             assert dataclasses.is_dataclass(config)
         if "atari" in card.families:
             assert cls.supports_discrete
@@ -59,8 +54,8 @@ def test_shipped_cards_resolve_for_every_family() -> None:
 def test_dt_card_is_the_dt_code() -> None:
     card = load_card("dt")
     # gym/experiment.py defaults are DTConfig's defaults (themselves cited in dt.py).
-    assert card.config_for(get_task("hopper-medium")) == DTConfig()
-    breakout = card.config_for(get_task("breakout-mixed"))
+    assert config_for(card, get_task("hopper-medium")) == DTConfig()
+    breakout = config_for(card, get_task("breakout-mixed"))
     assert (breakout.context, breakout.n_layer, breakout.n_head, breakout.n_embd) == (30, 6, 8, 128)
     assert (breakout.lr, breakout.batch_size, breakout.weight_decay, breakout.grad_clip) == (
         6e-4,
@@ -68,7 +63,7 @@ def test_dt_card_is_the_dt_code() -> None:
         0.1,
         1.0,
     )
-    pong = card.config_for(get_task("pong-mixed"))  # atari/run.sh: Pong K 50, batch 512
+    pong = config_for(card, get_task("pong-mixed"))  # atari/run.sh: Pong K 50, batch 512
     assert (pong.context, pong.batch_size, pong.n_layer) == (50, 512, 6)
     assert card.training_for(get_task("hopper-medium")) == {
         "steps": 100000,
@@ -79,11 +74,11 @@ def test_dt_card_is_the_dt_code() -> None:
 
 def test_pldt_card_is_the_papers_tables_3_and_4() -> None:
     card = load_card("pldt")
-    c = card.config_for(get_task("hopper-medium"))
+    c = config_for(card, get_task("hopper-medium"))
     assert (c.prompt_length, c.context, c.dropout, c.lr, c.weight_decay) == (5, 20, 0.1, 1e-4, 1e-4)
     assert (c.n_embd, c.batch_size, c.n_head, c.lstm_layers) == (128, 64, 1, 1)
     assert c.prompt_selection == "top_return" and c.extractor_scope == "global"
-    a = card.config_for(get_task("qbert-mixed"))
+    a = config_for(card, get_task("qbert-mixed"))
     assert (a.prompt_length, a.context, a.lr, a.n_embd, a.batch_size, a.n_head) == (
         5,
         30,
@@ -92,9 +87,9 @@ def test_pldt_card_is_the_papers_tables_3_and_4() -> None:
         64,
         1,
     )
-    assert card.config_for(get_task("pong-mixed")).context == 50
+    assert config_for(card, get_task("pong-mixed")).context == 50
     # A delayed variant takes its parent's settings.
-    assert card.config_for(get_task("hopper-medium-delayed")) == c
+    assert config_for(card, get_task("hopper-medium-delayed")) == c
 
 
 def test_paper_scores_point_into_the_registry_and_add_other_sources() -> None:
@@ -130,12 +125,12 @@ n_layer = 4
 """,
         )
     )
-    assert card.config_for(get_task("hopper-medium")).lr == 3.0
-    delayed = card.config_for(get_task("hopper-medium-delayed"))
+    assert config_for(card, get_task("hopper-medium")).lr == 3.0
+    delayed = config_for(card, get_task("hopper-medium-delayed"))
     assert (delayed.lr, delayed.n_layer) == (3.0, 4)  # parent's table, then its own
-    assert card.config_for(get_task("walker2d-medium")).lr == 2.0
-    assert card.config_for(get_task("maze2d-umaze")).lr == 1.0
-    assert card.config_for(get_task("maze2d-umaze"), {"lr": 5.0}).lr == 5.0  # --set last
+    assert config_for(card, get_task("walker2d-medium")).lr == 2.0
+    assert config_for(card, get_task("maze2d-umaze")).lr == 1.0
+    assert config_for(card, get_task("maze2d-umaze"), {"lr": 5.0}).lr == 5.0  # --set last
 
 
 def test_make_agent_uses_card_and_overrides() -> None:
@@ -157,7 +152,7 @@ def test_user_card_imports_from_its_path(tmp_path: Path) -> None:
         )
     )
     assert card.import_dir == (tmp_path / "pkg").resolve()
-    assert card.agent_class().name == "user_dt"
+    assert agent_class(card).name == "user_dt"
 
 
 # ---------------------------------------------------------------------------- --set
@@ -222,7 +217,7 @@ def test_overrides_are_typed_by_the_config() -> None:
 def test_card_mistakes_are_one_line(tmp_path: Path, text: str, match: str) -> None:
     with pytest.raises(BenchError, match=match) as e:
         card = read_card(write_card(tmp_path, text))
-        card.config_for(get_task("hopper-medium"))
+        config_for(card, get_task("hopper-medium"))
     one_line_error(e)
 
 
@@ -231,7 +226,7 @@ def test_family_not_listed_and_unknown_agent(tmp_path: Path) -> None:
     with pytest.raises(
         BenchError, match=r"does not support the atari family .*add 'atari' to `families`"
     ) as e:
-        card.config_for(get_task("pong-mixed"))
+        config_for(card, get_task("pong-mixed"))
     one_line_error(e)
     with pytest.raises(
         BenchError, match=r"unknown agent 'dtt'; did you mean 'dt'.*`pldt-bench agents`"

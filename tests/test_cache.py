@@ -19,8 +19,8 @@ import minari
 import numpy as np
 import pytest
 
+from pldt_bench.catalog.datasets import DatasetRegistry, dataset_registry, get_dataset
 from pldt_bench.data import cache, minari_io, sources
-from pldt_bench.data.cards import DatasetRegistry, dataset_registry, get_dataset
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import DataError, UnknownIdError
 
@@ -472,7 +472,7 @@ def test_verify_checks_the_minari_copy(calls: list[str]) -> None:
 
 # ---------------------------------------------------------------------------- CLI
 def _cli(*argv: str) -> int:
-    from pldt_bench.data.datasets_cli import register
+    from pldt_bench.cli.datasets import register
 
     parser = argparse.ArgumentParser(prog="pldt-bench")
     register(parser.add_subparsers(dest="command"))
@@ -515,8 +515,8 @@ def test_cli_record_and_table(
 ) -> None:  # fmt: skip
     """`record --pin` measures a built dataset into builds.json and its card; `table --write`
     renders the README from them (on a copy of the catalogue)."""
+    from pldt_bench.catalog.datasets import load_card_file
     from pldt_bench.data import measured
-    from pldt_bench.data.cards import load_card_file
     from pldt_bench.paths import catalog_dir
 
     for name in ("datasets", "envs"):

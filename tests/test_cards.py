@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from pldt_bench.catalog import registry
-from pldt_bench.data.cards import DatasetSpec, dataset_registry, get_dataset, load_cards
+from pldt_bench.catalog.datasets import DatasetSpec, dataset_registry, get_dataset, load_cards
 from pldt_bench.errors import CatalogError, UnknownIdError
 
 

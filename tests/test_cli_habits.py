@@ -40,14 +40,14 @@ def test_every_command_takes_no_progress_and_the_same_eval_cap() -> None:
 def test_dataset_build_is_announced_under_no_progress(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from pldt_bench.algos import cli as algos_cli
     from pldt_bench.catalog import get_task
     from pldt_bench.data import cache
+    from pldt_bench.data.training_set import load_training_set
 
     seen: list[bool] = []
     monkeypatch.setattr(cache, "is_built", lambda dataset_id: False)
     monkeypatch.setattr(cache, "load_dataset", lambda task_id, progress=True: seen.append(progress))
-    algos_cli._load_episodes(get_task("hopper-medium"), None, progress=False)
+    load_training_set(get_task("hopper-medium"), None, progress=False)
     err = capsys.readouterr().err
     assert seen == [False]
     assert "building dataset hopper-medium-v0 for hopper-medium" in err and "built " in err

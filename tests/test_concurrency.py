@@ -91,7 +91,7 @@ _BUILD = textwrap.dedent("""
     sys.path.insert(0, {tests!r})
     from test_cache import SPACES, fake_set
     from pldt_bench.data import cache, minari_io
-    from pldt_bench.data.cards import DatasetRegistry, dataset_registry
+    from pldt_bench.catalog.datasets import DatasetRegistry, dataset_registry
     from pldt_bench.cli import main
 
     small = {{cid: dataclasses.replace(c, n_steps=600, checksum=None)

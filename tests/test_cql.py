@@ -235,7 +235,7 @@ def hopper_episodes(n: int = 3, steps: int = 25) -> EpisodeSet:
 
 def test_resume_through_the_trainer_is_exact(tmp_path) -> None:
     """5 + 5 updates == 10 straight: the trainer checkpoints the generator CQL samples from."""
-    from pldt_bench.algos.cards import make_agent
+    from pldt_bench.algos.registry import make_agent
     from pldt_bench.catalog import get_task
     from pldt_bench.training import TrainConfig, train
     from pldt_bench.training.trainer import find_generators

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pldt_bench.algos.base import Agent, TaskInfo
-from pldt_bench.algos.cards import make_agent
+from pldt_bench.algos.registry import make_agent
 from pldt_bench.catalog import get_task
 from pldt_bench.environments import make_task_env
 from pldt_bench.errors import BenchError
@@ -178,14 +178,10 @@ def test_bad_inputs_are_one_line() -> None:
 
 # ---------------------------------------------------------------------------- the CLI
 def cli_main():  # type: ignore[no-untyped-def]
-    """The package CLI once it registers these commands, else this module's own."""
+    """The package CLI."""
     from pldt_bench import cli
 
-    if "pldt_bench.algos.cli" in cli._GROUPS:
-        return cli.main
-    from pldt_bench.algos import cli as algos_cli
-
-    return algos_cli.main
+    return cli.main
 
 
 def test_evaluate_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -29,7 +29,7 @@ from test_cache import (
 from test_trainer import TASK, TINY, hopper_episodes
 
 from pldt_bench import io as pio
-from pldt_bench.algos.cards import make_agent
+from pldt_bench.algos.registry import make_agent
 from pldt_bench.catalog import load_family_file, read_toml
 from pldt_bench.cli import main
 from pldt_bench.data import cache, minari_io, policy
@@ -91,7 +91,7 @@ def test_task_ids_are_validated(tmp_path: Path) -> None:
 
 
 def test_suite_agent_id_with_dotdot_and_overlong_card_are_refused(tmp_path: Path) -> None:
-    from pldt_bench.runner.suite import load_suite
+    from pldt_bench.runner.runs import load_suite
 
     base = 'name = "s"\ntasks = ["hopper-medium"]\n[budget]\nsteps = 10\n[[agent]]\n'
     for body, what in ((f'card = "{"x" * 5000}"', "card"), ('card = "bc"\nid = ".."', "id")):
@@ -525,7 +525,7 @@ def test_full_disk_is_one_line_and_leaves_nothing(
     monkeypatch.setenv("PLDT_BENCH_HOME", str(tiny_disk))
     small = dataclasses.replace(cache.dataset_registry()["hopper-medium-v0"], n_steps=200_000)
     cards = dict(cache.dataset_registry().cards, **{"hopper-medium-v0": small})
-    from pldt_bench.data.cards import DatasetRegistry
+    from pldt_bench.catalog.datasets import DatasetRegistry
 
     monkeypatch.setattr(cache, "dataset_registry",
                         lambda: DatasetRegistry(__import__("types").MappingProxyType(cards)))  # fmt: skip
@@ -577,12 +577,12 @@ def test_cheap_checks_run_before_the_dataset(
     """Before: an unknown card hyperparameter was reported after a 171 s build, and a
     continuous-only agent on Atari was still building after 7 minutes. Now both are refused
     before any data is touched, in seconds from an empty home."""
-    from pldt_bench.algos import cli as algos_cli
+    from pldt_bench.data import training_set
 
     def no_data(*a: object, **k: object) -> None:
         raise AssertionError("the dataset was loaded before the cheap checks")
 
-    monkeypatch.setattr(algos_cli, "_load_episodes", no_data)
+    monkeypatch.setattr(training_set, "load_training_set", no_data)
     card = (ROOT / "examples" / "my_agent" / "my_agent.toml").read_text()
     shutil.copy(ROOT / "examples" / "my_agent" / "my_agent.py", tmp_path / "my_agent.py")
     atari = card.replace('"adroit"]', '"adroit", "atari"]')

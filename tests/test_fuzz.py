@@ -33,16 +33,17 @@ import torch
 from test_cache import fake_set
 from test_trainer import TASK, TINY, hopper_episodes
 
-from pldt_bench.algos.cards import load_card, make_agent
+from pldt_bench.algos.registry import config_for, make_agent
 from pldt_bench.catalog import load_family_file, read_toml, valid_id
+from pldt_bench.catalog.agents import load_card
+from pldt_bench.catalog.datasets import load_card_file
 from pldt_bench.data import policy, sources
-from pldt_bench.data.cards import load_card_file
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.data.minari_io import read_minari_data, write_minari
 from pldt_bench.errors import BenchError
 from pldt_bench.paths import catalog_dir
 from pldt_bench.results import ResultsStore, RunFile, eval_record
-from pldt_bench.runner.suite import parse_suite
+from pldt_bench.runner.runs import parse_suite
 from pldt_bench.training import TrainConfig, train
 from pldt_bench.training.trainer import _latest, _load_trainer_state
 
@@ -168,7 +169,7 @@ def test_fuzz_agent_cards(fuzz_cases: int, tmp_path: Path) -> None:
     def check(data: bytes, folder: Path, i: int) -> None:
         (folder / "dt.toml").write_bytes(data)
         card = load_card(folder / "dt.toml")
-        card.config_for(TASK)  # the hyperparameters of a task are checked when they are used
+        config_for(card, TASK)  # the hyperparameters of a task are checked when they are used
 
     fuzz("agent cards", fuzz_cases, (catalog_dir("agents") / "dt.toml").read_bytes(), True,
          check, tmp_path)  # fmt: skip

@@ -25,7 +25,7 @@ from pldt_bench.data.samplers import SegmentSampler
 from pldt_bench.errors import DataError, UnknownIdError
 
 try:
-    from pldt_bench.data.cards import DatasetSpec
+    from pldt_bench.catalog.datasets import DatasetSpec
 except ImportError:  # the dataset-card module is being written; same fields
 
     @dataclasses.dataclass(frozen=True)

@@ -16,14 +16,10 @@ CARD = Path(__file__).resolve().parents[1] / "examples" / "my_agent" / "my_agent
 
 
 def cli_main():  # type: ignore[no-untyped-def]
-    """The package CLI once it registers these commands, else this module's own."""
+    """The package CLI."""
     from pldt_bench import cli
 
-    if "pldt_bench.algos.cli" in cli._GROUPS:
-        return cli.main
-    from pldt_bench.algos import cli as algos_cli
-
-    return algos_cli.main
+    return cli.main
 
 
 def hopper_file(path: Path, n: int = 5, steps: int = 40) -> Path:
@@ -94,9 +90,9 @@ def test_user_agent_trains_and_evaluates_through_the_cli(
 def test_train_reads_the_cache_or_a_dataset_file(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from pldt_bench.algos import cli as algos_cli
     from pldt_bench.catalog import get_task
     from pldt_bench.data import cache
+    from pldt_bench.data.training_set import load_training_set
 
     data = hopper_file(tmp_path / "tiny.npz", n=3, steps=20)
     dense = EpisodeSet.load_npz(data)
@@ -107,14 +103,14 @@ def test_train_reads_the_cache_or_a_dataset_file(
         return dense
 
     monkeypatch.setattr(cache, "load_dataset", fake_load)
-    assert algos_cli._load_episodes(get_task("hopper-medium"), None) is dense
+    assert load_training_set(get_task("hopper-medium"), None) is dense
     assert asked == ["hopper-medium"]
     # A user's dense file for a delayed task gets DT's delayed rewards, as the cache would do.
-    delayed = algos_cli._load_episodes(get_task("hopper-medium-delayed"), str(data))
+    delayed = load_training_set(get_task("hopper-medium-delayed"), str(data))
     ends = delayed.offsets[1:] - 1
     np.testing.assert_allclose(delayed.rewards[ends], dense.returns, rtol=1e-6)
     assert np.count_nonzero(delayed.rewards) == delayed.n_episodes
     from pldt_bench.errors import DataError
 
     with pytest.raises(DataError, match="is this the dataset of another task"):
-        algos_cli._load_episodes(get_task("walker2d-medium"), str(data))
+        load_training_set(get_task("walker2d-medium"), str(data))

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pldt_bench.data.cards import dataset_registry
+from pldt_bench.catalog.datasets import dataset_registry
 from pldt_bench.report.leaderboard import render_suite_leaderboard
 from pldt_bench.report.site import render_page
 from pldt_bench.report.summary import aggregates, collect

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pldt_bench.cli.run import QUICKSTART_BANNER, quickstart_text, readme_excerpt
 from pldt_bench.results import ResultsStore
 from pldt_bench.runner import load_suite
-from pldt_bench.runner.cli import QUICKSTART_BANNER, quickstart_text, readme_excerpt
 
 ROOT = Path(__file__).resolve().parents[1]
 SAVED = ROOT / "docs" / "quickstart"

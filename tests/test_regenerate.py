@@ -14,8 +14,13 @@ from pathlib import Path
 
 import pytest
 
+from pldt_bench.catalog.datasets import (
+    SLICE_RECIPES,
+    dataset_registry,
+    get_dataset,
+    load_card_file,
+)
 from pldt_bench.data import cache, measured
-from pldt_bench.data.cards import SLICE_RECIPES, dataset_registry, get_dataset, load_card_file
 from pldt_bench.data.policy import read_metadata
 from pldt_bench.errors import DataError
 from pldt_bench.paths import catalog_dir

@@ -209,7 +209,7 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
     )
     # The runs here trained on data with checksum ab…ab, which no card pins: the board says the
     # cards were rebuilt since, so the policy column is not read as the runs' data.
-    from pldt_bench.data.cards import dataset_registry
+    from pldt_bench.catalog.datasets import dataset_registry
 
     pinned = dataset_registry()["hopper-medium-expert-v0"].checksum
     assert pinned is not None and "† Rebuilt since these runs: the cards of " in text
@@ -311,8 +311,8 @@ def test_learning_curves_legend_names_every_agent(tmp_path: Path, monkeypatch) -
 
 
 def test_data_table_says_when_a_behaviour_policy_has_no_score(monkeypatch) -> None:
+    from pldt_bench.catalog.datasets import dataset_registry
     from pldt_bench.data import policy as policy_mod
-    from pldt_bench.data.cards import dataset_registry
     from pldt_bench.report import leaderboard
 
     real = policy_mod.read_metadata

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from pldt_bench.cli import main
+from pldt_bench.cli.run import read_root
 from pldt_bench.paths import home
-from pldt_bench.runner.cli import read_root
 from pldt_bench.runner.driver import default_results_root, repo_root
 
 

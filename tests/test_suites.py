@@ -9,14 +9,13 @@ from pathlib import Path
 import pytest
 
 from pldt_bench.catalog import get_task
+from pldt_bench.catalog.suites import agent_entry, list_suites
 from pldt_bench.cli import main
 from pldt_bench.errors import BenchError
-from pldt_bench.runner.suite import (
-    agent_entry,
+from pldt_bench.runner.runs import (
     estimate_seconds,
     expand,
     hashed_config,
-    list_suites,
     load_suite,
     with_reward_interval,
 )
@@ -109,7 +108,7 @@ def test_config_hash_covers_results_not_bookkeeping(tmp_path: Path) -> None:
 def test_a_field_added_with_omit_at_default_keeps_stored_hashes() -> None:
     import dataclasses
 
-    from pldt_bench.runner.suite import HASH_OMIT_AT_DEFAULT, config_hash
+    from pldt_bench.runner.runs import HASH_OMIT_AT_DEFAULT, config_hash
 
     @dataclasses.dataclass
     class Old:

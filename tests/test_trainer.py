@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from pldt_bench.algos.cards import make_agent
 from pldt_bench.algos.dt import DT
+from pldt_bench.algos.registry import make_agent
 from pldt_bench.catalog import get_task
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError

@@ -197,7 +197,7 @@ def test_cli_show_list_and_help(tmp_path, monkeypatch, capsys):
     import argparse
 
     import pldt_bench.data.policy as policy_mod
-    from pldt_bench.zoo.cli import main, register
+    from pldt_bench.cli.zoo import main, register
 
     parser = argparse.ArgumentParser(prog="pldt-bench")
     register(parser.add_subparsers(dest="command"))

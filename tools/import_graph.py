@@ -28,8 +28,9 @@ PACKAGE = "pldt_bench"
 
 # The intended floors, bottom (0) to top. A room not listed is reported as unplaced.
 FLOORS: dict[str, int] = {
-    "__init__": 0,
+    "__init__": 2,  # `import pldt_bench` registers the environments with Gymnasium
     "paths": 0,
+    "text": 0,
     "errors": 0,
     "io": 0,
     "provenance": 0,
@@ -101,9 +102,7 @@ def _targets(module: str, is_pkg: bool, node: ast.AST, known: set[str]) -> list[
 
 
 def _in_type_checking(parents: list[ast.AST]) -> bool:
-    return any(
-        isinstance(p, ast.If) and "TYPE_CHECKING" in ast.unparse(p.test) for p in parents
-    )
+    return any(isinstance(p, ast.If) and "TYPE_CHECKING" in ast.unparse(p.test) for p in parents)
 
 
 def scan(root: Path = ROOT) -> Picture:
@@ -119,24 +118,26 @@ def scan(root: Path = ROOT) -> Picture:
         tree = ast.parse(text, filename=str(path))
         is_pkg = path.name == "__init__.py"
 
-        def visit(node: ast.AST, parents: list[ast.AST]) -> None:
+        def visit(
+            node: ast.AST, parents: list[ast.AST], module: str = module, is_pkg: bool = is_pkg
+        ) -> None:
             for child in ast.iter_child_nodes(node):
                 if isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef):
                     length = (child.end_lineno or child.lineno) - child.lineno + 1
                     if length > LONG_FUNCTION:
                         pic.long_functions.append((module, child.name, length))
                 if isinstance(child, ast.Import | ast.ImportFrom) and not _in_type_checking(
-                    parents + [node]
+                    [*parents, node]
                 ):
                     in_function = any(
                         isinstance(p, ast.FunctionDef | ast.AsyncFunctionDef)
-                        for p in parents + [node]
+                        for p in [*parents, node]
                     )
                     for target in _targets(module, is_pkg, child, known):
                         pic.edges[module].add(target)
                         if in_function:
                             pic.lazy.append((module, child.lineno, target))
-                visit(child, parents + [node])
+                visit(child, [*parents, node], module, is_pkg)
 
         visit(tree, [])
     return pic

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pldt_bench.algos.registry import agent_class, config_for
 from pldt_bench.errors import BenchError
 
 DEFAULT_TASKS = {
@@ -113,8 +114,8 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
     """Run every check; ``log`` gets each line as it is decided. A card that does not load or
     a task the card does not cover raises BenchError (a usage error), a failed check does not."""
     from pldt_bench.algos.base import Agent, TaskInfo
-    from pldt_bench.algos.cards import load_card
     from pldt_bench.catalog import get_task
+    from pldt_bench.catalog.agents import load_card
     from pldt_bench.training import TrainConfig, train
 
     out: list[Check] = []
@@ -132,10 +133,10 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
         task_id = DEFAULT_TASKS.get(fam, "hopper-medium")
     task = get_task(task_id)
     card.check_family(task)
-    cls = card.agent_class()
+    cls = agent_class(card)
     add("card", True, f"{card.name}: {card.class_path}, an Agent subclass, batch_kind "
         f"{cls.batch_kind!r}")  # fmt: skip
-    config = card.config_for(task)
+    config = config_for(card, task)
     cfg_cls = cls.Config
     frozen = dataclasses.is_dataclass(cfg_cls) and cfg_cls.__dataclass_params__.frozen  # type: ignore[attr-defined]
     names = (

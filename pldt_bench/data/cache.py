@@ -47,8 +47,8 @@ from typing import Any
 import numpy as np
 
 from pldt_bench.catalog import TaskSpec, get_task, registry
+from pldt_bench.catalog.datasets import SLICE_RECIPES, DatasetSpec, dataset_registry
 from pldt_bench.data import minari_io, sources
-from pldt_bench.data.cards import SLICE_RECIPES, DatasetSpec, dataset_registry
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import DataError, UnknownIdError
 from pldt_bench.io import (

@@ -56,7 +56,7 @@ from pldt_bench.paths import catalog_dir
 
 if TYPE_CHECKING:
     from pldt_bench.catalog import TaskSpec
-    from pldt_bench.data.cards import DatasetSpec
+    from pldt_bench.catalog.datasets import DatasetSpec
 
 # DQN-replay (Agarwal et al. 2020) was logged by Dopamine's DQN while it trained, acting
 # ε-greedily with DQNAgent.epsilon_train = 0.01 after the decay (google/dopamine

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from pldt_bench.catalog import TaskSpec, get_task
-from pldt_bench.data.cards import SLICE_RECIPES, DatasetSpec, dataset_registry
+from pldt_bench.catalog.datasets import SLICE_RECIPES, DatasetSpec, dataset_registry
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import DataError, UnknownIdError
 from pldt_bench.io import atomic_write_text

@@ -11,6 +11,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from pldt_bench.catalog.suites import Suite
 from pldt_bench.io import atomic_write_text
 from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, collect, verdict
 from pldt_bench.report.tables import (
@@ -25,7 +26,7 @@ from pldt_bench.report.tables import (
 )
 from pldt_bench.results import ResultsStore
 from pldt_bench.runner.progress import fmt_seconds
-from pldt_bench.runner.suite import RunSpec, Suite, expand
+from pldt_bench.runner.runs import RunSpec, expand
 
 FORMATS = ("md", "csv", "latex")
 

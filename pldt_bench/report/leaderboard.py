@@ -14,14 +14,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pldt_bench.catalog.suites import list_suites
 from pldt_bench.report import budget_table, render_markdown
 from pldt_bench.report.summary import SuiteResults, aggregates, collect, verdict
 from pldt_bench.report.tables import md_table
 from pldt_bench.results import ResultsStore
-from pldt_bench.runner.suite import list_suites, load_suite
+from pldt_bench.runner.runs import load_suite
 
 if TYPE_CHECKING:
-    from pldt_bench.data.cards import DatasetRegistry
+    from pldt_bench.catalog.datasets import DatasetRegistry
 
 MAIN = "cpu-leaderboard"
 
@@ -31,7 +32,7 @@ def datasets_table(res: SuiteResults) -> str:
     then the cards that now pin other data than the runs trained on (rebuilt since), because
     the behaviour-policy column describes what each card builds now."""
     from pldt_bench.catalog import get_task
-    from pldt_bench.data.cards import dataset_registry
+    from pldt_bench.catalog.datasets import dataset_registry
 
     cards = dataset_registry()
     rows = []
@@ -166,9 +167,9 @@ def _rev(x: str) -> str:
 def _current_checksums(res: SuiteResults) -> dict[str, str]:
     """Task label → the checksum its dataset card pins now (tasks with a card and a pin)."""
     from pldt_bench.catalog import get_task
-    from pldt_bench.data.cards import dataset_registry
+    from pldt_bench.catalog.datasets import dataset_registry
     from pldt_bench.errors import BenchError
-    from pldt_bench.runner.suite import task_label
+    from pldt_bench.runner.runs import task_label
 
     cards = dataset_registry()
     out = {}

@@ -293,10 +293,11 @@ def write_site(
     """Write the site into ``out_dir``: one page per suite (``suites``: Suite objects, names or
     .toml paths; default every shipped suite with stored results) and ``index.html``; returns
     the index's path."""
+    from pldt_bench.catalog.suites import list_suites
     from pldt_bench.io import atomic_write_text
     from pldt_bench.report.leaderboard import MAIN, PLOTS
     from pldt_bench.report.plots import draw_figures
-    from pldt_bench.runner.suite import list_suites, load_suite
+    from pldt_bench.runner.runs import load_suite
 
     out = Path(out_dir)
     if suites is None:

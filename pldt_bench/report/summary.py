@@ -23,8 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from pldt_bench.catalog.suites import Suite
 from pldt_bench.results import ResultsStore, RunRecords
-from pldt_bench.runner.suite import RunSpec, Suite, expand, task_label
+from pldt_bench.runner.runs import RunSpec, expand, task_label
 from pldt_bench.scoring import (
     Interval,
     aggregate_intervals,

@@ -12,11 +12,11 @@ _EXPORTS = {
     "SuiteOutcome": "pldt_bench.runner.driver",
     "default_results_root": "pldt_bench.runner.driver",
     "run_suite": "pldt_bench.runner.driver",
-    "RunSpec": "pldt_bench.runner.suite",
-    "Suite": "pldt_bench.runner.suite",
-    "expand": "pldt_bench.runner.suite",
-    "list_suites": "pldt_bench.runner.suite",
-    "load_suite": "pldt_bench.runner.suite",
+    "RunSpec": "pldt_bench.runner.runs",
+    "Suite": "pldt_bench.catalog.suites",
+    "expand": "pldt_bench.runner.runs",
+    "list_suites": "pldt_bench.catalog.suites",
+    "load_suite": "pldt_bench.runner.runs",
 }
 __all__ = sorted(_EXPORTS)
 

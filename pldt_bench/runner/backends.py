@@ -23,7 +23,7 @@ from typing import Any
 
 from pldt_bench.errors import BenchError
 from pldt_bench.runner.execute import CallbackSink, merge_records, run_one
-from pldt_bench.runner.suite import RunSpec
+from pldt_bench.runner.runs import RunSpec
 
 OnEvent = Callable[[tuple[Any, ...]], None]
 OnOutcome = Callable[[dict[str, Any]], None]

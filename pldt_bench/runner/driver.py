@@ -14,11 +14,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pldt_bench.catalog.suites import Suite
 from pldt_bench.errors import BenchError
 from pldt_bench.paths import home
 from pldt_bench.results import ResultsStore
 from pldt_bench.runner.execute import check_store, run_dir
-from pldt_bench.runner.suite import RunSpec, Suite, expand
+from pldt_bench.runner.runs import RunSpec, expand
 
 
 def default_results_root() -> Path:
@@ -194,7 +195,7 @@ class SuiteOutcome:
 def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path) -> None:
     """The cheap checks of a suite session, before any dataset is built: every output folder
     takes files, every run's device exists, and every agent handles its task's action space."""
-    from pldt_bench.algos.cards import load_card
+    from pldt_bench.catalog.agents import load_card
     from pldt_bench.data.cache import cache_root, is_built, resolve
     from pldt_bench.io import check_writable
     from pldt_bench.training.trainer import check_device

@@ -33,7 +33,7 @@ from typing import Any
 from pldt_bench.errors import BenchError
 from pldt_bench.io import LockHeld, disk_error, file_lock
 from pldt_bench.results import ResultsStore, RunFile, eval_record, read_run
-from pldt_bench.runner.suite import RunSpec
+from pldt_bench.runner.runs import RunSpec
 
 # Event tuples put into the sink: ("start", key, steps), ("step", key, step, steps, loss),
 # ("eval", key, step, score_or_return), ("end", key, status, seconds).
@@ -92,10 +92,10 @@ def check_store(run_file: RunFile, spec: RunSpec) -> set[int]:
 def load_episodes(spec: RunSpec, progress: bool = False) -> Any:
     """The run's training set: the task's cached dataset (built on first use) or the suite's
     ``dataset_file``, with the interval-reward transform of an interval variant."""
-    from pldt_bench.algos.cli import _load_episodes
     from pldt_bench.catalog import get_task
+    from pldt_bench.data.training_set import load_training_set
 
-    episodes = _load_episodes(get_task(spec.task_id), spec.dataset_file, progress=progress)
+    episodes = load_training_set(get_task(spec.task_id), spec.dataset_file, progress=progress)
     if spec.reward_interval is not None:
         from pldt_bench.data.transforms import interval_rewards
 
@@ -212,7 +212,8 @@ def _run_one(
                 "error": None,
             }
         put(("start", key, spec.train.steps))
-        from pldt_bench.algos.cards import load_card, make_agent
+        from pldt_bench.algos.registry import make_agent
+        from pldt_bench.catalog.agents import load_card
         from pldt_bench.training.trainer import TrainProgress, train
 
         task = spec.task()

@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from pldt_bench.algos.base import Agent
+from pldt_bench.algos.registry import agent_class, config_for
 from pldt_bench.catalog import TaskSpec
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError
@@ -157,8 +158,8 @@ def preflight(
     task, whether the agent handles the task's action space, the run dir's task and its write
     access. Each failure is one line naming the fix."""
     cfg.check()
-    card.config_for(task, overrides)  # unknown hyperparameters, wrong types, family
-    cls = card.agent_class()
+    config_for(card, task, overrides)  # unknown hyperparameters, wrong types, family
+    cls = agent_class(card)
     discrete = task.discrete_actions  # no environment made: seconds matter here
     if discrete and not getattr(cls, "supports_discrete", False):
         raise BenchError(

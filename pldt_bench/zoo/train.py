@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from pldt_bench.cli.zoo import ALGORITHMS, add_train_arguments
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.data.policy import (
     BehaviourPolicy,
@@ -61,7 +62,6 @@ from pldt_bench.data.policy import (
 )
 from pldt_bench.errors import BenchError, DataError, UnknownIdError
 from pldt_bench.paths import home
-from pldt_bench.zoo.cli import ALGORITHMS, add_train_arguments
 
 CONFIG_VERSION = 1
 

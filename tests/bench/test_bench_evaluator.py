@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import torch
 
-from pldt_bench.algos.cards import make_agent
+from pldt_bench.algos.registry import make_agent
 from pldt_bench.catalog import get_task
 from pldt_bench.environments import make_task_env
 from pldt_bench.evaluation import evaluate

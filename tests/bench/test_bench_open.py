@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from pldt_bench.catalog import get_task
+from pldt_bench.catalog.datasets import get_dataset
 from pldt_bench.data import cache, minari_io
-from pldt_bench.data.cards import get_dataset
 from pldt_bench.data.episodes import EpisodeSet
 
 N = 1_000_000

@@ -159,7 +159,8 @@ def read_root(suite_name: str | None, given: str | None) -> Path:
 
 # ---------------------------------------------------------------------------- run
 def _suite(args: argparse.Namespace) -> Any:
-    from pldt_bench.runner.suite import agent_entry, load_suite
+    from pldt_bench.catalog.suites import agent_entry
+    from pldt_bench.runner.runs import load_suite
 
     suite = load_suite(args.suite)
     if getattr(args, "agent", None):
@@ -192,11 +193,12 @@ def _sigterm_interrupts() -> Iterator[None]:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from pldt_bench.catalog.suites import list_suites
     from pldt_bench.runner.driver import default_results_root, default_runs_root, run_suite
-    from pldt_bench.runner.suite import list_suites, load_suite
+    from pldt_bench.runner.runs import load_suite
 
     if args.list or not args.suite:
-        from pldt_bench.cli import render_table
+        from pldt_bench.cli.common import render_table
 
         rows = []
         for name in list_suites():
@@ -241,12 +243,12 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
-    from pldt_bench.cli import render_table
+    from pldt_bench.cli.common import render_table
     from pldt_bench.data.cache import is_built, resolve
     from pldt_bench.results import ResultsStore
     from pldt_bench.runner.driver import datasets_needed, plan
     from pldt_bench.runner.progress import fmt_seconds
-    from pldt_bench.runner.suite import estimate_seconds, expand
+    from pldt_bench.runner.runs import estimate_seconds, expand
 
     runs = expand(suite)
     states = plan(runs, ResultsStore(results), runs_dir)
@@ -442,7 +444,7 @@ def _quickstart(args: argparse.Namespace) -> int:
     from pldt_bench.paths import home
     from pldt_bench.results import ResultsStore
     from pldt_bench.runner.driver import run_suite
-    from pldt_bench.runner.suite import load_suite
+    from pldt_bench.runner.runs import load_suite
 
     t0 = time.perf_counter()
     suite = load_suite(args.suite)

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pldt_bench.cli.common import dispatch, render_table
 from pldt_bench.errors import BenchError
 
 if TYPE_CHECKING:
@@ -143,53 +144,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 # ---------------------------------------------------------------------------- train
-def _load_episodes(task: Any, dataset_file: str | None, progress: bool = True) -> Any:
-    """The task's training set: a user's .npz, or the dataset cache (built on first use)."""
-    from pldt_bench.data.episodes import EpisodeSet
-
-    if dataset_file:
-        episodes = EpisodeSet.load_npz(dataset_file)
-        from pldt_bench.environments import make_task_env
-
-        env = make_task_env(task)
-        try:
-            episodes.check_spaces(env.observation_space, env.action_space)
-        finally:
-            env.close()
-        # A delayed task trains on delayed rewards; a user's dense file is transformed like the
-        # cache transforms the task's own dataset.
-        if (
-            task.reward_transform == "delayed"
-            and episodes.metadata.get("reward_transform") != "delayed"
-        ):
-            from pldt_bench.data.transforms import delayed_rewards
-
-            episodes = delayed_rewards(episodes)
-        return episodes
-    try:
-        from pldt_bench.data.cache import load_dataset
-    except ModuleNotFoundError as exc:
-        if exc.name != "pldt_bench.data.cache":
-            raise
-        raise BenchError(
-            f"the dataset cache is not available in this installation; pass --dataset-file "
-            f"with an EpisodeSet .npz for {task.id!r}"
-        ) from None
-    from pldt_bench.data.cache import is_built
-
-    if progress or is_built(task.dataset_id):
-        return load_dataset(task.id, progress=progress)
-    # --no-progress hides the bar, not the fact that a build takes minutes.
-    import time
-
-    print(f"building dataset {task.dataset_id} for {task.id} (offline; this can take minutes)",
-          file=sys.stderr, flush=True)  # fmt: skip
-    t0 = time.perf_counter()
-    episodes = load_dataset(task.id, progress=False)
-    print(f"built {task.dataset_id} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    return episodes
-
-
 def _default_run_dir(card_name: str, task_id: str, seed: int) -> Path:
     from pldt_bench.paths import home
 
@@ -197,8 +151,10 @@ def _default_run_dir(card_name: str, task_id: str, seed: int) -> Path:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from pldt_bench.algos.cards import load_card, make_agent, parse_overrides
+    from pldt_bench.algos.registry import agent_class, make_agent, parse_overrides
     from pldt_bench.catalog import get_task
+    from pldt_bench.catalog.agents import load_card
+    from pldt_bench.data import training_set
     from pldt_bench.training import TrainConfig, train
     from pldt_bench.training.trainer import preflight
 
@@ -206,7 +162,7 @@ def _train(args: argparse.Namespace) -> int:
     card = load_card(args.agent)
     task = get_task(args.task)
     card.check_family(task)
-    overrides = parse_overrides(card.agent_class().Config, args.set)
+    overrides = parse_overrides(agent_class(card).Config, args.set)
     budget = card.training_for(task)
     steps = args.steps if args.steps is not None else budget.get("steps")
     if steps is None:
@@ -227,7 +183,9 @@ def _train(args: argparse.Namespace) -> int:
     # Budget, device, hyperparameters, action space, run dir: seconds, before the (possibly
     # long) dataset build.
     preflight(card, task, overrides, cfg, run_dir, resume=args.resume)
-    episodes = _load_episodes(task, args.dataset_file, progress=not args.no_progress)
+    episodes = training_set.load_training_set(
+        task, args.dataset_file, progress=not args.no_progress
+    )
     agent = make_agent(card, task, episodes, args.seed, overrides, device=args.device)
     info = {
         "card": str(card.file) if card.file else card.name,
@@ -308,21 +266,22 @@ def _resolve_checkpoint_class(
 ) -> type[Agent]:
     """The Agent class a checkpoint needs: --agent's card, the run's card, a shipped card of the
     checkpoint's agent name, or its recorded import path."""
-    from pldt_bench.algos.cards import list_cards, load_card, resolve_class
+    from pldt_bench.algos.registry import agent_class, resolve_class
+    from pldt_bench.catalog.agents import list_cards, load_card
 
     if agent_arg:
-        return load_card(agent_arg).agent_class()
+        return agent_class(load_card(agent_arg))
     card_ref = _run_card(stem)
     if card_ref:
         try:
-            return load_card(card_ref).agent_class()
+            return agent_class(load_card(card_ref))
         except BenchError:
             pass  # the card moved; fall back on the names the checkpoint records
     name = meta.get("agent")
     if name in list_cards():
         card = load_card(name)
         if card.class_path == meta.get("class"):
-            return card.agent_class()
+            return agent_class(card)
     return resolve_class(str(meta.get("class")), None, f"checkpoint {stem}")
 
 
@@ -398,8 +357,7 @@ def _card_record(card: Any) -> dict[str, Any]:
 
 
 def _agents(args: argparse.Namespace) -> int:
-    from pldt_bench.algos.cards import list_cards, load_card
-    from pldt_bench.cli import render_table
+    from pldt_bench.catalog.agents import list_cards, load_card
 
     if args.action == "show":
         card = load_card(args.name)
@@ -450,7 +408,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="pldt-bench")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     register(sub)
-    from pldt_bench.cli import dispatch
 
     return dispatch(parser.parse_args(argv))
 

@@ -1,7 +1,8 @@
 """Suites: which agents × tasks × seeds × budget a benchmark runs (``suites/<name>.toml``).
 
-A suite is data, read into a frozen :class:`Suite` and expanded into one :class:`RunSpec` per
-(agent, task, reward interval, seed). Fields (``docs/runner.md`` walks through them)::
+A suite is data, read into a frozen :class:`Suite`; :mod:`pldt_bench.runner.runs` expands it
+into one ``RunSpec`` per (agent, task, reward interval, seed) and checks each run's
+hyperparameters against its agent's Config. Fields (``docs/runner.md`` walks through them)::
 
     name = "quick"                       # must match the file name
     description = "one line"
@@ -44,28 +45,23 @@ return, which the wrapper keeps in ``info["dense_reward"]``.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from pldt_bench.catalog import (
+from pldt_bench.catalog.agents import load_card
+from pldt_bench.catalog.tasks import (
     MAX_COUNT,
-    TaskSpec,
-    WrapperSpec,
     display_path,
-    get_task,
     is_finite_number,
     read_toml,
     registry,
 )
 from pldt_bench.errors import BenchError, CatalogError, UnknownIdError
 from pldt_bench.paths import catalog_dir
-from pldt_bench.training.trainer import TrainConfig
 
 SUITE_FIELDS = {
     "name", "description", "tasks", "seeds", "reward_intervals", "reference_agent", "notes",
@@ -79,8 +75,6 @@ BUDGET_INT_FIELDS = {
     "eval_n_envs": 1, "checkpoint_every": 0, "log_every": 1,
 }  # fmt: skip
 BUDGET_FIELDS = {*BUDGET_INT_FIELDS, "checkpoint_every_s"}
-CONFIG_HASH_VERSION = 1
-"""Bumped when what the config hash covers changes (old results then read as another config)."""
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,99}$")
 
 
@@ -94,9 +88,6 @@ class _IdPattern:
 
 _ID = _IdPattern()
 _MAX_REF = 1024  # a card reference longer than this is a mistake (and beyond a file name's limit)
-# Bookkeeping the runner sets when neither card nor suite does (trainer defaults are for
-# 100k-step runs: checkpoint every 10k would lose a whole short run to a crash).
-_RUNNER_BUDGET = {"eval_every": 0, "eval_episodes": 10, "log_every": 100}
 
 
 @dataclass(frozen=True)
@@ -211,129 +202,6 @@ class Suite:
         return display_path(self.file) if self.file else f"suite {self.name!r}"
 
 
-@dataclass(frozen=True)
-class RunSpec:
-    """One run of a suite: everything a worker needs, as plain picklable data."""
-
-    suite: str
-    """Suite name (the results folder)."""
-    agent_id: str
-    """Agent entry label."""
-    card: str
-    """Shipped card name or card file path."""
-    agent_class: str
-    """The card's implementation, 'module:Class' (recorded with the results)."""
-    overrides: dict[str, Any] = field(hash=False)
-    """Hyperparameter overrides on top of the card."""
-    config: dict[str, Any] = field(hash=False)
-    """The agent's resolved Config (card tables + overrides) as plain data."""
-    task_id: str = ""
-    """Registry task id."""
-    reward_interval: int | None = None
-    """Interval-reward variant (None: the task as registered)."""
-    seed: int = 0
-    """Training seed (also the agent's)."""
-    train: TrainConfig = field(default_factory=TrainConfig)
-    """Budget and bookkeeping for the trainer."""
-    dataset_file: str | None = None
-    """EpisodeSet .npz to train on instead of the task's dataset."""
-    config_hash: str = ""
-    """Hash of everything that decides the results (see :func:`config_hash`)."""
-
-    @property
-    def task_label(self) -> str:
-        """Task column / folder: the task id, with '@interval<k>' for an interval variant."""
-        return task_label(self.task_id, self.reward_interval)
-
-    @property
-    def key(self) -> str:
-        """Run key, also its path under ``results/<suite>/``: 'dt/hopper-medium/seed0'."""
-        return f"{self.agent_id}/{self.task_label}/seed{self.seed}"
-
-    def task(self) -> TaskSpec:
-        """The TaskSpec the run trains and evaluates on (the interval variant, if any)."""
-        return with_reward_interval(get_task(self.task_id), self.reward_interval)
-
-
-def task_label(task_id: str, reward_interval: int | None) -> str:
-    return task_id if reward_interval is None else f"{task_id}@interval{reward_interval}"
-
-
-def with_reward_interval(task: TaskSpec, interval: int | None) -> TaskSpec:
-    """The task with its reward released every ``interval`` steps (None: unchanged).
-
-    The id stays the registry's (the env's spaces, checkpoints and normalisation are the dense
-    task's); the interval-reward wrapper goes last so that it sees the time limit. The seed
-    paper's scores are dropped: they were measured with dense rewards."""
-    if interval is None:
-        return task
-    if task.reward_transform is not None:
-        raise BenchError(
-            f"task {task.id!r} already transforms its rewards ({task.reward_transform}); use "
-            f"reward_intervals with a dense task such as {task.parent!r}"
-        )
-    return dataclasses.replace(
-        task,
-        wrappers=(
-            *task.wrappers,
-            WrapperSpec("interval_reward", MappingProxyType({"interval": interval})),
-        ),
-        paper_scores=MappingProxyType({}),
-        paper_source="",
-        description=f"{task.description} (reward released every {interval} steps)",
-    )
-
-
-HASH_OMIT_AT_DEFAULT = "omit_at_default"
-"""Agent Config field metadata ``{"hash": HASH_OMIT_AT_DEFAULT}``: the field is left out of the
-config hash while it holds its default. Mark a field with it when you *add* it with a default
-that keeps the old behaviour, so results stored before it existed stay valid (an unmarked new
-field changes every hash and the runner retrains those runs). Never mark an existing field:
-its value is already in stored hashes. Changing a marked field's default is a behaviour change
-the hash cannot see: give the new behaviour a new value instead."""
-
-
-def hashed_config(config: Any) -> dict[str, Any]:
-    """An agent Config (dataclass) as the mapping its hash covers: every field, except fields
-    marked ``HASH_OMIT_AT_DEFAULT`` that hold their default."""
-    out = dataclasses.asdict(config)
-    for f in dataclasses.fields(config):
-        if f.metadata.get("hash") != HASH_OMIT_AT_DEFAULT:
-            continue
-        if f.default is not dataclasses.MISSING:
-            default = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            default = f.default_factory()
-        else:
-            raise TypeError(
-                f"{type(config).__name__}.{f.name}: {HASH_OMIT_AT_DEFAULT} needs a default"
-            )
-        if (
-            getattr(config, f.name) == default
-        ):  # the value itself: asdict turns dataclasses into dicts
-            del out[f.name]
-    return out
-
-
-def config_hash(
-    agent_class: str, config: Mapping[str, Any], task_id: str, reward_interval: int | None,
-    seed: int, train: TrainConfig, dataset: str,
-) -> str:  # fmt: skip
-    """sha256 of what decides a run's numbers: agent class and Config, task, reward interval,
-    seed, dataset, and the budget fields that change training or evaluation (steps, evaluation
-    steps, episodes, seeds, episode cap, target). Bookkeeping (checkpoint and log intervals,
-    evaluation batch size, device) is left out, so changing it keeps the results valid."""
-    payload = {
-        "v": CONFIG_HASH_VERSION, "class": agent_class, "config": dict(config), "task": task_id,
-        "reward_interval": reward_interval, "seed": seed, "dataset": dataset,
-        "steps": train.steps, "eval_every": train.eval_every, "eval_episodes": train.eval_episodes,
-        "eval_seed": train.first_eval_seed, "eval_max_episode_steps": train.eval_max_episode_steps,
-        "target_return": train.target_return,
-    }  # fmt: skip
-    text = json.dumps(payload, sort_keys=True, default=str)
-    return "sha256:" + hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
 # ---------------------------------------------------------------------------- loading
 def _bad(where: str, name: str, want: str, got: Any) -> CatalogError:
     return CatalogError(f"{where}: field {name!r} must be {want}, got {got!r}")
@@ -383,10 +251,11 @@ def list_suites() -> list[str]:
     return sorted(p.stem for p in catalog_dir("suites").glob("*.toml"))
 
 
-def load_suite(name_or_path: str | Path) -> Suite:
-    """A shipped suite by name ('quick') or any suite file by path."""
+def read_suite(name_or_path: str | Path) -> Suite:
+    """A shipped suite by name ('quick') or any suite file by path, as the file says it (the
+    runner's ``load_suite`` also checks that every run can be built)."""
     path = _suite_path(name_or_path)
-    return parse_suite(read_toml(path), display_path(path), path.resolve())
+    return suite_from_doc(read_toml(path), display_path(path), path.resolve())
 
 
 def _card_ref(ref: str, base: Path | None) -> str:
@@ -401,8 +270,6 @@ def _card_ref(ref: str, base: Path | None) -> str:
 
 def agent_entry(card_ref: str, where: str = "--agent") -> AgentEntry:
     """An agent entry for a card given on the command line (id = the card's name)."""
-    from pldt_bench.algos.cards import load_card
-
     ref = _card_ref(card_ref, Path.cwd())
     card = load_card(ref)
     if not _ID.match(card.name):
@@ -414,11 +281,9 @@ def agent_entry(card_ref: str, where: str = "--agent") -> AgentEntry:
     )
 
 
-def parse_suite(doc: Mapping[str, Any], where: str, file: Path | None = None) -> Suite:
+def suite_from_doc(doc: Mapping[str, Any], where: str, file: Path | None = None) -> Suite:
     """Validate a suite's parsed TOML (``where`` names it in errors); ids are checked against
     the task registry and the agent cards."""
-    from pldt_bench.algos.cards import load_card
-
     unknown = sorted(set(doc) - SUITE_FIELDS)
     if unknown:
         raise CatalogError(
@@ -540,8 +405,8 @@ def parse_suite(doc: Mapping[str, Any], where: str, file: Path | None = None) ->
         overrides = a.get("set", {})
         if not isinstance(overrides, dict):
             raise _bad(aw, "set", "a table of hyperparameters", overrides)
-        for tid in tasks_raw:  # unknown hyperparameters, wrong types, unsupported families
-            card.config_for(reg[tid], overrides)
+        for tid in tasks_raw:  # hyperparameter names and types: runner.runs.expand
+            card.check_family(reg[tid])
         for k in ("ms_per_step", "eval_s"):
             v = a.get(k)
             if v is not None and (not is_finite_number(v) or v < 0):
@@ -576,93 +441,4 @@ def parse_suite(doc: Mapping[str, Any], where: str, file: Path | None = None) ->
         seeds=tuple(seeds), budget=MappingProxyType(budget), reward_intervals=intervals,
         reference_agent=ref_agent, notes=tuple(notes), file=file,
     )  # fmt: skip
-    expand(suite)  # every budget resolvable and possible
     return suite
-
-
-# ---------------------------------------------------------------------------- the grid
-def _train_config(
-    suite: Suite, agent: AgentEntry, card: Any, task: TaskSpec, entry: TaskEntry, seed: int
-) -> TrainConfig:
-    from_card = card.training_for(task)
-    ours = {**suite.budget, **agent.budget}
-    if (
-        "steps" in ours
-        and "eval_every" not in ours
-        and from_card.get("eval_every", 0) > ours["steps"]
-    ):
-        from_card = {**from_card, "eval_every": 0}  # the authors' interval is longer than this run
-    merged: dict[str, Any] = {**_RUNNER_BUDGET, **from_card, **ours}
-    if "steps" not in merged:
-        raise BenchError(
-            f"{suite.where}: no training budget for agent {agent.id!r} on {task.id!r} (its card has "
-            "no [training] steps); set [budget] steps or the agent's budget = { steps = N }"
-        )
-    steps = merged["steps"]
-    if merged.get("eval_every", 0) > steps:
-        raise BenchError(
-            f"{suite.where}: agent {agent.id!r}: eval_every = {merged['eval_every']} is more than "
-            f"steps = {steps}; lower eval_every (0 evaluates only at the end)"
-        )
-    merged.setdefault("checkpoint_every", max(1, steps // 10))
-    cfg = TrainConfig(
-        steps=steps, eval_every=merged["eval_every"], eval_episodes=merged["eval_episodes"],
-        checkpoint_every=merged["checkpoint_every"],
-        checkpoint_every_s=float(merged.get("checkpoint_every_s", 300.0)),
-        log_every=min(merged["log_every"], steps), seed=seed, target_return=entry.target_return,
-        eval_max_episode_steps=merged.get("eval_max_episode_steps"),
-        eval_n_envs=merged.get("eval_n_envs"), tensorboard=False,
-    )  # fmt: skip
-    try:
-        cfg.check()
-    except BenchError as exc:
-        raise BenchError(f"{suite.where}: agent {agent.id!r}: {exc}") from None
-    return cfg
-
-
-def expand(suite: Suite) -> list[RunSpec]:
-    """Every run of the suite, in table order: agent, task, reward interval, seed."""
-    from pldt_bench.algos.cards import load_card
-
-    runs = []
-    for agent in suite.agents:
-        card = load_card(agent.card)
-        cls_path = card.class_path
-        for entry in suite.tasks:
-            base_task = get_task(entry.id)
-            cfg_obj = card.config_for(base_task, agent.overrides)
-            config = dataclasses.asdict(cfg_obj)
-            for interval in suite.reward_intervals:
-                task = with_reward_interval(base_task, interval)
-                dataset = entry.dataset_file or task.dataset_id
-                for seed in suite.seeds:
-                    train = _train_config(suite, agent, card, task, entry, seed)
-                    runs.append(
-                        RunSpec(
-                            suite=suite.name, agent_id=agent.id, card=agent.card,
-                            agent_class=cls_path, overrides=dict(agent.overrides), config=config,
-                            task_id=entry.id, reward_interval=interval, seed=seed, train=train,
-                            dataset_file=entry.dataset_file,
-                            config_hash=config_hash(
-                                cls_path, hashed_config(cfg_obj), entry.id, interval, seed, train,
-                                Path(dataset).name if entry.dataset_file else dataset,
-                            ),
-                        )
-                    )  # fmt: skip
-    return runs
-
-
-def estimate_seconds(suite: Suite, runs: Sequence[RunSpec]) -> float | None:
-    """CPU seconds the runs need by the agents' stated ms_per_step and eval_s (None when an
-    agent states no cost)."""
-    total = 0.0
-    by_id = {a.id: a for a in suite.agents}
-    for r in runs:
-        a = by_id.get(r.agent_id)
-        if a is None or a.ms_per_step is None:
-            return None
-        n_evals = (r.train.steps // r.train.eval_every if r.train.eval_every else 0) + (
-            0 if r.train.eval_every and r.train.steps % r.train.eval_every == 0 else 1
-        )
-        total += r.train.steps * a.ms_per_step / 1000 + n_evals * (a.eval_s or 0.0)
-    return total

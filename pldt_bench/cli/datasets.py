@@ -13,8 +13,8 @@ import json
 import sys
 from typing import Any
 
+from pldt_bench.catalog.datasets import DatasetSpec, dataset_registry
 from pldt_bench.data import cache, sources
-from pldt_bench.data.cards import DatasetSpec, dataset_registry
 from pldt_bench.errors import BenchError
 
 

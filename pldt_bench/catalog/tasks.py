@@ -1,4 +1,4 @@
-"""Catalogues as data: read and validate the TOML files under ``envs/`` into frozen specs.
+"""The task catalogue: read and validate the TOML files under ``envs/`` into frozen specs.
 
 One TOML file per task family. A file declares the family's defaults, one ``[env.NAME]`` table
 per environment (Gymnasium id, kwargs, wrappers, episode length, return-to-go convention,

@@ -2,7 +2,8 @@
 hyperparameters per task family, where it comes from and what its authors report.
 
 A card is data, read into a frozen :class:`AgentCard`; the implementation is any importable
-``module:Class`` subclassing :class:`~pldt_bench.algos.base.Agent`. A user's card may sit
+``module:Class`` subclassing :class:`~pldt_bench.algos.base.Agent`, which
+:mod:`pldt_bench.algos.registry` resolves (this module imports no agent code). A user's card may sit
 anywhere and carry ``path = "dir"`` (relative to the card file), which is put on ``sys.path``
 when the class is resolved, so the user's module needs no install and nothing in the package
 is edited. Fields (``docs/agents.md`` walks through them)::
@@ -38,28 +39,15 @@ The seed paper's per-task scores for every agent already live in the task regist
 
 from __future__ import annotations
 
-import dataclasses
-import importlib
-import sys
-import types
-import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from pldt_bench.catalog import FAMILIES, TaskSpec, read_toml, registry
+from pldt_bench.catalog.tasks import FAMILIES, TaskSpec, read_toml, registry
 from pldt_bench.errors import BenchError, CatalogError, UnknownIdError
 from pldt_bench.paths import catalog_dir
-
-if TYPE_CHECKING:
-    from pldt_bench.algos.base import Agent
-
-if sys.version_info >= (3, 11):
-    pass
-else:  # pragma: no cover - exercised on Python 3.10 only
-    pass
 
 _FIELDS = {
     "name", "class", "path", "citation", "description", "families", "paper_scores_key",
@@ -119,7 +107,7 @@ class AgentCard:
             raise BenchError(
                 f"agent card {self.name!r} does not support the {task.family} family (task "
                 f"{task.id!r}; it lists {', '.join(self.families)}); add {task.family!r} to "
-                f"`families` and a [hyperparameters.{task.family}] table in {self._where}"
+                f"`families` and a [hyperparameters.{task.family}] table in {self.where}"
             )
 
     def hyperparameter_layers(self, task: TaskSpec) -> list[tuple[str, Mapping[str, Any]]]:
@@ -146,32 +134,6 @@ class AgentCard:
         self.check_family(task)
         return {**self.training.get("default", {}), **self.training.get(task.family, {})}
 
-    # ------------------------------------------------------------------ implementation
-    def agent_class(self) -> type[Agent]:
-        """Import and return the Agent subclass the card names (errors name the fix)."""
-        return resolve_class(self.class_path, self.import_dir, self._where)
-
-    def config_for(self, task: TaskSpec, overrides: Mapping[str, Any] | None = None) -> Any:
-        """The agent's frozen Config for ``task``: card tables merged, then ``overrides``."""
-        from pldt_bench.algos.base import config_from_mapping
-
-        cls = self.agent_class()
-        known = {f.name for f in dataclasses.fields(cls.Config)}
-        layers = self.hyperparameter_layers(task)
-        if overrides:
-            layers.append(("--set", overrides))
-        merged: dict[str, Any] = {}
-        for where, table in layers:
-            unknown = sorted(set(table) - known)
-            if unknown:
-                raise BenchError(
-                    f"{self._where} {where}: unknown hyperparameter(s) "
-                    f"{', '.join(map(repr, unknown))} for {cls.__name__}; known: "
-                    f"{', '.join(sorted(known))}"
-                )
-            merged.update(table)
-        return config_from_mapping(cls.Config, merged, f"{self._where} for task {task.id!r}")
-
     # ------------------------------------------------------------------ reported scores
     def paper_scores(self, task: TaskSpec) -> list[tuple[float, str]]:
         """Every reported score of this agent on ``task``: (score, source), the task
@@ -185,7 +147,8 @@ class AgentCard:
         return out
 
     @property
-    def _where(self) -> str:
+    def where(self) -> str:
+        """The card as error messages name it."""
         return (
             f"agent card {self.name!r} ({self.file})" if self.file else f"agent card {self.name!r}"
         )
@@ -383,135 +346,3 @@ def load_card(name_or_path: str | Path) -> AgentCard:
             f"{_where(path)}: name = {card.name!r} must match the file name {text!r}"
         )
     return card
-
-
-# ---------------------------------------------------------------------------- classes
-def resolve_class(
-    class_path: str, import_dir: Path | None = None, where: str = "agent card"
-) -> type[Agent]:
-    """Import ``module:Class`` (with ``import_dir`` on sys.path) and check it is an Agent."""
-    from pldt_bench.algos.base import Agent
-
-    module_name, _, cls_name = class_path.partition(":")
-    if import_dir is not None and str(import_dir) not in sys.path:
-        sys.path.insert(0, str(import_dir))
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name and (module_name == exc.name or module_name.startswith(exc.name + ".")):
-            hint = (
-                f"it is looked up under {import_dir} and sys.path"
-                if import_dir
-                else 'set `path = "dir"` in the card (relative to it) or install the module'
-            )
-            raise BenchError(
-                f"{where}: cannot import module {module_name!r} (class = {class_path!r}); "
-                f"check its name — {hint}"
-            ) from None
-        raise BenchError(
-            f"{where}: importing {module_name!r} failed: module {exc.name!r} is missing; install it"
-        ) from None
-    except Exception as exc:  # a broken user module: one line, naming it
-        raise BenchError(
-            f"{where}: importing {module_name!r} failed ({type(exc).__name__}: "
-            f"{str(exc).splitlines()[0] if str(exc) else ''}); fix that module"
-        ) from None
-    cls = getattr(module, cls_name, None)
-    if cls is None:
-        raise BenchError(
-            f"{where}: module {module_name!r} has no {cls_name!r}; check `class` in the card"
-        )
-    if not isinstance(cls, type) or not issubclass(cls, Agent):
-        raise BenchError(
-            f"{where}: {class_path!r} is not a subclass of pldt_bench.algos.base.Agent; "
-            "subclass Agent (see docs/agents.md)"
-        )
-    if not dataclasses.is_dataclass(getattr(cls, "Config", None)):
-        raise BenchError(f"{where}: {class_path!r} needs a `Config` dataclass class attribute")
-    return cls
-
-
-def make_agent(
-    card: AgentCard | str | Path,
-    task: TaskSpec | str,
-    episodes: Any,
-    seed: int,
-    overrides: Mapping[str, Any] | None = None,
-    device: str = "cpu",
-) -> Any:
-    """Build the card's agent for ``task`` from its training set (observation statistics come
-    from ``episodes``), with the card's hyperparameters merged and ``overrides`` on top."""
-    from pldt_bench.algos.base import TaskInfo
-    from pldt_bench.catalog import get_task
-
-    card = card if isinstance(card, AgentCard) else load_card(card)
-    spec = get_task(task) if isinstance(task, str) else task
-    cls = card.agent_class()
-    config = card.config_for(spec, overrides)
-    return cls(TaskInfo.from_task(spec, episodes), config, seed, device)
-
-
-# ---------------------------------------------------------------------------- --set
-_TRUE, _FALSE = {"true", "1", "yes", "on"}, {"false", "0", "no", "off"}
-
-
-def _convert(text: str, kind: Any, name: str) -> Any:
-    origin, args = typing.get_origin(kind), typing.get_args(kind)
-    if origin in (typing.Union, types.UnionType):
-        if type(None) in args and text.strip().lower() in {"none", "null"}:
-            return None
-        last: BenchError | None = None
-        for arg in (a for a in args if a is not type(None)):
-            try:
-                return _convert(text, arg, name)
-            except BenchError as exc:
-                last = exc
-        raise last or BenchError(f"--set {name}: cannot read {text!r}")
-    if origin is typing.Literal:
-        if text not in [str(a) for a in args]:
-            raise BenchError(f"--set {name}={text}: must be one of {', '.join(map(str, args))}")
-        return next(a for a in args if str(a) == text)
-    if origin is tuple:
-        parts = [p.strip() for p in text.strip("()[] ").split(",") if p.strip()]
-        elem = args[0] if args else str
-        return tuple(_convert(p, elem, name) for p in parts)
-    if kind is bool:
-        low = text.strip().lower()
-        if low in _TRUE | _FALSE:
-            return low in _TRUE
-        raise BenchError(f"--set {name}={text}: must be true or false")
-    if kind is int:
-        try:
-            value = float(text)
-        except ValueError:
-            raise BenchError(f"--set {name}={text}: must be an integer") from None
-        if not value.is_integer():
-            raise BenchError(f"--set {name}={text}: must be an integer")
-        return int(value)
-    if kind is float:
-        try:
-            return float(text)
-        except ValueError:
-            raise BenchError(f"--set {name}={text}: must be a number") from None
-    return text
-
-
-def parse_overrides(config_cls: type, items: Sequence[str]) -> dict[str, Any]:
-    """``["lr=3e-4", "n_layer=2"]`` → typed values, by the Config's field types."""
-    hints = typing.get_type_hints(config_cls)
-    known = {f.name for f in dataclasses.fields(config_cls)}
-    out: dict[str, Any] = {}
-    for item in items:
-        name, sep, text = item.partition("=")
-        name = name.strip()
-        if not sep or not name:
-            raise BenchError(f"--set {item!r}: write key=value, e.g. --set lr=3e-4")
-        if name not in known:
-            raise UnknownIdError(
-                "hyperparameter",
-                name,
-                known,
-                hint=f"({config_cls.__qualname__} has {', '.join(sorted(known))})",
-            )
-        out[name] = _convert(text.strip(), hints.get(name, str), name)
-    return out

@@ -23,7 +23,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, ClassVar
 
-from pldt_bench.catalog import (
+from pldt_bench.catalog.tasks import (
     MAX_COUNT,
     Fields,
     IdLookup,
