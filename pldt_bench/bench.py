@@ -33,8 +33,15 @@ from typing import Any
 
 import numpy as np
 
+from pldt_bench.algos.base import TaskInfo
 from pldt_bench.algos.registry import agent_class, config_for
+from pldt_bench.catalog import get_task
+from pldt_bench.catalog.agents import list_cards, load_card
+from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError
+from pldt_bench.paths import home
+from pldt_bench.precision import native_bf16
+from pldt_bench.runner.runs import load_suite
 from pldt_bench.text import render_table
 
 BENCH_FORMAT = 1
@@ -173,7 +180,6 @@ class Row:
 
 def _episodes(task: Any, n: int, rng: np.random.Generator) -> Any:
     """``n`` random episodes shaped like the task (observations, actions, rewards)."""
-    from pldt_bench.data.episodes import EpisodeSet
 
     steps = min(task.max_episode_steps, 1000)
     eps = []
@@ -246,8 +252,6 @@ def env_step_ms(spec: Any, n_envs: int, steps: int) -> float:
     """CPU ms of one step of ``n_envs`` of the task's environments with random actions."""
     import gymnasium as gym
 
-    import pldt_bench  # noqa: F401  (registers the environments)
-
     envs = [gym.make(spec.gym_id) for _ in range(n_envs)]
     try:
         for i, env in enumerate(envs):
@@ -278,12 +282,6 @@ def run_bench(
 ) -> dict[str, Any]:
     """All figures as a JSON-able dict (see the module docstring)."""
     import torch
-
-    from pldt_bench.algos.base import TaskInfo
-    from pldt_bench.catalog import get_task
-    from pldt_bench.catalog.agents import list_cards, load_card
-    from pldt_bench.precision import native_bf16
-    from pldt_bench.runner.runs import load_suite
 
     if steps < 1:
         raise BenchError(f"--steps must be a positive integer, got {steps}")
@@ -399,7 +397,6 @@ def render(result: dict[str, Any]) -> str:
 
 # ---------------------------------------------------------------------------- stored figures
 def bench_dir() -> Path:
-    from pldt_bench.paths import home
 
     return home() / "bench"
 

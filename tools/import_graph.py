@@ -202,7 +202,7 @@ def summary(pic: Picture) -> dict[str, object]:
     back_up = sorted(
         (a, b) for a, b in room_edges if a in FLOORS and b in FLOORS and FLOORS[b] > FLOORS[a]
     )
-    own_lazy = [x for x in pic.lazy]
+    sites = sorted({(m, line) for m, line, _ in pic.lazy})  # one per import statement
     return {
         "rooms": len(rooms),
         "unplaced_rooms": [r for r in rooms if r not in FLOORS],
@@ -211,8 +211,8 @@ def summary(pic: Picture) -> dict[str, object]:
         "circles": [" <-> ".join(c) for c in circles(pic.edges)],
         "files_over_600_lines": [f"{m} ({n})" for m, n in sorted(pic.long_files)],
         "functions_over_80_lines": [f"{m}.{f} ({n})" for m, f, n in sorted(pic.long_functions)],
-        "lazy_own_imports": len(own_lazy),
-        "lazy_own_import_sites": [f"{m}:{line} -> {t}" for m, line, t in own_lazy],
+        "lazy_own_imports": len(sites),
+        "lazy_own_import_sites": [f"{m}:{line}" for m, line in sites],
     }
 
 

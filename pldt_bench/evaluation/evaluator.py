@@ -35,8 +35,11 @@ from typing import Any
 
 import numpy as np
 
+from pldt_bench.algos.base import Agent, seeded
 from pldt_bench.catalog import Reference, TaskSpec, get_task, registry
+from pldt_bench.environments import make_task_env
 from pldt_bench.errors import BenchError
+from pldt_bench.scoring import normalized_score
 
 
 @dataclass(frozen=True)
@@ -142,8 +145,6 @@ def seeded_devices(seed: int, device: Any = "cpu") -> Iterator[None]:
     an evaluation inside training does not shift the training's random stream."""
     import torch
 
-    from pldt_bench.algos.base import seeded
-
     device = torch.device(device)
     with seeded(seed):
         if device.type != "cuda":
@@ -162,7 +163,6 @@ def _positive_int(name: str, value: Any) -> int:
 
 
 def _normalise(returns: np.ndarray, ref: Reference) -> np.ndarray | None:
-    from pldt_bench.scoring import normalized_score
 
     return normalized_score(returns, ref) if ref.ready else None
 
@@ -249,8 +249,6 @@ def evaluate(
     ``target_return`` defaults to the task's first return-to-go target; ``max_episode_steps``
     shortens (or lengthens) the task's time limit, e.g. for tests; ``env_overrides`` go to the
     environment (``direction=-1.0``). See the module docstring for the protocol."""
-    from pldt_bench.algos.base import Agent
-    from pldt_bench.environments import make_task_env
 
     spec = get_task(task) if isinstance(task, str) else task
     episodes = _positive_int("episodes", episodes)

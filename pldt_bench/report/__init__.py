@@ -12,12 +12,15 @@ from pathlib import Path
 from typing import Any
 
 from pldt_bench.catalog.suites import Suite
+from pldt_bench.errors import BenchError
 from pldt_bench.io import atomic_write_text
+from pldt_bench.report.plots import draw_figures
 from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, collect, verdict
 from pldt_bench.report.tables import (
     WHICH,
     aggregates_table,
     improvement_table,
+    md_table,
     reported_table,
     score_table,
     summary_csv,
@@ -54,7 +57,6 @@ def model_summary(config: Mapping[str, Any]) -> str:
 
 def budget_table(res: SuiteResults) -> str:
     """Per agent: updates, evaluations, model, stated and measured cost."""
-    from pldt_bench.report.tables import md_table
 
     first: dict[str, RunSpec] = {}
     for spec in expand(res.suite):
@@ -216,7 +218,6 @@ def write_report(
 ) -> dict[str, Path]:
     """Write report.md / summary.csv / evaluations.csv / report.tex and the PNG plots into
     ``out_dir``; returns what was written, by kind."""
-    from pldt_bench.errors import BenchError
 
     formats = list(formats)
     bad = [f for f in formats if f not in FORMATS]
@@ -231,8 +232,6 @@ def write_report(
     written: dict[str, Path] = {}
     pngs: list[str] = []
     if plots:
-        from pldt_bench.report.plots import draw_figures
-
         for name, p in draw_figures(res, agg, out).items():
             if p is not None:
                 written[name] = p

@@ -32,6 +32,7 @@ import numpy as np
 from pldt_bench.catalog import get_task
 from pldt_bench.errors import BenchError
 from pldt_bench.paths import catalog_dir
+from pldt_bench.report.plots import _plt, _save
 from pldt_bench.report.summary import eval_score
 from pldt_bench.results import ResultsStore, RunRecords
 
@@ -188,7 +189,6 @@ def budget_plot(cs: Mapping[tuple[str, str], Curve], agents: Sequence[str], path
     """One panel per task: each agent's seed mean (line) with ± one seed std (band), the end of
     each flat window marked (filled marker), and the medium level of a medium-expert task
     (dashed). x is updates, so agents with longer budgets (BC) simply run further right."""
-    from pldt_bench.report.plots import _plt, _save
 
     plt = _plt()
     tasks = list(dict.fromkeys(t for _, t in cs))

@@ -14,12 +14,18 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pldt_bench.catalog import get_task
+from pldt_bench.catalog.datasets import dataset_registry
 from pldt_bench.catalog.suites import list_suites
+from pldt_bench.data.policy import read_metadata
+from pldt_bench.errors import BenchError
+from pldt_bench.io import atomic_write_text
 from pldt_bench.report import budget_table, render_markdown
-from pldt_bench.report.summary import SuiteResults, aggregates, collect, verdict
+from pldt_bench.report.plots import draw_figures
+from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, collect, verdict
 from pldt_bench.report.tables import md_table
 from pldt_bench.results import ResultsStore
-from pldt_bench.runner.runs import load_suite
+from pldt_bench.runner.runs import load_suite, task_label
 
 if TYPE_CHECKING:
     from pldt_bench.catalog.datasets import DatasetRegistry
@@ -31,8 +37,6 @@ def datasets_table(res: SuiteResults) -> str:
     """Per task: dataset card, how it was made, its size, and the checksum the runs trained on;
     then the cards that now pin other data than the runs trained on (rebuilt since), because
     the behaviour-policy column describes what each card builds now."""
-    from pldt_bench.catalog import get_task
-    from pldt_bench.catalog.datasets import dataset_registry
 
     cards = dataset_registry()
     rows = []
@@ -83,8 +87,6 @@ def datasets_table(res: SuiteResults) -> str:
 def _behaviour(cards: DatasetRegistry, dataset_id: str) -> list[str]:
     """``name score`` for every shipped policy behind a dataset (through mixtures), from the
     policy's own metadata, so a below-expert "expert" half is visible on the board."""
-    from pldt_bench.data.policy import read_metadata
-    from pldt_bench.errors import BenchError
 
     card = cards[dataset_id]
     out: list[str] = []
@@ -102,7 +104,6 @@ def _behaviour(cards: DatasetRegistry, dataset_id: str) -> list[str]:
 
 def environment_lines(res: SuiteResults) -> list[str]:
     """Environment ids of the tasks and the package versions / revisions the results record."""
-    from pldt_bench.catalog import get_task
 
     envs = sorted({get_task(t.id).env_id for t in res.suite.tasks})
     versions: dict[str, set[str]] = {}
@@ -139,7 +140,6 @@ def provenance_table(res: SuiteResults) -> str:
     """One row per (agent, task) with results: its seeds, dates, data checksum, config hash and
     code revision, read off that cell's own runs (a data checksum the card no longer pins is
     marked †). Adding an agent adds rows and changes none."""
-    from pldt_bench.report.tables import md_table
 
     current = _current_checksums(res)
     rows = []
@@ -166,10 +166,6 @@ def _rev(x: str) -> str:
 
 def _current_checksums(res: SuiteResults) -> dict[str, str]:
     """Task label → the checksum its dataset card pins now (tasks with a card and a pin)."""
-    from pldt_bench.catalog import get_task
-    from pldt_bench.catalog.datasets import dataset_registry
-    from pldt_bench.errors import BenchError
-    from pldt_bench.runner.runs import task_label
 
     cards = dataset_registry()
     out = {}
@@ -282,7 +278,6 @@ def render_suite_leaderboard(
 
 
 def _figures(res: SuiteResults, agg: Any, folder: Path, link: str, h: str = "###") -> list[str]:
-    from pldt_bench.report.plots import draw_figures
 
     folder.mkdir(parents=True, exist_ok=True)
     name = res.suite.name
@@ -298,7 +293,6 @@ def _figures(res: SuiteResults, agg: Any, folder: Path, link: str, h: str = "###
 
 
 def _pldt_vs_dt(res: SuiteResults, agg: object) -> str | None:
-    from pldt_bench.report.summary import Aggregates
 
     assert isinstance(agg, Aggregates)
     if agg.reference != "pldt" or "dt" not in agg.improvement:
@@ -319,7 +313,6 @@ def write_leaderboard(
     plots: bool = True,
 ) -> Path:  # fmt: skip
     """Write leaderboard.md; with ``plots``, its figures go to ``docs/leaderboard/`` beside it."""
-    from pldt_bench.io import atomic_write_text
 
     path = Path(path)
     folder = path.parent / PLOTS_DIR if plots else None
@@ -339,7 +332,6 @@ def write_suite_leaderboard(
     results_label: str = "results/", plots: bool = True, command: str | None = None,
 ) -> Path:  # fmt: skip
     """``out_dir/leaderboard.md`` of one suite, its figures beside it (``out_dir/*.png``)."""
-    from pldt_bench.io import atomic_write_text
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -26,8 +26,29 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from pldt_bench.catalog.suites import list_suites
+from pldt_bench.io import atomic_write_text
+from pldt_bench.report import budget_table, notes
+from pldt_bench.report.leaderboard import (
+    MAIN,
+    PLOTS,
+    datasets_table,
+    environment_lines,
+    provenance_table,
+)
+from pldt_bench.report.plots import draw_figures
 from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, collect, verdict
+from pldt_bench.report.tables import (
+    WHICH,
+    _best,
+    aggregates_table,
+    average_row,
+    improvement_table,
+    reported_table,
+    row_values,
+)
 from pldt_bench.results import ResultsStore
+from pldt_bench.runner.runs import load_suite
 
 _NUMBER = re.compile(r"^\s*\**\s*(-?\d+(?:\.\d+)?)")
 
@@ -148,7 +169,6 @@ def md_table_html(md: str, cls: str = "sortable") -> str:
 def score_table_html(res: SuiteResults, which: str) -> str:
     """Agents as rows, tasks as columns plus the average: mean ± std over seeds; each cell's
     title is its provenance; the best mean of each task column is bold."""
-    from pldt_bench.report.tables import _best, average_row, row_values
 
     asked = len(res.suite.seeds)
     best = {t: _best({a: v[0] for a, v in row_values(res, t, which).items()}) for t in res.tasks}
@@ -190,7 +210,6 @@ def score_table_html(res: SuiteResults, which: str) -> str:
 
 
 def aggregates_html(agg: Aggregates) -> str:
-    from pldt_bench.report.tables import aggregates_table
 
     return md_table_html(aggregates_table(agg))
 
@@ -204,13 +223,6 @@ def render_page(
     results_label: str = "results/", index_link: str | None = "../index.html",
 ) -> str:  # fmt: skip
     """One suite's page; ``figures`` are (file name beside the page, caption)."""
-    from pldt_bench.report import budget_table, notes
-    from pldt_bench.report.leaderboard import (
-        datasets_table,
-        environment_lines,
-        provenance_table,
-    )
-    from pldt_bench.report.tables import WHICH, improvement_table, reported_table
 
     s = res.suite
     parts = [f"<h1>{_e(s.description or s.name)}</h1>"]
@@ -293,11 +305,6 @@ def write_site(
     """Write the site into ``out_dir``: one page per suite (``suites``: Suite objects, names or
     .toml paths; default every shipped suite with stored results) and ``index.html``; returns
     the index's path."""
-    from pldt_bench.catalog.suites import list_suites
-    from pldt_bench.io import atomic_write_text
-    from pldt_bench.report.leaderboard import MAIN, PLOTS
-    from pldt_bench.report.plots import draw_figures
-    from pldt_bench.runner.runs import load_suite
 
     out = Path(out_dir)
     if suites is None:

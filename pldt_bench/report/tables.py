@@ -14,6 +14,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from pldt_bench.catalog import get_task
+from pldt_bench.catalog.agents import load_card
 from pldt_bench.report.summary import Aggregates, SuiteResults, verdict
 from pldt_bench.runner.runs import task_label
 from pldt_bench.scoring import Interval
@@ -166,8 +168,6 @@ def improvement_table(agg: Aggregates) -> str:
 def reported_table(res: SuiteResults) -> tuple[str, list[str]] | None:
     """Reported scores of the suite's agents on its tasks: a Markdown table whose cells cite
     their sources as [n], and the numbered sources; None when nothing is reported."""
-    from pldt_bench.catalog import get_task
-    from pldt_bench.catalog.agents import load_card
 
     if res.suite.reward_intervals != (None,):
         return None  # interval variants have no reported numbers
@@ -227,8 +227,6 @@ def variant_groups(res: SuiteResults) -> tuple[str, list[tuple[str, list[tuple[s
             ]
             groups.append((t.id, cols))
     else:
-        from pldt_bench.catalog import get_task
-
         kind = "delayed"
         ids = {t.id for t in s.tasks}
         for t in s.tasks:

@@ -22,6 +22,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from pldt_bench.errors import BenchError
+from pldt_bench.paths import home
 from pldt_bench.runner.execute import CallbackSink, merge_records, run_one
 from pldt_bench.runner.runs import RunSpec
 
@@ -143,8 +144,6 @@ def run_local(
 def _ray_run(
     spec: RunSpec, results_root: str | None, runs_root: str | None, queue: Any, threads: int | None
 ) -> dict[str, Any]:
-    from pldt_bench.paths import home
-
     return run_one(
         spec, results_root or str(home() / "results"), runs_root or str(home() / "runs"),
         queue, threads=threads,

@@ -14,12 +14,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pldt_bench.algos.registry import agent_class
+from pldt_bench.catalog.agents import load_card
 from pldt_bench.catalog.suites import Suite
+from pldt_bench.data.cache import cache_root, is_built, load_dataset, resolve
 from pldt_bench.errors import BenchError
+from pldt_bench.io import check_writable
 from pldt_bench.paths import home
 from pldt_bench.results import ResultsStore
+from pldt_bench.runner.backends import BACKENDS, import_ray, run_local, run_ray
 from pldt_bench.runner.execute import check_store, run_dir
+from pldt_bench.runner.progress import Board
 from pldt_bench.runner.runs import RunSpec, expand
+from pldt_bench.training.trainer import check_device
 
 
 def default_results_root() -> Path:
@@ -91,7 +98,6 @@ def stale_checksum(store: ResultsStore, spec: RunSpec) -> str:
     another one; '' when they agree, when the card pins none, or for a suite's own data file."""
     if spec.dataset_file is not None:
         return ""
-    from pldt_bench.data.cache import resolve
 
     try:
         pinned = resolve(spec.task_id)[0].checksum
@@ -131,7 +137,6 @@ def supersede(store: ResultsStore, state: RunState, runs_root: str | Path) -> Pa
 def datasets_needed(specs: Sequence[RunSpec]) -> dict[str, list[str]]:
     """Dataset ids to build before the runs start → the run keys that need each (a delayed
     task shares its dense parent's dataset; PLDT's ``prompt_dataset`` is one more)."""
-    from pldt_bench.data.cache import resolve
 
     need: dict[str, list[str]] = {}
     for s in specs:
@@ -151,7 +156,6 @@ def datasets_needed(specs: Sequence[RunSpec]) -> dict[str, list[str]]:
 def prepare_datasets(specs: Sequence[RunSpec], progress: bool = True) -> dict[str, str]:
     """Build (or open) every dataset the runs need, here, one at a time — not in N workers at
     once. Returns {run key: error} for runs whose data cannot be had (they are not started)."""
-    from pldt_bench.data.cache import is_built, load_dataset, resolve
 
     failed: dict[str, str] = {}
     for ident, keys in datasets_needed(specs).items():
@@ -195,10 +199,6 @@ class SuiteOutcome:
 def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path) -> None:
     """The cheap checks of a suite session, before any dataset is built: every output folder
     takes files, every run's device exists, and every agent handles its task's action space."""
-    from pldt_bench.catalog.agents import load_card
-    from pldt_bench.data.cache import cache_root, is_built, resolve
-    from pldt_bench.io import check_writable
-    from pldt_bench.training.trainer import check_device
 
     suites = {s.suite for s in todo}
     for name in sorted(suites):
@@ -219,7 +219,7 @@ def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path)
             continue
         seen.add((s.card, s.task_id, s.train.device))
         check_device(s.train.device)
-        cls = load_card(s.card).agent_class()
+        cls = agent_class(load_card(s.card))
         discrete = s.task().discrete_actions
         if discrete and not getattr(cls, "supports_discrete", False):
             raise BenchError(
@@ -246,8 +246,6 @@ def run_suite(
     runs: Sequence[RunSpec] | None = None,
 ) -> SuiteOutcome:
     """Run every incomplete run of ``suite`` (or of ``runs``, a subset of its grid)."""
-    from pldt_bench.runner.backends import BACKENDS, import_ray, run_local, run_ray
-    from pldt_bench.runner.progress import Board
 
     if backend not in BACKENDS:
         raise BenchError(f"unknown backend {backend!r}; use one of {', '.join(BACKENDS)}")

@@ -30,7 +30,12 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from pldt_bench.catalog import get_task
+from pldt_bench.data.cache import _git_revision, _versions
+from pldt_bench.data.training_set import load_training_set
+from pldt_bench.data.transforms import interval_rewards
 from pldt_bench.errors import BenchError
+from pldt_bench.evaluation import EvalResult
 from pldt_bench.io import LockHeld, disk_error, file_lock
 from pldt_bench.results import ResultsStore, RunFile, eval_record, read_run
 from pldt_bench.runner.runs import RunSpec
@@ -53,7 +58,6 @@ class CallbackSink:
 @cache
 def versions() -> dict[str, str]:
     """Versions of the packages that decide the numbers (the dataset cache's list)."""
-    from pldt_bench.data.cache import _versions
 
     return _versions()
 
@@ -61,7 +65,6 @@ def versions() -> dict[str, str]:
 @cache
 def git_revision() -> str | None:
     """The checkout's HEAD (with '-dirty'), or None for an installed package."""
-    from pldt_bench.data.cache import _git_revision
 
     return _git_revision()
 
@@ -92,13 +95,9 @@ def check_store(run_file: RunFile, spec: RunSpec) -> set[int]:
 def load_episodes(spec: RunSpec, progress: bool = False) -> Any:
     """The run's training set: the task's cached dataset (built on first use) or the suite's
     ``dataset_file``, with the interval-reward transform of an interval variant."""
-    from pldt_bench.catalog import get_task
-    from pldt_bench.data.training_set import load_training_set
 
     episodes = load_training_set(get_task(spec.task_id), spec.dataset_file, progress=progress)
     if spec.reward_interval is not None:
-        from pldt_bench.data.transforms import interval_rewards
-
         episodes = interval_rewards(episodes, spec.reward_interval)
     return episodes
 
@@ -118,7 +117,6 @@ def header(spec: RunSpec, card_name: str, dataset_id: str, checksum: str) -> dic
 def _backfill(run_file: RunFile, spec: RunSpec, rdir: Path, base: dict[str, Any]) -> int:
     """Store evaluations the run dir holds but the results file lacks (the results were
     deleted, or the run finished in another store); returns how many were added."""
-    from pldt_bench.evaluation import EvalResult
 
     jsonl = rdir / "evals.jsonl"
     if not jsonl.exists():

@@ -21,6 +21,7 @@ from typing import Any
 
 from pldt_bench.algos.registry import config_for
 from pldt_bench.catalog import TaskSpec, WrapperSpec, get_task
+from pldt_bench.catalog.agents import load_card
 from pldt_bench.catalog.suites import AgentEntry, Suite, TaskEntry, read_suite, suite_from_doc
 from pldt_bench.errors import BenchError
 from pldt_bench.training.trainer import TrainConfig
@@ -197,7 +198,6 @@ def _train_config(
 
 def expand(suite: Suite) -> list[RunSpec]:
     """Every run of the suite, in table order: agent, task, reward interval, seed."""
-    from pldt_bench.catalog.agents import load_card
 
     runs = []
     for agent in suite.agents:
