@@ -6,9 +6,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import hopper_episodes
 
 from pldt_bench.data.episodes import EpisodeSet
 
@@ -24,20 +24,7 @@ def cli_main():  # type: ignore[no-untyped-def]
 
 def hopper_file(path: Path, n: int = 5, steps: int = 40) -> Path:
     """A tiny Hopper-v5 dataset of a scripted gait (a stand-in for the task's real dataset)."""
-    env, eps = gym.make("Hopper-v5"), []
-    for i in range(n):
-        obs, _ = env.reset(seed=i)
-        o, a, r, terminated = [obs], [], [], False
-        for t in range(steps):
-            act = (0.5 * np.sin(0.3 * t + np.arange(3))).astype(np.float32)
-            obs, rew, terminated, _, _ = env.step(act)
-            o.append(obs), a.append(act), r.append(rew)
-            if terminated:
-                break
-        eps.append(dict(observations=np.array(o, np.float32), actions=np.array(a), rewards=np.array(r),
-                        terminated=terminated, truncated=not terminated))  # fmt: skip
-    env.close()
-    return EpisodeSet.from_episodes(eps).save_npz(path)
+    return hopper_episodes(n, steps, actions="gait").save_npz(path)
 
 
 def test_user_agent_trains_and_evaluates_through_the_cli(

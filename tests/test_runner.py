@@ -12,9 +12,9 @@ import sys
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import hopper_episodes
 
 from pldt_bench.cli import main
 from pldt_bench.data.episodes import EpisodeSet
@@ -28,30 +28,12 @@ TINY_DT = "{ n_layer = 1, n_embd = 32, context = 5, batch_size = 8, warmup_steps
 TINY_BC = "{ hidden_dim = 32, batch_size = 16 }"
 
 
-def hopper_episodes(n: int = 6, steps: int = 40, seed: int = 0) -> EpisodeSet:
-    """A few random-action Hopper-v5 episodes (terminated when the hopper falls)."""
-    env, rng, eps = gym.make("Hopper-v5"), np.random.default_rng(seed), []
-    for i in range(n):
-        obs, _ = env.reset(seed=seed + i)
-        o, a, r, terminated = [obs], [], [], False
-        for _ in range(steps):
-            act = rng.uniform(-1, 1, 3).astype(np.float32)
-            obs, rew, terminated, _, _ = env.step(act)
-            o.append(obs), a.append(act), r.append(rew)
-            if terminated:
-                break
-        eps.append(dict(observations=np.array(o, np.float32), actions=np.array(a), rewards=np.array(r),
-                        terminated=terminated, truncated=not terminated))  # fmt: skip
-    env.close()
-    return EpisodeSet.from_episodes(eps)
-
-
 def tiny_suite(folder: Path, name: str = "tiny", steps: int = 20, every: int = 10,
                seeds: str = "[0]", extra: str = "", bc_set: str = TINY_BC) -> Path:  # fmt: skip
     """A suite of DT and BC on hopper-medium with a tiny dataset file: seconds per run."""
     folder.mkdir(parents=True, exist_ok=True)
     if not (folder / "tiny.npz").exists():
-        hopper_episodes().save_npz(folder / "tiny.npz")
+        hopper_episodes(n=6, steps=40).save_npz(folder / "tiny.npz")
     path = folder / f"{name}.toml"
     path.write_text(f"""
 name = "{name}"
