@@ -62,8 +62,8 @@ class Picture:
     long_files: list[tuple[str, int]] = field(default_factory=list)
 
 
-def module_name(path: Path) -> str:
-    rel = path.relative_to(ROOT.parent).with_suffix("")
+def module_name(path: Path, root: Path = ROOT) -> str:
+    rel = path.relative_to(root.parent).with_suffix("")
     parts = list(rel.parts)
     if parts[-1] == "__init__":
         parts = parts[:-1]
@@ -108,7 +108,7 @@ def _in_type_checking(parents: list[ast.AST]) -> bool:
 def scan(root: Path = ROOT) -> Picture:
     pic = Picture()
     for path in sorted(root.rglob("*.py")):
-        pic.modules[module_name(path)] = path
+        pic.modules[module_name(path, root)] = path
     known = set(pic.modules)
     for module, path in pic.modules.items():
         text = path.read_text(encoding="utf-8")
