@@ -1,9 +1,11 @@
-"""DT, PLDT and GDT: token layout, masking, padding, the graph, the prompt, the switches."""
+"""DT, PLDT and GDT: token layout, masking, padding, the graph, the prompt, the switches.
+
+PLDT's fast paths against its plain code: test_pldt_fast.py."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +18,7 @@ from pldt_bench.algos.gdt import EDGES, GDT, GDTConfig, graph_relations
 from pldt_bench.algos.pldt import PLDT, InnerLSTM, PLDTConfig
 from pldt_bench.algos.transformer import SelfAttention, StepEmbedder, attention_mask, interleave
 from pldt_bench.data.episodes import EpisodeSet
-from pldt_bench.data.samplers import PromptBatch, SegmentSampler
+from pldt_bench.data.samplers import SegmentSampler
 
 torch.set_num_threads(1)
 TASK = TaskInfo("toy", (5,), 2, False, 50, 10.0, (20.0,))
@@ -195,54 +197,6 @@ def test_inner_lstm_feature_is_the_last_sub_block_output() -> None:
     x = torch.randn(1, 1, 6)
     seq = ext.lstm(ext.patch(ext.split(x.view(1, 6))))[0]  # (1, 3, 8)
     assert torch.allclose(ext(x)[0, 0], seq[0, -1])
-
-
-@pytest.mark.parametrize("layers", [1, 2])
-def test_inner_lstm_fast_path_equals_nn_lstm_in_values_and_gradients(layers: int) -> None:
-    # The folded sub-block embedding and the hand-written recurrence backward (pldt.py) against
-    # nn.LSTM on the same parameters, in float64 so that any formula slip shows.
-    with seeded(0):
-        ext = InnerLSTM((17,), PLDTConfig(n_embd=16, lstm_layers=layers)).double()
-    x = torch.randn(6, 3, 17, dtype=torch.float64)
-    ref = ext.lstm(ext.patch(ext.split(x.reshape(18, 17))))[0][:, -1]
-    fast = ext(x).reshape(18, -1)
-    assert torch.allclose(fast, ref, rtol=0, atol=1e-12)
-    w = torch.randn_like(ref)
-    params = list(ext.parameters())
-    g_ref = torch.autograd.grad((ref * w).sum(), params)
-    g_fast = torch.autograd.grad((fast * w).sum(), params)
-    for (name, _), a, b in zip(ext.named_parameters(), g_ref, g_fast, strict=True):
-        assert a.abs().max() > 0, name
-        assert torch.allclose(a, b, rtol=0, atol=1e-12), name
-
-
-@pytest.mark.parametrize("scope", ["global", "local"])
-def test_shared_prompt_rows_are_extracted_once_with_the_same_values_and_gradients(
-    scope: str,
-) -> None:
-    agent = make(PLDT, PLDTConfig, extractor_scope=scope)
-    net = agent.net.double()
-    batch = agent.make_sampler(toy_episodes(), np.random.default_rng(0)).sample(8).to_torch()
-    p = batch.prompts
-    p = replace(p, observations=p.observations.double()[[0, 1, 0, 2, 1, 0, 0, 2]])  # repeats
-    states = batch.segments.observations.double()
-    main, feat = net._extract(states, p)
-    ref_p = net.extractor(p.observations)
-    assert torch.allclose(feat, ref_p, rtol=0, atol=1e-12)
-    params = list(net.extractor.parameters())
-    w = torch.randn_like(ref_p)
-    if scope == "global":
-        ref_m = net.extractor(states)
-        assert torch.allclose(main, ref_m, rtol=0, atol=1e-12)
-        wm = torch.randn_like(ref_m)
-        g = torch.autograd.grad((feat * w).sum() + (main * wm).sum(), params)
-        g_ref = torch.autograd.grad((ref_p * w).sum() + (ref_m * wm).sum(), params)
-    else:
-        assert main is None
-        g = torch.autograd.grad((feat * w).sum(), params)
-        g_ref = torch.autograd.grad((ref_p * w).sum(), params)
-    for a, b in zip(g, g_ref, strict=True):
-        assert torch.allclose(a, b, rtol=0, atol=1e-12)
 
 
 def test_prompt_changes_the_output_and_the_no_prompt_switch_removes_it() -> None:
@@ -438,41 +392,6 @@ def _recording(forward, seen):  # type: ignore[no-untyped-def]
     return wrapped
 
 
-@pytest.mark.parametrize("scope", ["global", "local"])
-def test_shared_prompt_prefix_gives_the_same_outputs_and_gradients(scope: str) -> None:
-    # Each distinct prompt through the transformer once (CausalTransformer's prefix) against
-    # [prompt ; main] row by row: evaluation (always shared) and training at dropout 0.
-    model = make(PLDT, PLDTConfig, n_layer=2, extractor_scope=scope)
-    net = model.net.double()
-    batch = model.make_sampler(toy_episodes(), np.random.default_rng(0)).sample(6).to_torch()
-    s = batch.segments
-    p = batch.prompts
-    pick = [0, 1, 0, 2, 1, 0]  # repeated prompts, as top_return draws them
-    p = type(p)(**{f: getattr(p, f)[pick] for f in p.__dataclass_fields__})
-    p = replace(p, observations=p.observations.double(), returns_to_go=p.returns_to_go.double(),
-                rewards=p.rewards.double(), actions=p.actions.double())  # fmt: skip
-    args = (s.observations.double(), s.actions.double(), s.returns_to_go.double(), s.timesteps,
-            s.mask, p)  # fmt: skip
-    net.eval()
-    for last_only in (False, True):
-        shared = net(*args, last_only=last_only)  # evaluation shares by default
-        rowwise = net(*args, last_only=last_only, share_prompt=False)
-        assert torch.allclose(shared, rowwise, rtol=0, atol=1e-12)
-    net.train()  # dropout 0 in SMALL
-    params = list(net.parameters())
-    g_shared = torch.autograd.grad(net(*args, share_prompt=True).square().sum(), params,
-                                   allow_unused=True)  # fmt: skip
-    g_rows = torch.autograd.grad(net(*args).square().sum(), params, allow_unused=True)
-    n = 0
-    for a, b in zip(g_shared, g_rows, strict=True):
-        assert (a is None) == (b is None)
-        if a is not None:
-            assert torch.allclose(a, b, rtol=0, atol=1e-12)
-            n += 1
-    assert n > 10
-    assert not model.config.share_prompt_prefix  # training default: row by row
-
-
 def test_fused_adamw_gives_the_same_weights_as_the_per_parameter_loop() -> None:
     a, b = make(DT, DTConfig), make(DT, DTConfig)
     assert a.opt.defaults["fused"]
@@ -492,43 +411,14 @@ def test_fused_adamw_gives_the_same_weights_as_the_per_parameter_loop() -> None:
     assert moved > 10
 
 
-@pytest.mark.parametrize("trim", [True, False])
-def test_pldt_policy_reuses_window_features_with_the_same_actions(trim: bool) -> None:
-    # Evaluation extracts only the newest state of each sliding window (pldt._WindowFeatures);
-    # every action must equal the network's on the whole window, extracted afresh.
-    model = make(PLDT, PLDTConfig, n_layer=2)
-    model.make_sampler(toy_episodes(), np.random.default_rng(0))
-    policy = model.policy()
-    policy.trim_padding = trim
-    net, calls, extracted = model.net, [], []
-    seen_extract = net.extractor.forward
-
-    def count(states):  # type: ignore[no-untyped-def]
-        extracted.append(states.shape[1])
-        return seen_extract(states)
-
-    net.extractor.forward = count  # type: ignore[method-assign]
-    inner = policy.forward
-
-    def record(states, actions, rtg, timesteps, mask, last_only=False):  # type: ignore[no-untyped-def]
-        out = inner(states, actions, rtg, timesteps, mask, last_only=last_only)
-        calls.append((states.clone(), actions.clone(), rtg.clone(), timesteps.clone(),
-                      mask.clone(), out))  # fmt: skip
-        return out
-
-    policy.forward = record
-    policy.reset(3, 20.0)
-    rng = np.random.default_rng(1)
-    K = SMALL["context"]
-    for step in range(K + 4):
-        obs = rng.normal(size=(3, 5)).astype(np.float32)
-        policy.act(obs, None if step == 0 else rng.normal(size=3).astype(np.float32))
-    assert extracted[0] >= 1 and extracted[1:] == [1] * (K + 3)  # one new column per step
-    prompt = model.eval_prompts["default"].to_torch()
-    with torch.no_grad():
-        for states, actions, rtg, timesteps, mask, out in calls:
-            n = states.shape[0]
-            p = PromptBatch(**{f.name: getattr(prompt, f.name).expand(n, *getattr(prompt, f.name).shape[1:])
-                               for f in fields(PromptBatch)})  # fmt: skip
-            ref = net(states, actions, rtg, timesteps, mask, p, last_only=True)
-            torch.testing.assert_close(out, ref, rtol=0, atol=1e-6)
+def test_policy_normalises_float64_observations_in_their_own_precision() -> None:
+    # SequencePolicy normalises with data.transforms.normalize(round_first=False): the float64
+    # observation minus the float32 mean over the std, rounded to float32 once — what the
+    # sequence policies have always computed (rounding first differs in the last bit).
+    rng = np.random.default_rng(0)
+    mean, std = rng.normal(size=5).astype(np.float32), (rng.random(5) + 0.5).astype(np.float32)
+    model = DT(replace(TASK, obs_mean=mean, obs_std=std), DTConfig(**SMALL), 0)
+    obs = rng.normal(size=(200, 5)) * 3
+    got = model.policy()._normalise(obs)
+    assert got.dtype == np.float32 and np.array_equal(got, ((obs - mean) / std).astype(np.float32))
+    assert not np.array_equal(got, ((obs.astype(np.float32) - mean) / std).astype(np.float32))

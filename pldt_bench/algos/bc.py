@@ -14,7 +14,7 @@ the TransitionSampler normalises them — is shared with CQL.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -152,11 +152,17 @@ class BC(Agent):
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"opt": self.opt}
 
-    def make_sampler(self, episodes: EpisodeSet, rng: np.random.Generator) -> Sampler:
+    def make_sampler(
+        self,
+        episodes: EpisodeSet,
+        rng: np.random.Generator,
+        extra: Mapping[str, EpisodeSet] | None = None,
+    ) -> Sampler:
         """Transitions of all trajectories, or of the best ``top_fraction`` by return (CORL's
         ``keep_best_trajectories``, which ranks by the 0.99-discounted return; we rank by the
         undiscounted return, the quantity the benchmark scores). Normalisation keeps the task's
-        statistics of the full training set, which the evaluation policy uses too."""
+        statistics of the full training set, which the evaluation policy uses too. BC needs no
+        ``extra`` datasets."""
         frac = self.config.top_fraction
         if frac < 1.0:
             n = max(1, int(frac * episodes.n_episodes))

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -116,6 +117,11 @@ class DT(Agent):
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"opt": self.opt}
+
+    def generators(self) -> dict[str, torch.Generator | np.random.Generator]:
+        """None of its own: initialisation and dropout draw from torch's global generator, which
+        the trainer saves itself; the sampler (the base class's SegmentSampler) reports its own."""
+        return {}
 
     def update(self, batch: Any, step: int) -> dict[str, float]:
         b = batch.to_torch(self.device)

@@ -25,20 +25,26 @@ CLS position; ``prompt_selection="lowest_return"``; ``use_prompt=False`` and
 
 Deviation kept on purpose: the embedding LayerNorm covers prompt and main tokens alike (the
 reference code normalises main tokens only); the reference code's seed is never used — ours is.
+
+This module is the method as written. ``PLDT(..., fast=True)`` — the default — selects the exact
+fast paths of pldt_fast.py at construction (a hand-written LSTM recurrence, each distinct prompt
+row extracted once, the prompt as a shared transformer prefix at evaluation, the sliding
+window's features reused); ``fast=False`` runs the plain code: the same numbers up to float
+rounding (tests/test_pldt_fast.py), slower.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Hashable
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, fields
 from typing import Any, Generic
 
 import numpy as np
 import torch
 from torch import nn
-from torch.autograd.function import once_differentiable
 
+from pldt_bench.algos import pldt_fast as fast
 from pldt_bench.algos.base import Agent, Policy, TaskInfo, seeded, to_tensor
 from pldt_bench.algos.dt import DTConfig
 from pldt_bench.algos.sequence import SequencePolicy, adamw, gradient_step
@@ -122,12 +128,16 @@ class PLDTConfig(DTConfig):
 
 # ---------------------------------------------------------------------------- the extractor
 class InnerLSTM(nn.Module):
-    """State → feature (C) by an LSTM over the state's sub-blocks (see the module docstring)."""
+    """State → feature (C) by an LSTM over the state's sub-blocks (see the module docstring).
 
-    def __init__(self, obs_shape: tuple[int, ...], cfg: PLDTConfig) -> None:
+    ``fast`` (the paper variant only): the same feature from pldt_fast.lstm_last_output, with
+    this module's parameters; False runs ``nn.LSTM`` as written below."""
+
+    def __init__(self, obs_shape: tuple[int, ...], cfg: PLDTConfig, fast: bool = True) -> None:
         super().__init__()
         C = cfg.n_embd
         self.images, self.variant = len(obs_shape) == 3, cfg.extractor_variant
+        self.fast = fast and self.variant == "paper"
         if self.variant == "reference":
             # YTL7/PLDT: Conv1d(1, C, kernel=state_dim, stride=state_dim) == one linear patch.
             self.patch_size = int(np.prod(obs_shape))
@@ -156,7 +166,8 @@ class InnerLSTM(nn.Module):
         """(N, *obs) → (N, n_patches, patch_dim) sub-blocks."""
         n = states.shape[0]
         if self.variant == "reference":
-            return states.reshape(n, 1, -1).float() / (255.0 if self.images else 1.0)
+            x = states.reshape(n, 1, -1).to(self.patch.weight.dtype)  # frames: uint8 → float
+            return x / (255.0 if self.images else 1.0)
         if self.images:
             p = self.patch_size
             x = states.float() / 255.0  # (N, c, H, W)
@@ -176,123 +187,28 @@ class InnerLSTM(nn.Module):
         if self.variant == "reference":
             x = self.norm(torch.cat([self.cls.expand(x.shape[0], -1, -1), self.patch(x)], dim=1))
             return self.out(self.lstm(x)[0][:, 0])  # the CLS position
-        return self._last_output(x)  # the last sub-block's output
-
-    def _last_output(self, x: torch.Tensor) -> torch.Tensor:
-        """``self.lstm(self.patch(x))[0][:, -1]``, computed faster and equal up to rounding
-        (pinned by tests/test_sequence_agents.py), with nn.LSTM's parameters:
-
-        - the sub-block embedding and layer 0's input projection are one linear map
-          (W_ih (W_p x + b_p) + b_ih + b_hh = (W_ih W_p) x + …): a patch_dim → 4C GEMM instead
-          of patch_dim → C → 4C;
-        - each layer is one autograd Function with a hand-written backward
-          (:class:`_LSTMLayer`): it skips h_0 W_hh (h_0 = 0), writes every step into buffers
-          allocated once, and computes the input weights' gradient in the orientation a thin
-          (patch_dim-wide) GEMM runs fast in — where autograd over nn.LSTM's ops costs about
-          twice as much on a CPU."""
-        lstm = self.lstm
-        order = _gate_order(lstm.hidden_size, x.device)
-        h = x.transpose(0, 1).contiguous()  # (S, N, patch_dim): time-major, each step contiguous
-        for layer in range(lstm.num_layers):
-            w_ih, w_hh = getattr(lstm, f"weight_ih_l{layer}"), getattr(lstm, f"weight_hh_l{layer}")
-            bias = getattr(lstm, f"bias_ih_l{layer}") + getattr(lstm, f"bias_hh_l{layer}")
-            if layer == 0:  # fold the sub-block embedding into the input projection
-                bias = torch.addmv(bias, w_ih, self.patch.bias)
-                w_ih = w_ih @ self.patch.weight
-            h = _LSTMLayer.apply(h, w_ih[order].t(), bias[order], w_hh[order].t())  # (S, N, C)
-        return h[-1]
-
-
-def _gate_order(hidden: int, device: torch.device) -> torch.Tensor:
-    """Row permutation of nn.LSTM's (i, f, g, o) gate blocks into (i, f, o, g): the three
-    sigmoid gates contiguous, the tanh gate last."""
-    i = torch.arange(hidden, device=device)
-    return torch.cat([i, i + hidden, i + 3 * hidden, i + 2 * hidden])
-
-
-class _LSTMLayer(torch.autograd.Function):
-    """One LSTM layer over time-major inputs, h_0 = c_0 = 0.
-
-    forward(x (S, N, P), w_ih_t (P, 4H), bias (4H,), w_hh_t (H, 4H), gates ordered (i, f, o, g))
-    → hs (S, N, H): g_t = x_t w_ih_t + b + h_{t-1} w_hh_t; i, f, o = σ(·); g = tanh(·);
-    c_t = f c_{t-1} + i g; h_t = o tanh(c_t) — nn.LSTM's equations. The backward is written
-    out by hand (once differentiable): the same gradients as autograd through those ops, in
-    fewer passes, every step's gates, cells and gradients in buffers allocated once (fresh
-    per-step tensors cost more than the arithmetic here: page faults on a shared VM)."""
-
-    @staticmethod
-    def forward(
-        ctx: Any, x: torch.Tensor, w_ih_t: torch.Tensor, bias: torch.Tensor, w_hh_t: torch.Tensor
-    ) -> torch.Tensor:
-        S, N, _ = x.shape
-        G = w_hh_t.shape[1]
-        H = G // 4
-        acts = x.new_empty(S, N, G)  # the activated gates of every step
-        cs, tcs, hs = (x.new_empty(S, N, H) for _ in range(3))  # c_t, tanh(c_t), h_t
-        for t in range(S):
-            g = torch.addmm(bias, x[t], w_ih_t, out=acts[t])
-            if t > 0:
-                g.addmm_(hs[t - 1], w_hh_t)
-            g[:, : 3 * H].sigmoid_()
-            g[:, 3 * H :].tanh_()
-            i, f, o, gg = g[:, :H], g[:, H : 2 * H], g[:, 2 * H : 3 * H], g[:, 3 * H :]
-            c = torch.mul(i, gg, out=cs[t])
-            if t > 0:
-                c.addcmul_(f, cs[t - 1])
-            torch.mul(o, torch.tanh(c, out=tcs[t]), out=hs[t])
-        ctx.save_for_backward(x, w_ih_t, w_hh_t, hs, acts, tcs, cs)
-        return hs
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx: Any, dhs: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        x, w_ih_t, w_hh_t, hs, acts, tcs, cs = ctx.saved_tensors
-        S, N, H = hs.shape
-        dgx = acts.new_empty(S, N, 4 * H)  # ∂/∂(pre-activation gates) of every step
-        dw_hh = torch.zeros_like(w_hh_t)
-        dh, dh_sum, dct, dc = (hs.new_empty(N, H) for _ in range(4))
-        for t in reversed(range(S)):
-            g, tc = acts[t], tcs[t]
-            i, f, o, gg = g[:, :H], g[:, H : 2 * H], g[:, 2 * H : 3 * H], g[:, 3 * H :]
-            # ∂/∂h_t: from the output, plus (before the last step) from step t + 1
-            dh_t = dhs[t] if t == S - 1 else torch.add(dhs[t], dh, out=dh_sum)
-            d = dgx[t]  # written gate by gate: d(activation), then × its derivative
-            torch.mul(dh_t, tc, out=d[:, 2 * H : 3 * H])  # ∂h/∂o
-            torch.mul(dh_t, o, out=dct)
-            torch.ops.aten.tanh_backward.grad_input(dct, tc, grad_input=dct)  # ∂h/∂c
-            if t < S - 1:
-                dct += dc
-            torch.mul(dct, gg, out=d[:, :H])  # ∂c/∂i
-            if t > 0:
-                torch.mul(dct, cs[t - 1], out=d[:, H : 2 * H])  # ∂c/∂f
-                torch.mul(dct, f, out=dc)
-            else:
-                d[:, H : 2 * H].zero_()  # c_0 = 0
-            torch.mul(dct, i, out=d[:, 3 * H :])  # ∂c/∂g
-            # × σ' and tanh' in place, with autograd's own fused kernels
-            sig = d[:, : 3 * H]
-            torch.ops.aten.sigmoid_backward.grad_input(sig, g[:, : 3 * H], grad_input=sig)
-            torch.ops.aten.tanh_backward.grad_input(d[:, 3 * H :], gg, grad_input=d[:, 3 * H :])
-            if t > 0:  # h_0 = 0: no recurrent term at the first step
-                dw_hh.addmm_(hs[t - 1].t(), d)
-                torch.mm(d, w_hh_t.t(), out=dh)
-        d2 = dgx.view(S * N, 4 * H)
-        # x^T·d (P × 4H), not (d^T·x)^T: a GEMM with 4H outputs per row, not P (10x faster here).
-        dw_ih = x.reshape(S * N, -1).t() @ d2 if ctx.needs_input_grad[1] else None
-        db = d2.sum(0) if ctx.needs_input_grad[2] else None
-        dx = (d2 @ w_ih_t.t()).view(S, N, -1) if ctx.needs_input_grad[0] else None
-        return dx, dw_ih, db, dw_hh
+        if self.fast:
+            return fast.lstm_last_output(self.patch, self.lstm, x)
+        return self.lstm(self.patch(x))[0][:, -1]  # the last sub-block's output
 
 
 # ---------------------------------------------------------------------------- the network
 class PLDTNet(nn.Module):
-    """[prompt (R̂′, s′, a′) × K′ ; main (R̂, s, a) × K] → transformer → action from main s_t."""
+    """[prompt (R̂′, s′, a′) × K′ ; main (R̂, s, a) × K] → transformer → action from main s_t.
 
-    def __init__(self, task: TaskInfo, cfg: PLDTConfig) -> None:
+    ``fast`` selects pldt_fast's exact paths (one extractor call with each distinct prompt row
+    once; evaluation — and training with ``share_prompt_prefix`` — running each distinct prompt
+    through the transformer once); False is the plain forward below, row by row."""
+
+    def __init__(self, task: TaskInfo, cfg: PLDTConfig, fast: bool = True) -> None:
         super().__init__()
-        self.cfg = cfg
+        if cfg.share_prompt_prefix and not fast:
+            raise BenchError(
+                "share_prompt_prefix is one of PLDT's fast paths: build it with fast=True"
+            )
+        self.cfg, self.fast = cfg, fast
         lstm = cfg.extractor == "lstm"
-        self.extractor = InnerLSTM(task.obs_shape, cfg) if lstm else None
+        self.extractor = InnerLSTM(task.obs_shape, cfg, fast) if lstm else None
         main_own = not lstm or cfg.extractor_scope == "local"
         args = (task.obs_shape, task.action_dim, task.discrete, task.max_episode_steps, cfg.n_embd)
         self.embed = StepEmbedder(*args, own_state_encoder=main_own)
@@ -306,37 +222,21 @@ class PLDTNet(nn.Module):
         )
         self.head = action_head(cfg.n_embd, task.action_dim, task.discrete)
 
-    def _extract(
+    def extract(
         self, states: torch.Tensor | None, prompt: PromptBatch[torch.Tensor] | None
     ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """InnerLSTM features of the main states (global scope; ``states`` None: not wanted)
-        and of the prompt states, or None where the linear embedding is used instead.
-
-        One extractor call for both: identical prompt rows (training draws prompts from a few
-        trajectories — top_return: 5 — and evaluation expands one prompt to every environment)
-        are extracted once and gathered back; the feature of a state does not depend on the
-        other states of the batch, so this changes nothing but the work (gradients of a shared
-        row sum over its copies, as they would through separate copies)."""
+        """InnerLSTM features (B, K, C) of the main states (global scope; ``states`` None: not
+        wanted) and (B, K′, C) of the prompt's, or None where the linear embedding is used."""
         if self.extractor is None:
             return None, None
-        parts, n_main = [], 0
-        if self.cfg.extractor_scope == "global" and states is not None:
-            parts.append(states.reshape(-1, *states.shape[2:]))
-            n_main = parts[0].shape[0]
-        inverse = None
-        if prompt is not None:
-            B, Kp = prompt.observations.shape[:2]
-            rows = prompt.observations.reshape(B, -1)
-            unique, inverse = torch.unique(rows, dim=0, return_inverse=True)
-            parts.append(unique.reshape(-1, *prompt.observations.shape[2:]))
-        if not parts:
-            return None, None
-        feats = self.extractor.features(parts[0] if len(parts) == 1 else torch.cat(parts))
-        main_feat = feats[:n_main].view(*states.shape[:2], -1) if n_main else None  # type: ignore[union-attr]
-        p_feat = None
-        if inverse is not None:
-            p_feat = feats[n_main:].view(-1, Kp, feats.shape[-1])[inverse]  # (B, K′, C)
-        return main_feat, p_feat
+        main = states if self.cfg.extractor_scope == "global" else None
+        p_states = None if prompt is None else prompt.observations
+        if self.fast:
+            return fast.extract_once(self.extractor.features, main, p_states)
+        return (
+            None if main is None else self.extractor(main),
+            None if p_states is None else self.extractor(p_states),
+        )
 
     def forward(
         self,
@@ -347,98 +247,93 @@ class PLDTNet(nn.Module):
         mask: torch.Tensor,  # (B, K) bool
         prompt: PromptBatch[torch.Tensor] | None = None,  # K′ steps; required when use_prompt
         last_only: bool = False,  # evaluation: only the newest step's action is needed
-        share_prompt: bool | None = None,  # None: in evaluation, or with cfg.share_prompt_prefix
+        share_prompt: bool | None = None,  # fast path; None: in evaluation, or as configured
         state_features: torch.Tensor | None = None,  # (B, K, C) the InnerLSTM's, if computed
     ) -> torch.Tensor:
-        cfg = self.cfg
-        use_prompt = self.prompt_embed is not None
-        if use_prompt and prompt is None:
+        """Actions (B, K, act) — or (B, 1, act) with ``last_only`` — from the main s_t tokens."""
+        if self.prompt_embed is None:
+            prompt = None  # the no-prompt ablation
+        elif prompt is None:
             raise BenchError("this PLDT uses prompts (use_prompt = true) but none was given")
-        if share_prompt is None:
-            share_prompt = not self.training or cfg.share_prompt_prefix
-        share = use_prompt and share_prompt
-        index = None
-        if share:  # each distinct prompt once (CausalTransformer's prefix)
-            assert prompt is not None
-            first, index = _distinct_rows(prompt)
-            prompt = PromptBatch(**{f.name: getattr(prompt, f.name)[first] for f in fields(prompt)})
-        main_feat, p_feat = self._extract(
-            states if state_features is None else None, prompt if use_prompt else None
-        )
-        if state_features is not None:
-            main_feat = state_features
-        r, s, a = self.embed(returns_to_go, None if main_feat is not None else states, actions,
-                             timesteps, state_emb=main_feat)  # fmt: skip
-        tokens = interleave(r, s, a)
+        elif self._shares_prompt(share_prompt):
+            return self._forward_shared_prompt(
+                states, actions, returns_to_go, timesteps, mask, prompt, last_only, state_features
+            )
+        if state_features is None:
+            state_features, p_feat = self.extract(states, prompt)
+        else:  # the main states' features were handed in (evaluation's WindowFeatures)
+            p_feat = self.extract(None, prompt)[1]
+        tokens = self._main_tokens(states, actions, returns_to_go, timesteps, state_features)
+        if prompt is not None:  # [prompt ; main], row by row
+            tokens = torch.cat([self._prompt_tokens(prompt, p_feat), tokens], dim=1)
+            mask = torch.cat([prompt.mask, mask], dim=1)  # (B, K′ + K)
         K = states.shape[1]
-        start = 3 * prompt.observations.shape[1] if use_prompt and not share else 0  # type: ignore[union-attr]
-        rows = token_rows(K, offset=1, start=start, device=tokens.device)
+        rows = token_rows(K, offset=1, start=tokens.shape[1] - 3 * K, device=tokens.device)
         rows = rows[-1:] if last_only else rows
-        if not use_prompt:
-            h = self.transformer(self.embed_ln(tokens), attention_mask(mask, 3), out_rows=rows)
-            return self.head(h)  # outputs at the s_t tokens → (B, K, act)
-        assert prompt is not None
-        p_ret = prompt.returns_to_go if cfg.prompt_return == "rtg" else prompt.rewards
+        h = self.transformer(self.embed_ln(tokens), attention_mask(mask, 3), out_rows=rows)
+        return self.head(h)  # outputs at the main s_t tokens → (B, K or 1, act)
+
+    def _main_tokens(
+        self,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        returns_to_go: torch.Tensor,
+        timesteps: torch.Tensor,
+        state_feat: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """(B, 3K, C): R̂, s, a per step; the states embedded by ``state_feat`` (the
+        InnerLSTM's) or, where None, by the embedder's own linear layer."""
+        r, s, a = self.embed(returns_to_go, None if state_feat is not None else states, actions,
+                             timesteps, state_emb=state_feat)  # fmt: skip
+        return interleave(r, s, a)
+
+    def _prompt_tokens(
+        self, prompt: PromptBatch[torch.Tensor], p_feat: torch.Tensor | None
+    ) -> torch.Tensor:
+        """(B, 3K′, C): the prompt's R̂′ (or r′), s′, a′ tokens, with their own embeddings."""
+        p_ret = prompt.returns_to_go if self.cfg.prompt_return == "rtg" else prompt.rewards
         pr, ps, pa = self.prompt_embed(  # type: ignore[misc]
             p_ret, None if p_feat is not None else prompt.observations, prompt.actions,
             prompt.timesteps, state_emb=p_feat,
         )  # fmt: skip
-        p_tokens = interleave(pr, ps, pa)  # (B or U, 3K′, C)
-        if index is None:  # [prompt ; main] row by row
-            tokens = torch.cat([p_tokens, tokens], dim=1)  # (B, 3K′ + 3K, C)
-            allowed = attention_mask(torch.cat([prompt.mask, mask], dim=1), 3)
-            h = self.transformer(self.embed_ln(tokens), allowed, out_rows=rows)
-        else:
-            P = p_tokens.shape[1]
-            allowed = attention_mask(torch.cat([prompt.mask[index], mask], dim=1), 3)[:, :, P:]
-            prefix = (self.embed_ln(p_tokens), attention_mask(prompt.mask, 3), index)
-            h = self.transformer(self.embed_ln(tokens), allowed, out_rows=rows, prefix=prefix)
-        return self.head(h)  # outputs at the main s_t tokens → (B, K, act)
+        return interleave(pr, ps, pa)
 
+    # ------------------------------------------------------------ the shared prompt (fast)
+    def _shares_prompt(self, share_prompt: bool | None) -> bool:
+        if share_prompt is None:
+            return self.fast and (not self.training or self.cfg.share_prompt_prefix)
+        if share_prompt and not self.fast:
+            raise BenchError("sharing the prompt prefix is one of PLDT's fast paths (fast=True)")
+        return share_prompt
 
-class _WindowFeatures:
-    """Evaluation: the InnerLSTM features of the previous window, so that each step extracts
-    only the state it has not seen. A state's feature depends on that state alone, and the
-    window slides by one step (or grows by one while episodes are younger than K), so when
-    the new window's first columns equal the old one's last — compared, never assumed — their
-    features are the old ones: the same actions for ~1/K of the extraction work."""
-
-    def __init__(self, extractor: InnerLSTM) -> None:
-        self.extractor = extractor
-        self.states: torch.Tensor | None = None  # (n, w, *obs) the previous window
-        self.feats: torch.Tensor | None = None  # (n, w, C) its features
-
-    def __call__(self, states: torch.Tensor) -> torch.Tensor:
-        """(n, w, *obs) → (n, w, C)."""
-        w, old = states.shape[1], self.states
-        keep = w - 1  # columns the previous window may already hold
-        if (
-            old is not None and self.feats is not None and keep >= 1
-            and old.shape[0] == states.shape[0] and old.shape[1] >= keep
-            and torch.equal(states[:, :keep], old[:, old.shape[1] - keep :])
-        ):  # fmt: skip
-            new = self.extractor(states[:, keep:])  # (n, 1, C)
-            feats = torch.cat([self.feats[:, self.feats.shape[1] - keep :], new], dim=1)
-        else:
-            feats = self.extractor(states)
-        self.states, self.feats = states.clone(), feats
-        return feats
-
-
-def _distinct_rows(prompt: PromptBatch[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    """(first (U,), inverse (B,)): one representative row of each distinct prompt (all fields
-    equal) and, per row, which one it is."""
-    codes = []
-    for f in fields(prompt):
-        t = getattr(prompt, f.name)
-        t = t.reshape(t.shape[0], -1)
-        codes.append(torch.unique(t.to(torch.uint8) if t.dtype == torch.bool else t, dim=0,
-                                  return_inverse=True)[1])  # fmt: skip
-    _, inverse = torch.unique(torch.stack(codes, dim=1), dim=0, return_inverse=True)
-    B = inverse.shape[0]
-    first = torch.full((int(inverse.max()) + 1,), B, dtype=torch.long, device=inverse.device)
-    first.scatter_reduce_(0, inverse, torch.arange(B, device=inverse.device), "amin")
-    return first, inverse
+    def _forward_shared_prompt(
+        self,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        returns_to_go: torch.Tensor,
+        timesteps: torch.Tensor,
+        mask: torch.Tensor,
+        prompt: PromptBatch[torch.Tensor],
+        last_only: bool,
+        state_features: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """``forward``'s outputs with each distinct prompt through the transformer once
+        (pldt_fast.prefix_forward): the same numbers without dropout."""
+        first, index = fast.distinct_rows(prompt)  # (U,), (B,)
+        prompt = fast.select_rows(prompt, first)  # U distinct prompts
+        if state_features is None:
+            state_features, p_feat = self.extract(states, prompt)
+        else:  # the main states' features were handed in (evaluation's WindowFeatures)
+            p_feat = self.extract(None, prompt)[1]
+        tokens = self._main_tokens(states, actions, returns_to_go, timesteps, state_features)
+        rows = token_rows(states.shape[1], offset=1, device=tokens.device)
+        rows = rows[-1:] if last_only else rows
+        p_tokens = self._prompt_tokens(prompt, p_feat)  # (U, 3K′, C)
+        P = p_tokens.shape[1]
+        allowed = attention_mask(torch.cat([prompt.mask[index], mask], dim=1), 3)[:, :, P:]
+        prefix = (self.embed_ln(p_tokens), attention_mask(prompt.mask, 3), index)
+        h = fast.prefix_forward(self.transformer, self.embed_ln(tokens), allowed, rows, prefix)
+        return self.head(h)  # outputs at the main s_t tokens → (B, K or 1, act)
 
 
 # ---------------------------------------------------------------------------- batches
@@ -478,6 +373,15 @@ class PromptedSampler:
     ) -> None:
         self.segments, self.prompts, self.keys = segments, prompts, keys
 
+    def generators(self) -> dict[str, torch.Generator | np.random.Generator]:
+        """The random generators to checkpoint, by the attribute paths the trainer's old
+        ``find_generators`` named them ("segments.rng"; the prompt sampler's only where it is
+        another generator), so checkpoints written before resume."""
+        out: dict[str, torch.Generator | np.random.Generator] = {"segments.rng": self.segments.rng}
+        if self.prompts is not None and self.prompts.rng is not self.segments.rng:
+            out["prompts.rng"] = self.prompts.rng
+        return out
+
     def sample(self, batch_size: int) -> PromptedBatch[np.ndarray]:
         seg = self.segments.sample(batch_size)
         if self.prompts is None:
@@ -504,17 +408,23 @@ class PromptedSampler:
 
 # ---------------------------------------------------------------------------- the agent
 class PLDT(Agent):
-    """Prompt Decision Transformer with InnerLSTM state extraction."""
+    """Prompt Decision Transformer with InnerLSTM state extraction.
+
+    ``fast`` (default True) selects pldt_fast's exact paths at construction; False runs the
+    plain code of this module (the same numbers up to float rounding, slower)."""
 
     name = "pldt"
     Config = PLDTConfig
     batch_kind = "segments"
     supports_discrete = True
 
-    def __init__(self, task: TaskInfo, config: PLDTConfig, seed: int, device: str = "cpu") -> None:
+    def __init__(
+        self, task: TaskInfo, config: PLDTConfig, seed: int, device: str = "cpu", fast: bool = True
+    ) -> None:
         super().__init__(task, config, seed, device)
+        self.fast = fast
         with seeded(seed):
-            self.net = PLDTNet(task, config).to(self.device)
+            self.net = PLDTNet(task, config, fast).to(self.device)
         self.opt = adamw([self.net], config.lr, config.weight_decay)
         # Evaluation prompts (one per task key), fixed when the sampler is built and saved with
         # the weights, so a checkpoint evaluates the same without its dataset.
@@ -526,7 +436,24 @@ class PLDT(Agent):
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"opt": self.opt}
 
-    def make_sampler(self, episodes: EpisodeSet, rng: np.random.Generator) -> PromptedSampler:
+    def generators(self) -> dict[str, torch.Generator | np.random.Generator]:
+        """None of its own: initialisation and dropout draw from torch's global generator, which
+        the trainer saves itself; the sampler reports its generators."""
+        return {}
+
+    def datasets(self) -> dict[str, str]:
+        """{'prompt': prompt_dataset} when the prompts come from another dataset, else {}."""
+        cfg = self.config
+        return {"prompt": cfg.prompt_dataset} if cfg.use_prompt and cfg.prompt_dataset else {}
+
+    def make_sampler(
+        self,
+        episodes: EpisodeSet,
+        rng: np.random.Generator,
+        extra: Mapping[str, EpisodeSet] | None = None,
+    ) -> PromptedSampler:
+        """Segments of ``episodes``, and prompts drawn from ``extra['prompt']`` (the loaded
+        ``prompt_dataset``, see :meth:`datasets`) or from ``episodes`` themselves."""
         cfg, t = self.config, self.task
         segments = SegmentSampler(
             episodes, cfg.context, t.rtg_scale, rng, obs_mean=t.obs_mean, obs_std=t.obs_std,
@@ -536,9 +463,13 @@ class PLDT(Agent):
             return PromptedSampler(segments, None, None)
         source = episodes
         if cfg.prompt_dataset:
-            from pldt_bench.data.cache import load_dataset
-
-            source = load_dataset(cfg.prompt_dataset)
+            if extra is None or "prompt" not in extra:
+                raise BenchError(
+                    f"PLDT draws its prompts from {cfg.prompt_dataset!r} (prompt_dataset), which "
+                    "was not handed in: pass make_sampler(..., extra={'prompt': <its episodes>}) "
+                    "as the trainer does from agent.datasets()"
+                )
+            source = extra["prompt"]
         prompts = PromptSampler(
             _split_by_task(source), t.rtg_scale, rng, K=cfg.prompt_length,
             selection=cfg.prompt_selection, top_k=cfg.prompt_top_k, window=cfg.prompt_window,
@@ -564,19 +495,10 @@ class PLDT(Agent):
     def policy(self, task: Any = None, **context: Any) -> Policy:
         """Batched policy; ``task`` picks the prompt of a multi-task set (Cheetah-dir direction)."""
         self.net.eval()
-        prompt = None
-        if self.config.use_prompt:
-            if not self.eval_prompts:
-                raise BenchError("PLDT has no evaluation prompt yet: train it or load a checkpoint")
-            key = "default" if task is None else str(float(task) if _is_number(task) else task)
-            if key not in self.eval_prompts:
-                raise BenchError(
-                    f"no prompt for task {key!r}; this agent has {sorted(self.eval_prompts)}"
-                )
-            prompt = self.eval_prompts[key].to_torch(self.device)
+        prompt = self._eval_prompt(task)
         net = self.net
         global_lstm = net.extractor is not None and self.config.extractor_scope == "global"
-        cache = _WindowFeatures(net.extractor) if global_lstm else None  # type: ignore[arg-type]
+        cache = fast.WindowFeatures(net.extractor) if self.fast and global_lstm else None  # type: ignore[arg-type]
 
         def forward(states, actions, rtg, timesteps, mask, last_only=False):  # type: ignore[no-untyped-def]
             n = states.shape[0]
@@ -589,6 +511,20 @@ class PLDT(Agent):
                        state_features=feats)  # fmt: skip
 
         return SequencePolicy(forward, self.task, self.config.context, self.device)
+
+    def _eval_prompt(self, task: Any) -> PromptBatch[torch.Tensor] | None:
+        """The evaluation prompt of ``task`` (None: the task set's only one), or None without
+        prompts."""
+        if not self.config.use_prompt:
+            return None
+        if not self.eval_prompts:
+            raise BenchError("PLDT has no evaluation prompt yet: train it or load a checkpoint")
+        key = "default" if task is None else str(float(task) if _is_number(task) else task)
+        if key not in self.eval_prompts:
+            raise BenchError(
+                f"no prompt for task {key!r}; this agent has {sorted(self.eval_prompts)}"
+            )
+        return self.eval_prompts[key].to_torch(self.device)
 
     # The evaluation prompts travel with the weights ("prompt.<task>.<field>" entries).
     def state_dict(self) -> dict[str, torch.Tensor]:

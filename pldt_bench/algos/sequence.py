@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from pldt_bench.algos.base import TaskInfo, to_tensor
+from pldt_bench.data.transforms import normalize
 
 
 def adamw(
@@ -93,7 +94,8 @@ class SequencePolicy:
         t = self.task
         if t.obs_mean is None or t.obs_std is None:
             return obs.astype(self.obs.dtype, copy=False)
-        return ((obs - t.obs_mean) / t.obs_std).astype(np.float32)
+        # In the observation's own precision, rounded once (these policies always have).
+        return normalize(obs, t.obs_mean, t.obs_std, round_first=False)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, last_reward: np.ndarray | None) -> np.ndarray:

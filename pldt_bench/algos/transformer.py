@@ -80,7 +80,7 @@ class SelfAttention(nn.Module):
 
         ``rows`` (Tq,) selects the queries to compute (all T when None): the output is
         (B, Tq, C). Keys and values always span all T tokens. ``prefix_kv``: keys and values
-        (B, H, P, D) of P tokens before x (a shared prefix, see CausalTransformer); ``allowed``
+        (B, H, P, D) of P tokens before x (a shared prefix: pldt_fast.prefix_forward); ``allowed``
         is then (B, 1, T, P + T)."""
         B, T, C = x.shape
         H, D = self.n_head, C // self.n_head
@@ -125,15 +125,6 @@ class SelfAttention(nn.Module):
             y = torch.matmul(att, v)  # (B, H, Tq, D)
         y = y.transpose(1, 2).reshape(B, q.shape[2], C)
         return self.resid_drop(self.proj(y))
-
-    def keys_values(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (B, T, C) → the keys and values (B, H, T, D) that ``forward`` computes from it."""
-        B, T, C = x.shape
-        k, v = F.linear(x, self.qkv.weight[C:], self.qkv.bias[C:]).split(C, dim=2)
-        return (
-            k.view(B, T, self.n_head, C // self.n_head).transpose(1, 2),
-            v.view(B, T, self.n_head, C // self.n_head).transpose(1, 2),
-        )
 
 
 class Block(nn.Module):
@@ -201,35 +192,18 @@ class CausalTransformer(nn.Module):
         allowed: torch.Tensor,
         relations: torch.Tensor | None = None,
         out_rows: torch.Tensor | None = None,
-        prefix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Tokens (B, T, C) → outputs (B, T, C), or (B, len(out_rows), C) at ``out_rows`` only.
 
         Only some tokens' outputs feed a head (DT: the state tokens), so the last block computes
         its queries, projection and MLP for those rows alone — the same numbers for those rows,
-        about a third of the last block's work.
-
-        ``prefix = (p, p_allowed, index)``: U distinct prefixes p (U, P, C) with their own
-        attention mask (U, 1, P, P), row b of x preceded by prefix ``index[b]`` (PLDT's prompt);
-        ``allowed`` is then (B, 1, T, P + T). A causal prefix does not depend on what follows
-        it, so each distinct one runs through the blocks once and rows read its keys and values
-        — the outputs of ``[p[index]; x]`` at x's tokens, without dropout (with dropout the
-        prefix's masks are shared by the rows that share it). The last block needs only the
-        prefix's keys and values."""
+        about a third of the last block's work. (PLDT's shared prompt prefix runs these blocks
+        in pldt_fast.prefix_forward.)"""
         x = self.drop(x)
-        if prefix is not None:
-            p, p_allowed, index = prefix
-            p = self.drop(p)
         last = len(self.blocks) - 1
         for i, module in enumerate(self.blocks):
             block = cast(Block, module)  # nn.ModuleList is typed as holding plain Modules
-            kv = None
-            if prefix is not None:
-                k, v = block.attn.keys_values(block.ln_1(p))
-                kv = (k[index], v[index])
-                if i < last:
-                    p = block(p, p_allowed, None)
-            x = block(x, allowed, relations, out_rows if i == last else None, kv)
+            x = block(x, allowed, relations, out_rows if i == last else None)
         return self.ln_f(x)
 
 

@@ -138,6 +138,15 @@ def observation_stats(ep: EpisodeSet) -> ObsStats:
     )
 
 
-def normalize(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
-    """``(x - mean) / std`` as float32; ``mean`` and ``std`` broadcast over leading axes."""
-    return ((np.asarray(x, dtype=np.float32) - mean) / std).astype(np.float32, copy=False)
+def normalize(
+    x: np.ndarray, mean: np.ndarray, std: np.ndarray, *, round_first: bool = True
+) -> np.ndarray:
+    """``(x - mean) / std`` as float32; ``mean`` and ``std`` broadcast over leading axes.
+
+    ``round_first`` (the samplers', BC's and CQL's way): x is rounded to float32 first, as the
+    stored datasets already are. False computes in x's own precision (float64 environment
+    observations) and rounds once at the end — what the sequence policies (DT, PLDT, GDT)
+    have always done at evaluation; the two differ in the last bit of about 40 % of values."""
+    if round_first:
+        return ((np.asarray(x, dtype=np.float32) - mean) / std).astype(np.float32, copy=False)
+    return ((np.asarray(x) - mean) / std).astype(np.float32)
