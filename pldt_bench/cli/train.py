@@ -2,7 +2,7 @@
 list and show the agent cards.
 
 The package CLI calls :func:`register` with its subparsers; every command sets
-``func(args) -> int``. ``python -m pldt_bench.algos.cli ...`` runs these commands alone.
+``func(args) -> int``.
 
     pldt-bench train --agent dt --task hopper-medium --seed 0 --steps 100000
     pldt-bench train --agent examples/my_agent/my_agent.toml --task hopper-medium --steps 50 \\
@@ -16,12 +16,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from pldt_bench.cli.common import dispatch, render_table
+from pldt_bench.cli.common import render_table
 from pldt_bench.errors import BenchError
 
 if TYPE_CHECKING:
@@ -400,17 +398,3 @@ def _agents_check(args: argparse.Namespace) -> int:
     from pldt_bench.algos.check import run_check
 
     return run_check(args.card, args.task, args.steps)
-
-
-# ---------------------------------------------------------------------------- standalone
-def main(argv: Sequence[str] | None = None) -> int:
-    """These commands alone (``python -m pldt_bench.algos.cli``), errors as the main CLI."""
-    parser = argparse.ArgumentParser(prog="pldt-bench")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    register(sub)
-
-    return dispatch(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

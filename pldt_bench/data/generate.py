@@ -1,6 +1,6 @@
 """Generate a dataset from its card: the D4RL recipes, offline and seeded.
 
-:func:`generate` reads a :class:`~pldt_bench.data.cards.DatasetSpec` and dispatches on its
+:func:`generate` reads a :class:`~pldt_bench.catalog.datasets.DatasetSpec` and dispatches on its
 ``recipe``:
 
 - ``random``: uniform random actions, as D4RL's ``*-random`` (collect_data.py ``--random``).
