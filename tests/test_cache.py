@@ -57,7 +57,7 @@ def calls(monkeypatch: pytest.MonkeyPatch) -> list[str]:
         if spec.recipe == "mixture":  # the real recipe, which loads its parts through the cache
             from pldt_bench.data.generate import generate as real
 
-            return real(spec, task, progress=False)
+            return real(spec, task, progress=False, load=cache.load_dataset)
         return fake_set(spec.n_steps, spec.seed)
 
     monkeypatch.setattr(cache, "_generate", generate)

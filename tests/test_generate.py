@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import sys
-import types
 from collections.abc import Mapping
 from types import MappingProxyType
 from typing import Any
@@ -157,14 +155,10 @@ def test_mixture_concatenates_components_in_order(monkeypatch) -> None:
         "a-v0": collect([lambda: __import__("gymnasium").make("Hopper-v5")], None, 50, 0),
         "b-v0": collect([lambda: __import__("gymnasium").make("Hopper-v5")], None, 70, 1),
     }
-    try:
-        import pldt_bench.data.cache as cache
-    except ImportError:  # the cache module is being written: a stand-in with its signature
-        cache = types.ModuleType("pldt_bench.data.cache")
-        monkeypatch.setitem(sys.modules, "pldt_bench.data.cache", cache)
-    monkeypatch.setattr(cache, "load_dataset", lambda cid: parts[cid], raising=False)
     spec = card("mixture", components=("b-v0", "a-v0"), n_steps=120)
-    ds = generate(spec, get_task("hopper-medium-expert"))
+    with pytest.raises(DataError, match="through a loader"):
+        generate(spec, get_task("hopper-medium-expert"))  # generation never imports the cache
+    ds = generate(spec, get_task("hopper-medium-expert"), load=parts.__getitem__)
     assert ds.checksum() == EpisodeSet.concatenate([parts["b-v0"], parts["a-v0"]]).checksum()
     assert [c["id"] for c in ds.metadata["components"]] == ["b-v0", "a-v0"]
     assert ds.metadata["components"][0]["checksum"] == parts["b-v0"].checksum()

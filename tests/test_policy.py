@@ -214,7 +214,7 @@ def test_corrupt_and_mismatched_files(tmp_path):
 
 
 def test_unknown_name_and_listing(tmp_path, monkeypatch):
-    import pldt_bench.data.policy as mod
+    import pldt_bench.data.policy_meta as mod  # where the shipped policies' folder is decided
 
     _toy().save(tmp_path / "hopper-toy")
     monkeypatch.setattr(mod, "policies_dir", lambda: tmp_path)

@@ -1,43 +1,22 @@
 """The local dataset cache: build on first use, never silently rebuild, open fast.
 
-Layout, under ``$PLDT_BENCH_HOME/datasets`` (:func:`cache_root`)::
-
-    <dataset id>/
-        episodes.npz        the EpisodeSet, uncompressed (compressed for image data), with its
-                            checksum and provenance in the header: what load_dataset opens
-        data/               generated datasets only: the same data as a Minari dataset
-            metadata.json   (Minari's fields, reference scores, and our provenance under
-            main_data.hdf5   'pldt_bench'), so `MINARI_DATASETS_PATH=<cache root>` makes
-                             `minari.load_dataset("<dataset id>")` work
-
-Why two files for generated data: Minari's HDF5 layout opens every episode's datasets one by
-one (measured ~0.3-1 ms per episode here, see datasets/README.md), so a million short-episode
-steps would take tens of seconds to open; ``episodes.npz`` opens in a fraction of a second
-whatever the episode count. The Minari copy is the interchange format and the source of truth:
-a missing ``episodes.npz`` is re-derived from it (that is not a rebuild), and
-:func:`verify` checks that the two agree. Data imported from elsewhere (Minari, D4RL,
-DQN-replay) is stored as ``episodes.npz`` only: the user already holds the original.
-
-Every build writes into a hidden temporary folder next to the final one and renames it into
-place when complete, so an interrupted build leaves nothing at the final path. Nothing here
-downloads anything.
+The public API of the data layer's datasets: :func:`load_dataset` (what the trainer calls),
+:func:`build_dataset`, :func:`import_dataset`, :func:`verify` and the slice checks. It decides
+what a card's data comes from — its recipe (:mod:`pldt_bench.data.generate`), the user's Minari
+store or D4RL file, a DQN-replay folder (:mod:`pldt_bench.data.sources`) — checks it against the
+task's spaces and its card's checksum, and records its provenance. Where the data lives on
+disk, how it is opened, staged and locked is :mod:`pldt_bench.data.store` (its layout is
+documented there). Nothing here downloads anything.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import importlib.metadata
-import json
 import os
 import secrets
 import shutil
-import subprocess
-import sys
 import time
-import tokenize
-import zipfile
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -46,52 +25,34 @@ from typing import Any
 
 import numpy as np
 
+from pldt_bench import provenance
 from pldt_bench.catalog import TaskSpec, get_task, registry
-from pldt_bench.data import minari_io, sources
+from pldt_bench.data import minari_io, sources, store
 from pldt_bench.data.cards import SLICE_RECIPES, DatasetSpec, dataset_registry
 from pldt_bench.data.episodes import EpisodeSet
-from pldt_bench.errors import DataError, UnknownIdError
-from pldt_bench.io import (
-    LockHeld,
-    atomic_write_text,
-    check_free_space,
-    check_writable,
-    disk_error_any,
-    file_lock,
+from pldt_bench.data.generate import generate
+from pldt_bench.data.store import (
+    BUILD_FILE,
+    CACHE_FORMAT,
+    EPISODES_FILE,
+    MINARI_DIR,
+    build_record,
+    cache_root,
+    dataset_dir,
+    entry_info,
+    is_built,
 )
-from pldt_bench.paths import home
+from pldt_bench.data.transforms import delayed_rewards
+from pldt_bench.environments import make_task_env
+from pldt_bench.errors import DataError, UnknownIdError
+from pldt_bench.io import check_free_space, check_writable, disk_error_any
 
-CACHE_FORMAT = 1
-EPISODES_FILE = "episodes.npz"
-MINARI_DIR = "data"
 # Imported / built actions may stray this fraction of the action box's width outside it
 # (rounding in a file); further out they are another task's or another scale's actions.
 ACTION_BOX_TOLERANCE = 1e-3
-BUILD_FILE = "build.json"  # how long the last build took, on what machine (not part of the data)
-# Recorded with every cached dataset, under the import names generate.versions() uses.
-_VERSION_PACKAGES = (
-    "numpy", "gymnasium", "gymnasium_robotics", "mujoco", "minari", "h5py", "ale_py", "torch",
-    "stable_baselines3",
-)  # fmt: skip
 
 
-# ---------------------------------------------------------------------------- ids and paths
-def cache_root() -> Path:
-    """Folder holding one sub-folder per built dataset (a Minari store for the generated ones)."""
-    return home() / "datasets"
-
-
-def dataset_dir(dataset_id: str) -> Path:
-    """Where dataset `dataset_id` lives in the cache (whether built or not)."""
-    return cache_root() / dataset_id
-
-
-def is_built(dataset_id: str) -> bool:
-    """True when the cache holds the dataset (its episodes file or its Minari copy)."""
-    d = dataset_dir(dataset_id)
-    return (d / EPISODES_FILE).is_file() or (d / MINARI_DIR / minari_io.METADATA_FILE).is_file()
-
-
+# ---------------------------------------------------------------------------- ids
 def resolve(task_or_dataset_id: str) -> tuple[DatasetSpec, TaskSpec | None]:
     """The card of a dataset id, or of a task id's dataset (with the task)."""
     cards = dataset_registry()
@@ -125,7 +86,7 @@ def load_dataset(
     also checks the data against the task's spaces and applies the task's reward transform
     (``delayed``: DT's delayed-reward setting)."""
     spec, task = resolve(task_or_dataset_id)
-    ep = _open(spec, progress=progress)
+    ep = store.open_cached(spec, progress=progress)
     if ep is None:
         if not build:
             raise DataError(
@@ -156,15 +117,15 @@ def build_dataset(
     provenance (``accepted_mismatch``) and reported by :func:`verify`."""
     spec, _ = resolve(task_or_dataset_id)
     if not force:
-        ep = _open(spec, progress=progress)
+        ep = store.open_cached(spec, progress=progress)
         if ep is not None:
-            _sweep_if_free(spec.id)
+            store.sweep_if_free(spec.id)
             return ep
     task = get_task(spec.task)
     check_writable(cache_root(), "dataset cache")
-    with _build_lock(spec.id):
+    with store.build_lock(spec.id):
         if not force:  # another process may have finished the same build while we waited
-            ep = _open(spec, progress=progress)
+            ep = store.open_cached(spec, progress=progress)
             if ep is not None:
                 return ep
         if spec.source == "generated":
@@ -176,7 +137,7 @@ def build_dataset(
 def _build_locked(
     spec: DatasetSpec, task: TaskSpec, *, force: bool, progress: bool, accept_checksum: bool
 ) -> EpisodeSet:
-    started, load = time.perf_counter(), _loadavg()
+    started, load = time.perf_counter(), provenance.loadavg()
     if spec.source == "generated":
         ep, origin = _generate(spec, task, progress), "card"
     elif spec.source == "minari":
@@ -230,7 +191,7 @@ def import_dataset(
         )
     kind, where = given[0]
     check_writable(cache_root(), "dataset cache")
-    with _build_lock(spec.id):
+    with store.build_lock(spec.id):
         if kind == "d4rl":
             ep = sources.read_d4rl_hdf5(where, append_goal=_goal_task(task))
         elif kind == "minari":
@@ -293,7 +254,7 @@ def verify(task_or_dataset_id: str, *, progress: bool = False) -> VerifyReport:
             f"dataset {spec.id!r} is not in the cache ({d}); run `pldt-bench datasets build "
             f"{spec.id}`"
         )
-    npz, minari_data = d / EPISODES_FILE, d / MINARI_DIR
+    npz, minari_data = d / store.EPISODES_FILE, d / store.MINARI_DIR
     ep = EpisodeSet.load_npz(npz) if npz.is_file() else None  # checks the stored checksum
     minari_ok = False
     if (minari_data / minari_io.METADATA_FILE).is_file():
@@ -307,15 +268,15 @@ def verify(task_or_dataset_id: str, *, progress: bool = False) -> VerifyReport:
             )
         if ep is not None and m.checksum() != ep.checksum():
             raise DataError(
-                f"{d}: the Minari copy and {EPISODES_FILE} hold different data; rebuild with "
+                f"{d}: the Minari copy and {store.EPISODES_FILE} hold different data; rebuild with "
                 f"`pldt-bench datasets build {spec.id} --force`"
             )
         ep, minari_ok = ep or m, True
     assert ep is not None
     checksum = ep.checksum()
     origin = str(ep.metadata.get("origin", "card"))
-    _check_identity(spec, d, checksum, ep.metadata)
-    _check_pinned(spec, checksum, ep.metadata)
+    store.check_identity(spec, d, checksum, ep.metadata)
+    store.check_pinned(spec, checksum, ep.metadata)
     matches = None if spec.checksum is None or origin != "card" else checksum == spec.checksum
     return VerifyReport(spec.id, checksum, spec.checksum, origin, minari_ok, ep.n_steps,
                         ep.n_episodes, matches)  # fmt: skip
@@ -338,7 +299,7 @@ def regenerate_slice(
             + "); build it and `pldt-bench datasets verify` it whole"
         )
     small = dataclasses.replace(spec, n_steps=n, **changes)
-    return _normalise(_generate(small, get_task(spec.task), False))
+    return store.normalise(_generate(small, get_task(spec.task), False))
 
 
 def check_slice(task_or_dataset_id: str) -> SliceReport:
@@ -363,141 +324,6 @@ def check_slice(task_or_dataset_id: str) -> SliceReport:
     return SliceReport(spec.id, spec.slice_steps, checksum, spec.slice_checksum, round(wall, 1))
 
 
-def entry_info(dataset_id: str) -> dict[str, Any] | None:
-    """Header of a cached dataset (checksum, metadata, sizes on disk) without reading arrays."""
-    d = dataset_dir(dataset_id)
-    npz = d / EPISODES_FILE
-    info: dict[str, Any] | None = None
-    bad = f"is truncated or corrupt; `pldt-bench datasets verify {dataset_id}` checks it, delete it and rebuild"
-    if npz.is_file():
-        try:
-            with np.load(npz, allow_pickle=False) as z:
-                header = json.loads(bytes(z["header"]).decode())
-        except (OSError, ValueError, KeyError, EOFError, TypeError, zipfile.BadZipFile,
-                RecursionError, SyntaxError, tokenize.TokenError) as exc:  # fmt: skip
-            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:120]
-            raise DataError(f"{npz} {bad} ({first})") from None
-        meta = header.get("metadata", {}) if isinstance(header, dict) else None
-        if not isinstance(meta, dict):
-            raise DataError(f"{npz} {bad} (no header)")
-        info = {"checksum": header.get("checksum"), "metadata": meta}
-    elif (d / MINARI_DIR / minari_io.METADATA_FILE).is_file():
-        ours = minari_io.read_metadata(d / MINARI_DIR).get(minari_io.METADATA_KEY, {})
-        meta = ours.get("metadata", {}) if isinstance(ours, dict) else None
-        if not isinstance(meta, dict):
-            raise DataError(f"{d / MINARI_DIR / minari_io.METADATA_FILE} {bad}")
-        info = {"checksum": ours.get("checksum"), "metadata": meta}
-    if info is not None:
-        info["bytes"] = sum(p.stat().st_size for p in d.rglob("*") if p.is_file())
-        info["has_minari"] = (d / MINARI_DIR).is_dir()
-        info["path"] = str(d)
-    return info
-
-
-def build_record(dataset_id: str) -> dict[str, Any] | None:
-    """What the last build of `dataset_id` in this cache took (``build.json``), or None."""
-    path = dataset_dir(dataset_id) / BUILD_FILE
-    try:
-        return dict(json.loads(path.read_text()))
-    except (OSError, ValueError):
-        return None
-
-
-# ---------------------------------------------------------------------------- internals
-def _loadavg() -> float | None:
-    try:
-        return round(os.getloadavg()[0], 2)
-    except OSError:  # pragma: no cover - platforms without getloadavg
-        return None
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:  # pragma: no cover - no /proc
-        pass
-    import platform
-
-    return platform.processor() or platform.machine()
-
-
-def _write_build_record(
-    spec: DatasetSpec, ep: EpisodeSet, wall_s: float, load: float | None, d: Path | None = None
-) -> None:
-    """Record the end-to-end wall time of a build beside it (recipe, Minari copy and npz), and
-    the machine it ran on: the one-minute load average at the start says whether it shared the
-    CPUs."""
-    d = dataset_dir(spec.id) if d is None else d
-    if not d.is_dir():  # pragma: no cover - another process replaced it meanwhile
-        return
-    record = {
-        "format": "pldt-bench-build", "format_version": 1, "dataset_id": spec.id,
-        "checksum": ep.metadata.get("checksum") or ep.checksum(), "wall_s": round(wall_s, 1),
-        "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "cpu": _cpu_model(), "cpu_count": os.cpu_count(), "loadavg_1min_at_start": load,
-    }  # fmt: skip
-    atomic_write_text(d / BUILD_FILE, json.dumps(record, indent=1) + "\n")
-
-
-def _open(spec: DatasetSpec, *, progress: bool) -> EpisodeSet | None:
-    """The cached dataset, or None when absent; re-derives episodes.npz from the Minari copy.
-
-    The data is checked by the checksum of what was actually read (never a value stored beside
-    it): against the file's own header, the dataset id it was written for, and the card's pin."""
-    d = dataset_dir(spec.id)
-    npz = d / EPISODES_FILE
-    if npz.is_file():
-        ep, checksum = EpisodeSet.load_npz_verified(npz)
-    elif (d / MINARI_DIR / minari_io.METADATA_FILE).is_file():
-        ep = minari_io.read_minari_data(d / MINARI_DIR, progress=progress)
-        checksum = ep.checksum()
-        stored = ep.metadata.get("checksum")
-        if stored is not None and stored != checksum:
-            raise DataError(
-                f"{d / MINARI_DIR}: the Minari data does not match the checksum it was written "
-                f"with (file corrupt or edited); rebuild with `pldt-bench datasets build {spec.id} "
-                "--force`"
-            )
-        ep.save_npz(npz, compress=_compress(ep))  # atomic (temp file + rename)
-    else:
-        return None
-    _check_identity(spec, npz if npz.is_file() else d, checksum, ep.metadata)
-    _check_pinned(spec, checksum, ep.metadata)
-    return ep
-
-
-def _check_identity(spec: DatasetSpec, where: Path, checksum: str, meta: Mapping[str, Any]) -> None:
-    """Cached data must say it is this dataset, and its recorded checksum must be its own."""
-    fix = f"delete {dataset_dir(spec.id)} and rebuild (`pldt-bench datasets build {spec.id}`)"
-    owner = meta.get("dataset_id")
-    if owner is not None and owner != spec.id:
-        raise DataError(f"{where} holds dataset {owner!r}, not {spec.id!r} (copied?); {fix}")
-    recorded = meta.get("checksum")
-    if recorded is not None and recorded != checksum:
-        raise DataError(
-            f"{where}: its data has checksum {checksum} but its provenance records {recorded} "
-            f"(edited or mixed up); {fix}"
-        )
-    origin = meta.get("origin", "card")
-    if not isinstance(origin, str) or not (origin == "card" or origin.startswith("import:")):
-        raise DataError(f"{where}: unknown origin {origin!r} in its provenance; {fix}")
-
-
-def _check_pinned(spec: DatasetSpec, checksum: str, meta: Mapping[str, Any]) -> None:
-    """A cached copy must hold the data its card pins (unless its build accepted another)."""
-    if not spec.checksum or meta.get("origin", "card") != "card" or checksum == spec.checksum:
-        return
-    if meta.get("accepted_mismatch") and meta.get("card_checksum") == spec.checksum:
-        return  # built with --accept-checksum against this very pin
-    raise DataError(
-        f"cached dataset {spec.id!r} has checksum {checksum} but its card "
-        f"({spec.card_file}) pins {spec.checksum}; rebuild with `pldt-bench datasets build "
-        f"{spec.id} --force`, or update the card if the recipe changed on purpose"
-    )
-
-
 def mismatch_cause(spec: DatasetSpec, checksum: str, what: str = "built here") -> str:
     """The one-line refusal of freshly generated data whose checksum is not the card's."""
     return (
@@ -512,34 +338,14 @@ def mismatch_cause(spec: DatasetSpec, checksum: str, what: str = "built here") -
     )
 
 
-def _compress(ep: EpisodeSet) -> bool:
-    # Frames compress ~10x and are read rarely; vectors barely compress and are read often.
-    return ep.observations.dtype == np.uint8
-
-
-def _goal_task(task: TaskSpec) -> bool:
-    """Goal-reaching tasks whose observation carries the goal (Maze2D's flatten_goal)."""
-    return any(w.name == "flatten_goal" for w in task.wrappers)
-
-
-def _generate(spec: DatasetSpec, task: TaskSpec, progress: bool) -> EpisodeSet:
-    from pldt_bench.data.generate import generate
-
-    return generate(spec, task, progress=progress)
-
-
-def _reward_transform(name: str) -> Callable[[EpisodeSet], EpisodeSet]:
-    if name == "delayed":
-        from pldt_bench.data.transforms import delayed_rewards
-
-        return delayed_rewards
-    raise DataError(f"unknown reward transform {name!r}; the data layer knows 'delayed'")
+# ---------------------------------------------------------------------------- the task's side
+def task_spaces(task: TaskSpec) -> tuple[Any, Any]:
+    """(observation space, action space) of a task's evaluation environment (made once)."""
+    return _spaces_of(task.id)
 
 
 @cache
 def _spaces_of(task_id: str) -> tuple[Any, Any]:
-    from pldt_bench.environments import make_task_env
-
     try:
         env = make_task_env(task_id)
     except Exception as exc:  # any failure to build the env is reported the same way
@@ -552,9 +358,22 @@ def _spaces_of(task_id: str) -> tuple[Any, Any]:
         env.close()
 
 
-def task_spaces(task: TaskSpec) -> tuple[Any, Any]:
-    """(observation space, action space) of a task's evaluation environment (made once)."""
-    return _spaces_of(task.id)
+def _goal_task(task: TaskSpec) -> bool:
+    """Goal-reaching tasks whose observation carries the goal (Maze2D's flatten_goal)."""
+    return any(w.name == "flatten_goal" for w in task.wrappers)
+
+
+def _reward_transform(name: str) -> Callable[[EpisodeSet], EpisodeSet]:
+    if name == "delayed":
+        return delayed_rewards
+    raise DataError(f"unknown reward transform {name!r}; the data layer knows 'delayed'")
+
+
+# ---------------------------------------------------------------------------- sources
+def _generate(spec: DatasetSpec, task: TaskSpec, progress: bool) -> EpisodeSet:
+    """Run the card's recipe; a mixture reads its components through this cache (built first
+    when missing)."""
+    return generate(spec, task, progress=progress, load=load_dataset)
 
 
 def _d4rl_path(spec: DatasetSpec) -> Path:
@@ -578,122 +397,7 @@ def _read_user_minari(spec: DatasetSpec, task: TaskSpec, progress: bool) -> Epis
     )
 
 
-def _normalise(ep: EpisodeSet) -> EpisodeSet:
-    """The stored form every reader gives back, so that a Minari copy reads back with the same
-    checksum: float data as float32 (EpisodeSet's dtype for vectors), and an episode with
-    neither flag marked truncated (it ended because collection stopped)."""
-    changes: dict[str, Any] = {}
-    for name in ("observations", "final_observations", "actions", "rewards"):
-        arr = getattr(ep, name)
-        if arr.dtype == np.float64:
-            changes[name] = arr.astype(np.float32)
-    neither = ~(ep.terminated | ep.truncated)
-    if neither.any():
-        changes["truncated"] = ep.truncated | neither
-    return dataclasses.replace(ep, **changes) if changes else ep
-
-
-def _git_revision() -> str | None:
-    """HEAD of the checkout the package runs from, "-dirty" if modified (None when installed)."""
-    repo = Path(__file__).resolve().parents[2]
-    if not (repo / ".git").exists():
-        return None
-    try:
-        rev = subprocess.run(
-            ["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
-            timeout=10, check=True,
-        ).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(
-            ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, timeout=10, check=True,
-        ).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return rev + ("-dirty" if dirty else "")
-
-
-def _versions() -> dict[str, str]:
-    from pldt_bench import __version__
-
-    out = {"pldt_bench": __version__}
-    for name in _VERSION_PACKAGES:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            pass
-    return out
-
-
-def _provenance(spec: DatasetSpec, task: TaskSpec, ep: EpisodeSet, origin: str) -> dict[str, Any]:
-    card = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)}
-    return minari_io._json_safe(
-        {
-            **dict(ep.metadata),
-            "dataset_id": spec.id,
-            "task": task.id,
-            "origin": origin,
-            "checksum": ep.checksum(),
-            "n_steps": ep.n_steps,
-            "n_episodes": ep.n_episodes,
-            "card": card,
-            "versions": {**_versions(), **dict(ep.metadata.get("versions", {}))},
-            "git_revision": _git_revision(),
-            "cache_format": CACHE_FORMAT,
-        }
-    )
-
-
-def _sweep_stale(root: Path, dataset_id: str) -> None:
-    """Remove the temporary build folders of `dataset_id` (with any ``replaced/`` copy inside)
-    left by processes that died (their pid is in the name; a live process's stays)."""
-    prefix = f".tmp-{dataset_id}-"
-    for tmp in root.glob(f"{prefix}*"):
-        pid, _, tag = tmp.name[len(prefix) :].partition("-")
-        if not pid.isdigit() or not tag or "-" in tag:
-            continue  # another dataset's (an id that extends this one)
-        try:
-            os.kill(int(pid), 0)  # raises when no such process
-        except ProcessLookupError:
-            shutil.rmtree(tmp, ignore_errors=True)
-        except (OverflowError, PermissionError):
-            continue
-
-
-def _sweep_if_free(dataset_id: str) -> None:
-    """Sweep a dataset's orphans when no other process is building it (also when it is
-    already built: an interrupted `build --force` leaves its old copy in a staging folder)."""
-    if not any(cache_root().glob(f".tmp-{dataset_id}-*")):
-        return
-    try:
-        with file_lock(_lock_path(dataset_id), f"dataset {dataset_id!r}"):
-            _sweep_stale(cache_root(), dataset_id)
-    except (LockHeld, OSError):
-        pass  # being built, or a read-only cache: nothing to sweep now
-
-
-def _lock_path(dataset_id: str) -> Path:
-    return cache_root() / f".lock-{dataset_id}"
-
-
-@contextlib.contextmanager
-def _build_lock(dataset_id: str) -> Iterator[None]:
-    """One build of a dataset at a time (across processes): a second one waits, saying so in
-    one line, then finds the data built. A lock of a killed process is free again at once
-    (flock), and its staging folder is swept."""
-    path = _lock_path(dataset_id)
-    try:
-        with file_lock(path, f"dataset {dataset_id!r}"):
-            _sweep_stale(cache_root(), dataset_id)
-            yield
-            return
-    except LockHeld as exc:
-        print(f"pldt-bench: dataset {dataset_id!r} is being built by {exc.owner}; waiting for it",
-              file=sys.stderr, flush=True)  # fmt: skip
-    with file_lock(path, f"dataset {dataset_id!r}", wait=True):
-        _sweep_stale(cache_root(), dataset_id)
-        yield
-
-
+# ---------------------------------------------------------------------------- installing
 def _check_space_for(spec: DatasetSpec, task: TaskSpec) -> None:
     """Refuse a generated build the disk cannot hold, before the generation runs: the card
     gives the size (steps x bytes per step, the Minari copy and episodes.npz both)."""
@@ -721,7 +425,7 @@ def _install(
     """Check `ep`, write it (and for generated data its Minari copy, and the build record)
     into a temporary folder, and rename that into place. A full or read-only disk is one line;
     the temporary folder is removed whatever happens."""
-    ep = _normalise(ep)
+    ep = store.normalise(ep)
     obs_space, act_space = task_spaces(task)
     try:
         ep.check_spaces(obs_space, act_space, box_tolerance=ACTION_BOX_TOLERANCE)
@@ -741,8 +445,8 @@ def _install(
     final = dataset_dir(spec.id)
     try:
         tmp.mkdir(parents=True)
-        return _stage(spec, task, ep, tmp, final, origin=origin, force=force,
-                      progress=progress, build=build)  # fmt: skip
+        return store.stage(spec, task, ep, tmp, final, origin=origin, force=force,
+                           progress=progress, build=build, spaces=(obs_space, act_space))  # fmt: skip
     except (OSError, ValueError, RuntimeError) as exc:  # h5py wraps ENOSPC in ValueError
         err = disk_error_any(exc, root)
         if err is None:
@@ -752,38 +456,42 @@ def _install(
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _stage(
-    spec: DatasetSpec, task: TaskSpec, ep: EpisodeSet, tmp: Path, final: Path, *, origin: str,
-    force: bool, progress: bool, build: tuple[float, float | None] | None,
-) -> EpisodeSet:  # fmt: skip
-    """Write the dataset into `tmp` and rename it into place (the old copy moves into `tmp`,
-    which the caller removes)."""
-    obs_space, act_space = task_spaces(task)
-    staged = tmp / spec.id
-    if origin == "card" and spec.generated:
-        ref = task.reference
-        minari_io.write_minari(
-            ep, spec.id, tmp, observation_space=obs_space, action_space=act_space,
-            ref_min_score=ref.min if ref.ready else None,
-            ref_max_score=ref.max if ref.ready else None,
-            description=spec.description,
-            algorithm_name=f"pldt-bench {spec.recipe}: {', '.join(spec.policies) or '-'}",
-            code_permalink=ep.metadata.get("git_revision") or "",
-        )  # fmt: skip
-    staged.mkdir(exist_ok=True)
-    ep.save_npz(staged / EPISODES_FILE, compress=_compress(ep))
-    if build is not None:  # inside the staging folder: the data never appears without it
-        _write_build_record(spec, ep, time.perf_counter() - build[0], build[1], staged)
-    if final.exists():
-        if not force:  # another process finished the same build first: keep theirs
-            return _open(spec, progress=progress) or ep
-        os.replace(final, tmp / "replaced")
-    os.replace(staged, final)
-    return ep
+def _provenance(spec: DatasetSpec, task: TaskSpec, ep: EpisodeSet, origin: str) -> dict[str, Any]:
+    card = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)}
+    return minari_io._json_safe(
+        {
+            **dict(ep.metadata),
+            "dataset_id": spec.id,
+            "task": task.id,
+            "origin": origin,
+            "checksum": ep.checksum(),
+            "n_steps": ep.n_steps,
+            "n_episodes": ep.n_episodes,
+            "card": card,
+            "versions": {**provenance.versions(), **dict(ep.metadata.get("versions", {}))},
+            "git_revision": provenance.git_revision(),
+            "cache_format": store.CACHE_FORMAT,
+        }
+    )
+
+
+def _versions() -> dict[str, str]:
+    """Transitional alias of :func:`pldt_bench.provenance.versions` for ``runner/execute.py``;
+    delete once the runner imports provenance (issue 15)."""
+    return provenance.versions()
+
+
+def _git_revision() -> str | None:
+    """Transitional alias of :func:`pldt_bench.provenance.git_revision` for
+    ``runner/execute.py``; delete once the runner imports provenance (issue 15)."""
+    return provenance.git_revision()
 
 
 __all__ = [
+    "BUILD_FILE",
     "CACHE_FORMAT",
+    "EPISODES_FILE",
+    "MINARI_DIR",
     "SliceReport",
     "VerifyReport",
     "build_dataset",

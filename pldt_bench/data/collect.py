@@ -38,12 +38,15 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
+from tqdm.auto import tqdm
 
 from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.environments import make_task_env
 from pldt_bench.errors import BenchError, DataError
 
 if TYPE_CHECKING:
@@ -63,8 +66,6 @@ def make_env(task: TaskSpec | str, **overrides: Any) -> gym.Env:
     """The task's evaluation environment (the env pack's ``make_task_env``).
 
     Kept as one module-level indirection so that every recipe builds its envs the same way."""
-    from pldt_bench.environments import make_task_env
-
     return make_task_env(task, **overrides)
 
 
@@ -163,6 +164,18 @@ def collect(
             torch.set_num_threads(threads)
 
 
+@dataclass
+class _Lockstep:
+    """What the vector env produced, in lockstep: row t holds every env's t-th transition."""
+
+    obs: np.ndarray  # (horizon, n, *stored_obs_shape): the observation each action saw
+    actions: np.ndarray  # (horizon, n, *act_shape) float32, or (horizon, n) int64
+    rewards: np.ndarray  # (horizon, n) float32
+    terminated: np.ndarray  # (horizon, n) bool
+    truncated: np.ndarray  # (horizon, n) bool, never together with terminated
+    finals: dict[tuple[int, int], np.ndarray]  # (t, env) → obs after an episode's last step
+
+
 def _run(
     vec: gym.vector.VectorEnv,
     policy_fn: PolicyFn | None,
@@ -175,26 +188,41 @@ def _run(
     progress: bool,
     desc: str,
 ) -> EpisodeSet:
-    from tqdm.auto import tqdm
+    if policy_fn is None:
+        policy_fn = random_policy(vec.single_action_space)
+    store = store_obs if store_obs is not None else (lambda o: o)
+    steps = _step_lockstep(vec, policy_fn, quota, horizon, seed, store, progress, desc)
+    return _episode_set(steps, quota, seed, frame_stack, metadata)
 
+
+def _step_lockstep(
+    vec: gym.vector.VectorEnv,
+    policy_fn: PolicyFn,
+    quota: np.ndarray,
+    horizon: int,
+    seed: int,
+    store: Callable[[np.ndarray], np.ndarray],
+    progress: bool,
+    desc: str,
+) -> _Lockstep:
+    """Step every env `horizon` times with one batched policy call per step (module docstring:
+    seeding, autoreset, budget); env j's transitions after its quota are stepped but unused."""
     n = vec.num_envs
     act_space = vec.single_action_space
     discrete = isinstance(act_space, gym.spaces.Discrete)
-    if policy_fn is None:
-        policy_fn = random_policy(act_space)
-    store = store_obs if store_obs is not None else (lambda o: o)
     rng = np.random.default_rng(seed)
 
     obs, _ = vec.reset(seed=seed)  # env i gets seed + i (SyncVectorEnv.reset)
     first = _as_stored(store(obs))
-    # Lockstep buffers: row t holds every env's t-th transition, (horizon, n, ...).
-    obs_buf = np.empty((horizon, n, *first.shape[1:]), dtype=first.dtype)
     act_shape = () if discrete else tuple(act_space.shape or ())
-    act_buf = np.empty((horizon, n, *act_shape), dtype=np.int64 if discrete else np.float32)
-    rew_buf = np.empty((horizon, n), dtype=np.float32)
-    term_buf = np.zeros((horizon, n), dtype=bool)
-    trunc_buf = np.zeros((horizon, n), dtype=bool)
-    finals: dict[tuple[int, int], np.ndarray] = {}  # (t, env) → obs after the episode's last step
+    buf = _Lockstep(
+        obs=np.empty((horizon, n, *first.shape[1:]), dtype=first.dtype),
+        actions=np.empty((horizon, n, *act_shape), dtype=np.int64 if discrete else np.float32),
+        rewards=np.empty((horizon, n), dtype=np.float32),
+        terminated=np.zeros((horizon, n), dtype=bool),
+        truncated=np.zeros((horizon, n), dtype=bool),
+        finals={},
+    )
     low = high = None
     if isinstance(act_space, gym.spaces.Box):
         low, high = act_space.low, act_space.high
@@ -214,31 +242,44 @@ def _run(
                 # Store the action the env really applies (MuJoCo clips ctrl to its range too).
                 actions = np.clip(actions, low, high)
             next_obs, rewards, terminated, truncated, infos = vec.step(actions)
-            obs_buf[t] = stored
-            act_buf[t] = actions
-            rew_buf[t] = rewards
-            term_buf[t] = terminated
-            trunc_buf[t] = truncated & ~terminated  # terminal on the last step: terminated
+            buf.obs[t] = stored
+            buf.actions[t] = actions
+            buf.rewards[t] = rewards
+            buf.terminated[t] = terminated
+            buf.truncated[t] = truncated & ~terminated  # terminal on the last step: terminated
             next_stored = _as_stored(store(next_obs))
             for j in np.flatnonzero(terminated | truncated).tolist():
                 if t < quota[j]:
                     final = np.asarray(infos["final_obs"][j])[None]
-                    finals[(t, j)] = _as_stored(store(final))[0]
+                    buf.finals[(t, j)] = _as_stored(store(final))[0]
             for j in np.flatnonzero(quota == t + 1).tolist():
                 if not (terminated[j] or truncated[j]):
-                    finals[(t, j)] = next_stored[j].copy()  # budget cut
+                    buf.finals[(t, j)] = next_stored[j].copy()  # budget cut
             obs, stored = next_obs, next_stored
             bar.update(int((quota > t).sum()))
     finally:
         bar.close()
+    return buf
 
+
+def _episode_set(
+    steps: _Lockstep,
+    quota: np.ndarray,
+    seed: int,
+    frame_stack: int,
+    metadata: Mapping[str, Any] | None,
+) -> EpisodeSet:
+    """The lockstep columns cut into episodes, in the order they finished (module docstring)."""
+    horizon, n = steps.rewards.shape
     # Episodes per env: split its column at every end; the budget cut ends the last one.
     episodes = []  # (end_t, env, start_t, terminated, truncated)
     for i in range(n):
         q = int(quota[i])
         start = 0
-        for e in np.flatnonzero(term_buf[:q, i] | trunc_buf[:q, i]).tolist():
-            episodes.append((e, i, start, bool(term_buf[e, i]), bool(trunc_buf[e, i])))
+        for e in np.flatnonzero(steps.terminated[:q, i] | steps.truncated[:q, i]).tolist():
+            episodes.append(
+                (e, i, start, bool(steps.terminated[e, i]), bool(steps.truncated[e, i]))
+            )
             start = e + 1
         if start < q:
             episodes.append((q - 1, i, start, False, True))
@@ -256,13 +297,13 @@ def _run(
         **dict(metadata or {}),
     }
     return EpisodeSet(
-        observations=flat(obs_buf),
-        actions=flat(act_buf),
-        rewards=flat(rew_buf),
+        observations=flat(steps.obs),
+        actions=flat(steps.actions),
+        rewards=flat(steps.rewards),
         offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
         terminated=np.array([ep[3] for ep in episodes], dtype=bool),
         truncated=np.array([ep[4] for ep in episodes], dtype=bool),
-        final_observations=np.stack([finals[(e, i)] for e, i, _, _, _ in episodes]),
+        final_observations=np.stack([steps.finals[(e, i)] for e, i, _, _, _ in episodes]),
         frame_stack=frame_stack,
         metadata=meta,
     )

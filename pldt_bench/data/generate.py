@@ -48,8 +48,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from pldt_bench import provenance
+from pldt_bench.catalog import get_task
 from pldt_bench.data import collect as _collect
+from pldt_bench.data import maze
 from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.data.policy_meta import read_metadata, resolve_policy
 from pldt_bench.errors import DataError, UnknownIdError
 from pldt_bench.io import jsonable, sha256_file
 from pldt_bench.paths import catalog_dir
@@ -57,6 +61,11 @@ from pldt_bench.paths import catalog_dir
 if TYPE_CHECKING:
     from pldt_bench.catalog import TaskSpec
     from pldt_bench.data.cards import DatasetSpec
+    from pldt_bench.data.policy import BehaviourPolicy
+
+Loader = Callable[[str], EpisodeSet]
+"""Gives the EpisodeSet of a dataset id: how the 'mixture' recipe reads its components (the
+cache passes its ``load_dataset``, which builds a missing component first)."""
 
 # DQN-replay (Agarwal et al. 2020) was logged by Dopamine's DQN while it trained, acting
 # ε-greedily with DQNAgent.epsilon_train = 0.01 after the decay (google/dopamine
@@ -78,9 +87,14 @@ _KNOWN_PARAMS = frozenset().union(*_PARAMS.values(), {"dqn_replay_game"})
 RECIPES = tuple(_PARAMS)
 
 
-def generate(spec: DatasetSpec, task: TaskSpec, *, progress: bool = True) -> EpisodeSet:
+def generate(
+    spec: DatasetSpec, task: TaskSpec, *, progress: bool = True, load: Loader | None = None
+) -> EpisodeSet:
     """Build the dataset `spec` describes for `task` (see module docstring); same card, same
-    bytes."""
+    bytes.
+
+    `load` reads the components of a 'mixture' card (the cache hands in its ``load_dataset``:
+    generation sits below the cache and never imports it); other recipes ignore it."""
     recipe = spec.recipe
     if recipe is None:
         raise DataError(
@@ -99,10 +113,11 @@ def generate(spec: DatasetSpec, task: TaskSpec, *, progress: bool = True) -> Epi
         )
     env_task = task
     if task.parent is not None:  # a delayed variant: generate on the dense parent's env
-        from pldt_bench.catalog import get_task
-
         env_task = get_task(task.parent)
-    ds, extra = _RECIPE_FNS[recipe](spec, env_task, params, progress)
+    if recipe == "mixture":
+        ds, extra = _mixture(spec, load)
+    else:
+        ds, extra = _RECIPE_FNS[recipe](spec, env_task, params, progress)
     # A replay file's own metadata goes under "source_metadata", not over ours.
     collected = {} if recipe == "replay" else dict(ds.metadata)
     meta = {
@@ -118,7 +133,7 @@ def generate(spec: DatasetSpec, task: TaskSpec, *, progress: bool = True) -> Epi
         "params_used": sorted(set(params) & _PARAMS[recipe]),
         "policies": [_policy_record(name) for name in spec.policies],
         "n_envs": extra.pop("n_envs", ds.metadata.get("n_envs")),
-        "versions": versions(),
+        "versions": provenance.generator_versions(),
         **extra,
     }
     return dataclasses.replace(ds, metadata=MappingProxyType(meta))
@@ -136,14 +151,12 @@ def _random(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any
 
 
 def _policy(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any:
-    from pldt_bench.data.policy import load_policy
-
     if len(spec.policies) != 1:
         raise DataError(
             f"dataset {spec.id!r}: recipe 'policy' needs exactly one policy, got "
             f"{len(spec.policies)}; list several datasets and a 'mixture' instead"
         )
-    policy = load_policy(spec.policies[0])
+    policy = _load_policy(spec.policies[0])
     # D4RL's medium/expert data sampled the SAC policy's action distribution.
     deterministic = bool(params.get("deterministic", False))
     noise_std = float(params.get("noise_std", 0.0))
@@ -184,14 +197,17 @@ def _replay(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any
     }
 
 
-def _mixture(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any:
-    from pldt_bench.data.cache import load_dataset
-
+def _mixture(spec: Any, load: Loader | None) -> Any:
     if not spec.components:
         raise DataError(f"dataset {spec.id!r}: recipe 'mixture' needs components; list them")
     if spec.id in spec.components:
         raise DataError(f"dataset {spec.id!r} lists itself as a component; fix the card")
-    parts = [load_dataset(cid) for cid in spec.components]
+    if load is None:
+        raise DataError(
+            f"dataset {spec.id!r}: recipe 'mixture' reads its components through a loader; "
+            "build it with `pldt-bench datasets build` (or pass generate(..., load=...))"
+        )
+    parts = [load(cid) for cid in spec.components]
     ds = EpisodeSet.concatenate(parts)
     _check_size(spec, ds)
     return ds, {
@@ -204,8 +220,6 @@ def _mixture(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> An
 
 
 def _waypoint(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any:
-    from pldt_bench.data import maze
-
     _no_policies(spec)
     ds = maze.collect_maze(
         task,
@@ -223,8 +237,6 @@ def _waypoint(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> A
 
 
 def _dqn_mixture(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any:
-    from pldt_bench.data.policy import load_policy
-
     if not spec.policies:
         raise DataError(
             f"dataset {spec.id!r}: recipe 'dqn_mixture' needs the DQN stage snapshots in "
@@ -242,7 +254,7 @@ def _dqn_mixture(spec: Any, task: Any, params: dict[str, Any], progress: bool) -
         shares[k] += 1
     parts, stages = [], []
     for k, (name, share) in enumerate(zip(spec.policies, shares, strict=True)):
-        policy = load_policy(name)
+        policy = _load_policy(name)
 
         def act(obs: np.ndarray, rng: np.random.Generator, policy: Any = policy) -> np.ndarray:
             return policy.act(obs, rng, epsilon=epsilon)
@@ -262,9 +274,10 @@ def _dqn_mixture(spec: Any, task: Any, params: dict[str, Any], progress: bool) -
 
 
 _RECIPE_FNS: Mapping[str, Recipe] = MappingProxyType({
-    "random": _random, "policy": _policy, "replay": _replay, "mixture": _mixture,
-    "waypoint": _waypoint, "dqn_mixture": _dqn_mixture,
+    "random": _random, "policy": _policy, "replay": _replay, "waypoint": _waypoint,
+    "dqn_mixture": _dqn_mixture,
 })  # fmt: skip
+"""The recipes that run an environment ('mixture' reads datasets: :func:`_mixture`)."""
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -327,10 +340,18 @@ def _no_policies(spec: Any) -> None:
         )
 
 
+def _load_policy(name: str) -> BehaviourPolicy:
+    """A behaviour policy with its network, for the recipes that act with one."""
+    # Lazy: data.policy imports torch (seconds), and the cache imports this module for every
+    # build and `pldt-bench datasets list`; the random, waypoint, replay and mixture recipes
+    # never need it.
+    from pldt_bench.data.policy import load_policy
+
+    return load_policy(name)
+
+
 def _policy_record(name: str) -> dict[str, Any]:
     """A policy's name, the sha256 of its JSON file and the weights' sha256 it records."""
-    from pldt_bench.data.policy import read_metadata, resolve_policy
-
     path = resolve_policy(name)
     return {
         "name": name,
@@ -340,11 +361,8 @@ def _policy_record(name: str) -> dict[str, Any]:
 
 
 def versions() -> dict[str, str]:
-    """Package versions recorded with every generated dataset."""
-    from pldt_bench import __version__
-    from pldt_bench.data.policy import package_versions
-
-    return {"pldt_bench": __version__, **package_versions()}
+    """Package versions recorded with every generated dataset (:mod:`pldt_bench.provenance`)."""
+    return provenance.generator_versions()
 
 
-__all__ = ["DQN_EPSILON", "RECIPES", "generate", "versions"]
+__all__ = ["DQN_EPSILON", "RECIPES", "Loader", "generate", "versions"]

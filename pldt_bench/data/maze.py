@@ -57,6 +57,7 @@ from typing import TYPE_CHECKING, Any, cast
 import gymnasium as gym
 import numpy as np
 
+from pldt_bench.catalog import get_task
 from pldt_bench.data import collect as _collect
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError, DataError
@@ -480,8 +481,6 @@ def evaluate_controller(
 
     This is how D4RL's maze2d REF_MAX was obtained (the same controller on the evaluation env),
     so its normalised score is the one to compare with 100."""
-    from pldt_bench.catalog import get_task
-
     spec = get_task(task) if isinstance(task, str) else task
     n_envs = max(d for d in range(1, min(n_envs, n_episodes) + 1) if n_episodes % d == 0)
     policy = WaypointPolicy(_grid_of(spec)[0], noise_std=noise_std)

@@ -26,9 +26,12 @@ from typing import Any
 
 import numpy as np
 
+from pldt_bench import scoring
 from pldt_bench.catalog import TaskSpec, get_task
+from pldt_bench.data import cache
 from pldt_bench.data.cards import SLICE_RECIPES, DatasetSpec, dataset_registry
 from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.data.policy_meta import read_metadata, resolve_policy
 from pldt_bench.errors import DataError, UnknownIdError
 from pldt_bench.io import atomic_write_text
 from pldt_bench.paths import catalog_dir
@@ -75,9 +78,6 @@ def complete_episodes(ep: Any, task: TaskSpec) -> np.ndarray:
 
 def measure(dataset_id: str) -> dict[str, Any]:
     """One built dataset's record for ``builds.json`` (read from the cache, nothing rebuilt)."""
-    from pldt_bench import scoring
-    from pldt_bench.data import cache
-
     spec, _ = cache.resolve(dataset_id)
     info = cache.entry_info(spec.id)
     if info is None:
@@ -128,8 +128,6 @@ def record(
     """Measure built datasets into ``builds.json``; with `pin`, write their checksums (and a
     regenerated slice's) into their cards. A dataset whose checksum differs from the one its
     card already pins is refused (build it again, or pin on purpose)."""
-    from pldt_bench.data import cache
-
     builds = read_builds()
     out = {}
     for did in dataset_ids:
@@ -184,8 +182,6 @@ def pin_card(
 # ---------------------------------------------------------------------------- buildable?
 def missing_inputs(spec: DatasetSpec) -> str | None:
     """Why a card cannot be generated from the repository's files (None: it can)."""
-    from pldt_bench.data.policy import resolve_policy
-
     if not spec.generated:
         return f"needs your copy of the real data (Minari {spec.minari_id or '-'} or " \
                f"D4RL {spec.d4rl_file or '-'}): human demonstrations cannot be generated"  # fmt: skip
@@ -211,8 +207,6 @@ def missing_inputs(spec: DatasetSpec) -> str | None:
 
 # ---------------------------------------------------------------------------- the table
 def _policy_cell(name: str) -> tuple[str, float | None]:
-    from pldt_bench.data.policy import read_metadata
-
     meta = read_metadata(name)
     ev, prov = meta.get("evaluation", {}), meta.get("provenance", {})
     norm = ev.get("normalised_score")

@@ -26,11 +26,14 @@ import json
 import os
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+from tqdm.auto import tqdm
 
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import DataError
@@ -86,8 +89,6 @@ def data_spaces(
 
     The task's spaces lend their bounds when the shapes agree; dtypes always follow the data
     (observations are stored as float32 even where the environment says float64)."""
-    import gymnasium as gym
-
     obs = episodes.observations
     shape = tuple(obs.shape[1:])
     if obs.dtype == np.uint8:
@@ -116,7 +117,7 @@ def data_spaces(
 
 def _buffers(episodes: EpisodeSet) -> Iterator[Any]:
     """One minari EpisodeBuffer per episode, made lazily (peak memory: one episode)."""
-    from minari.data_collector import EpisodeBuffer
+    from minari.data_collector import EpisodeBuffer  # lazy: see write_minari
 
     off = episodes.offsets
     for i in range(episodes.n_episodes):
@@ -160,6 +161,8 @@ def write_minari(
     serialises, so that ``MinariDataset.recover_environment`` works. ``episodes.metadata``,
     ``frame_stack``, the extras' names and the checksum go under ``metadata.json['pldt_bench']``.
     """
+    # Lazy: minari's import costs ~1 s, and only writing or reading a Minari copy needs it
+    # (opening a cached dataset reads episodes.npz).
     import minari
 
     root = Path(root)
@@ -223,7 +226,7 @@ def read_metadata(data_dir: str | Path) -> dict[str, Any]:
 def _read_rows(dset: Any, out: np.ndarray, start: int = 0) -> None:
     """Rows start:start+len(out) of HDF5 dataset `dset` into C-contiguous `out` (HDF5 converts
     the dtype on the way, e.g. float64 on disk → float32 in memory, without a temporary)."""
-    from h5py import h5s
+    from h5py import h5s  # lazy: see _read_hdf5
 
     fspace = dset.get_space()
     shape = fspace.shape
@@ -236,8 +239,6 @@ def _read_rows(dset: Any, out: np.ndarray, start: int = 0) -> None:
 
 def _obs_layout(space: Any, dict_keys: Sequence[str]) -> tuple[tuple[int, ...], Any, list]:
     """(per-step shape, dtype, [(key, width)] for Dict spaces) of the flat observation array."""
-    import gymnasium as gym
-
     if isinstance(space, gym.spaces.Dict):
         missing = [k for k in dict_keys if k not in space.spaces]
         if missing:
@@ -270,7 +271,7 @@ def read_minari_data(
     data_dir = Path(data_dir)
     meta = read_metadata(data_dir)
     ours = meta.get(METADATA_KEY) or {}
-    from minari.serialization import deserialize_space
+    from minari.serialization import deserialize_space  # lazy: see write_minari
 
     try:
         obs_space = deserialize_space(meta["observation_space"])
@@ -334,6 +335,37 @@ _MINARI_FIELDS = (
 )  # fmt: skip
 
 
+@dataclass
+class _Columns:
+    """The flat arrays of an EpisodeSet, filled episode by episode from an HDF5 file."""
+
+    obs: np.ndarray  # (n_total, *obs_shape)
+    fin: np.ndarray  # (e_total, *obs_shape): each episode's final observation
+    act: np.ndarray  # (n_total,) int64 or (n_total, *act_shape) float32
+    rew: np.ndarray  # (n_total,) float32
+    offsets: np.ndarray  # (e_total + 1,) int64
+    term: np.ndarray  # (e_total,) bool
+    trunc: np.ndarray  # (e_total,) bool
+    extras: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (n_total, ...)
+
+    @classmethod
+    def empty(
+        cls, obs_shape: tuple[int, ...], obs_dtype: Any, act_space: Any, n_total: int,
+        e_total: int,
+    ) -> _Columns:  # fmt: skip
+        discrete = isinstance(act_space, gym.spaces.Discrete)
+        act_shape = (n_total,) if discrete else (n_total, *act_space.shape)
+        return cls(
+            obs=np.empty((n_total, *obs_shape), obs_dtype),
+            fin=np.empty((e_total, *obs_shape), obs_dtype),
+            act=np.empty(act_shape, np.int64 if discrete else np.float32),
+            rew=np.empty(n_total, np.float32),
+            offsets=np.zeros(e_total + 1, np.int64),
+            term=np.zeros(e_total, bool),
+            trunc=np.zeros(e_total, bool),
+        )
+
+
 def _read_hdf5(
     path: Path,
     obs_space: Any,
@@ -346,22 +378,14 @@ def _read_hdf5(
     info: dict[str, Any],
     progress: bool,
 ) -> EpisodeSet:
-    import gymnasium as gym
+    """Read Minari's HDF5 file with h5py's low-level API straight into preallocated arrays
+    (Minari's own reader opens every episode through several Python layers)."""
+    # Lazy: h5py's import costs ~0.4 s and only reading a Minari copy needs it.
     import h5py
-    from h5py import h5d, h5g
-    from tqdm.auto import tqdm
+    from h5py import h5g
 
     obs_shape, obs_dtype, parts = _obs_layout(obs_space, dict_keys)
-    discrete = isinstance(act_space, gym.spaces.Discrete)
-    obs = np.empty((n_total, *obs_shape), obs_dtype)
-    fin = np.empty((e_total, *obs_shape), obs_dtype)
-    act_shape = (n_total,) if discrete else (n_total, *act_space.shape)
-    act = np.empty(act_shape, np.int64 if discrete else np.float32)
-    rew = np.empty(n_total, np.float32)
-    offsets = np.zeros(e_total + 1, np.int64)
-    term, trunc = np.zeros(e_total, bool), np.zeros(e_total, bool)
-    extras: dict[str, np.ndarray] = {}
-    flag = np.zeros(1, bool)
+    cols = _Columns.empty(obs_shape, obs_dtype, act_space, n_total, e_total)
     a = 0
     try:
         f = h5py.File(path, "r")
@@ -375,45 +399,8 @@ def _read_hdf5(
             for i in tqdm(range(e_total), desc=f"reading {path.parent.parent.name}",
                           unit="ep", disable=not progress, leave=False):  # fmt: skip
                 g = h5g.open(fid, f"episode_{i}".encode())
-                r = h5d.open(g, b"rewards")
-                t = int(r.shape[0])
-                if t == 0:
-                    raise DataError(f"{path}: episode {i} has no steps; the file is corrupt")
-                if a + t > n_total:
-                    raise DataError(
-                        f"{path}: episodes hold more steps than metadata.json's total_steps "
-                        f"({n_total}); the dataset is corrupt"
-                    )
-                _read_rows(r, rew[a : a + t])
-                if parts:
-                    og = h5g.open(g, b"observations")
-                    col = 0
-                    for key, width in parts:
-                        tmp = np.empty((t + 1, width), np.float32)
-                        _read_rows(h5d.open(og, key.encode()), tmp)
-                        obs[a : a + t, col : col + width] = tmp[:t]
-                        fin[i, col : col + width] = tmp[t]
-                        col += width
-                else:
-                    o = h5d.open(g, b"observations")
-                    _read_rows(o, obs[a : a + t])
-                    _read_rows(o, fin[i : i + 1], t)
-                _read_rows(h5d.open(g, b"actions"), act[a : a + t])
-                _read_rows(h5d.open(g, b"terminations"), flag, t - 1)
-                term[i] = flag[0]
-                _read_rows(h5d.open(g, b"truncations"), flag, t - 1)
-                trunc[i] = flag[0] and not term[i]  # a terminal state wins over a time limit
-                if not (term[i] or trunc[i]):
-                    trunc[i] = True  # no flag at all: the collection stopped there
-                if extra_keys:
-                    ig = h5g.open(g, b"infos")
-                    for key in extra_keys:
-                        d = h5d.open(ig, key.encode())
-                        if key not in extras:
-                            extras[key] = np.empty((n_total, *d.shape[1:]), d.dtype)
-                        _read_rows(d, extras[key][a : a + t])
-                a += t
-                offsets[i + 1] = a
+                a += _read_episode(g, i, a, cols, parts, extra_keys, path, n_total)
+                cols.offsets[i + 1] = a
     except KeyError as exc:
         raise DataError(
             f"{path}: missing episode data ({exc}); the file is not a complete Minari dataset"
@@ -431,19 +418,68 @@ def _read_hdf5(
         )
     try:
         return EpisodeSet(
-            observations=obs, actions=act, rewards=rew, offsets=offsets, terminated=term,
-            truncated=trunc, final_observations=fin, frame_stack=frame_stack,
-            extras=MappingProxyType(extras), metadata=MappingProxyType(info),
+            observations=cols.obs, actions=cols.act, rewards=cols.rew, offsets=cols.offsets,
+            terminated=cols.term, truncated=cols.trunc, final_observations=cols.fin,
+            frame_stack=frame_stack, extras=MappingProxyType(cols.extras),
+            metadata=MappingProxyType(info),
         )  # fmt: skip
     except DataError as exc:
         raise DataError(f"{path}: {exc}") from None
+
+
+def _read_episode(
+    g: Any, i: int, a: int, cols: _Columns, parts: list, extra_keys: list[str], path: Path,
+    n_total: int,
+) -> int:  # fmt: skip
+    """Episode `i` (HDF5 group `g`) into rows a:a+t of `cols`; returns its length t."""
+    from h5py import h5d, h5g  # lazy: see _read_hdf5
+
+    r = h5d.open(g, b"rewards")
+    t = int(r.shape[0])
+    if t == 0:
+        raise DataError(f"{path}: episode {i} has no steps; the file is corrupt")
+    if a + t > n_total:
+        raise DataError(
+            f"{path}: episodes hold more steps than metadata.json's total_steps "
+            f"({n_total}); the dataset is corrupt"
+        )
+    _read_rows(r, cols.rew[a : a + t])
+    if parts:
+        og = h5g.open(g, b"observations")
+        col = 0
+        for key, width in parts:
+            tmp = np.empty((t + 1, width), np.float32)
+            _read_rows(h5d.open(og, key.encode()), tmp)
+            cols.obs[a : a + t, col : col + width] = tmp[:t]
+            cols.fin[i, col : col + width] = tmp[t]
+            col += width
+    else:
+        o = h5d.open(g, b"observations")
+        _read_rows(o, cols.obs[a : a + t])
+        _read_rows(o, cols.fin[i : i + 1], t)
+    _read_rows(h5d.open(g, b"actions"), cols.act[a : a + t])
+    flag = np.zeros(1, bool)
+    _read_rows(h5d.open(g, b"terminations"), flag, t - 1)
+    cols.term[i] = flag[0]
+    _read_rows(h5d.open(g, b"truncations"), flag, t - 1)
+    cols.trunc[i] = flag[0] and not cols.term[i]  # a terminal state wins over a time limit
+    if not (cols.term[i] or cols.trunc[i]):
+        cols.trunc[i] = True  # no flag at all: the collection stopped there
+    if extra_keys:
+        ig = h5g.open(g, b"infos")
+        for key in extra_keys:
+            d = h5d.open(ig, key.encode())
+            if key not in cols.extras:
+                cols.extras[key] = np.empty((n_total, *d.shape[1:]), d.dtype)
+            _read_rows(d, cols.extras[key][a : a + t])
+    return t
 
 
 def _read_with_minari(
     data_dir: Path, dict_keys: Sequence[str], frame_stack: int, info: dict[str, Any]
 ) -> EpisodeSet:
     """Slow path for storage formats and encodings we do not read ourselves."""
-    import minari
+    import minari  # lazy: see write_minari
 
     try:
         dataset = minari.MinariDataset(data_dir)

@@ -36,182 +36,65 @@ the rows whose two best Q-values are within ``TIE_MARGIN`` (relative), where flo
 CPU-to-CPU error (estimated at 1e-5 at most: a few thousand products summed, ~1e-7 each) could
 swap them, are recomputed and compared in float64. ``forward`` keeps the network's own float32 for
 callers that want SB3's numbers.
+
+The JSON side — the metadata's schema (:class:`PolicySpec`, :class:`Provenance`,
+:class:`Evaluation`), the shipped policies' folder and reading a policy's metadata — is
+:mod:`pldt_bench.data.policy_meta`, which needs no torch; this module re-exports it.
 """
 
 from __future__ import annotations
 
-import importlib.metadata
 import json
-import math
 import os
-import platform
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
 from torch import nn
 
-from pldt_bench.errors import DataError, UnknownIdError
+from pldt_bench import provenance
+from pldt_bench.data.policy_meta import (
+    ACTIVATION_NAMES,
+    FORMAT,
+    FORMAT_VERSION,
+    KINDS,
+    SB3_LOG_STD_BOUNDS,
+    Evaluation,
+    PolicySpec,
+    Provenance,
+    list_policies,
+    policies_dir,
+    read_metadata,
+    record_from_json,
+    resolve_policy,
+    spec_from_json,
+    stem,
+)
+from pldt_bench.errors import DataError
 from pldt_bench.io import jsonable, sha256_file
-from pldt_bench.paths import catalog_dir
 
-FORMAT = "pldt-bench-policy"
-FORMAT_VERSION = 1
-KINDS = ("squashed_gaussian", "deterministic", "q_mlp", "q_cnn")
 ACTIVATIONS: Mapping[str, type[nn.Module]] = MappingProxyType(
     {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
 )
-# stable-baselines3 sac/policies.py: LOG_STD_MIN = -20, LOG_STD_MAX = 2.
-SB3_LOG_STD_BOUNDS = (-20.0, 2.0)
+assert tuple(ACTIVATIONS) == ACTIVATION_NAMES  # the JSON schema's names, each with its module
 # act() rounds continuous actions (in the network's [-1, 1] scale) to multiples of this: far below
 # any effect on returns, far above float64's CPU-to-CPU differences (module docstring).
 ACTION_GRID = 2.0**-20
 # act() recomputes in float64 the rows whose best two Q-values are closer than this, times
 # (1 + |best|): float32's differences between CPUs should be ~100x smaller (module docstring).
 TIE_MARGIN = 1e-3
-_LIST_HINT = "`pldt-bench policies list` shows the shipped ones, or pass a path to a .json file"
-
-
-@dataclass(frozen=True)
-class PolicySpec:
-    """The architecture and spaces of a behaviour policy (enough to rebuild the network)."""
-
-    kind: str
-    """One of KINDS."""
-    obs_shape: tuple[int, ...]
-    """Shape of one observation: (obs_dim,) for vectors, (4, 84, 84) for stacked Atari frames."""
-    n_actions: int
-    """Continuous: the action dimension. Discrete: the number of actions."""
-    hidden: tuple[int, ...] = (256, 256)
-    """MLP hidden sizes (for q_cnn: the fully connected layers after the CNN, SB3: (512,))."""
-    activation: str = "relu"
-    """Activation between layers, a key of ACTIVATIONS."""
-    action_low: tuple[float, ...] = ()
-    """Continuous only: the action space's lower bounds (per dimension)."""
-    action_high: tuple[float, ...] = ()
-    """Continuous only: the action space's upper bounds (per dimension)."""
-    obs_normalised: bool = False
-    """True when observations are standardised with stored mean/std before the network."""
-    obs_clip: float | None = None
-    """Clip standardised observations to [-clip, clip] (VecNormalize: 10); None = no clip."""
-    log_std_bounds: tuple[float, float] = SB3_LOG_STD_BOUNDS
-    """squashed_gaussian only: log-std clamp (SB3's values)."""
-
-    @property
-    def discrete(self) -> bool:
-        """True for the Q-network kinds (integer actions)."""
-        return self.kind in ("q_mlp", "q_cnn")
-
-    def validate(self) -> None:
-        """Raise DataError when the spec cannot describe a network."""
-        if self.kind not in KINDS:
-            raise DataError(
-                f"unknown policy kind {self.kind!r}; expected one of {', '.join(KINDS)}"
-            )
-        if self.activation not in ACTIVATIONS:
-            raise DataError(
-                f"unknown activation {self.activation!r}; expected one of {', '.join(ACTIVATIONS)}"
-            )
-        if self.n_actions <= 0 or not self.obs_shape or any(d <= 0 for d in self.obs_shape):
-            raise DataError(f"bad policy spaces: obs {self.obs_shape}, {self.n_actions} actions")
-        if self.kind == "q_cnn" and len(self.obs_shape) != 3:
-            raise DataError(f"q_cnn needs (C, H, W) observations, got {self.obs_shape}")
-        if self.kind != "q_cnn" and len(self.obs_shape) != 1:
-            raise DataError(f"{self.kind} needs flat (obs_dim,) observations, got {self.obs_shape}")
-        if not self.discrete and not (
-            len(self.action_low) == len(self.action_high) == self.n_actions
-        ):
-            raise DataError(
-                f"continuous policy needs {self.n_actions} action bounds, got "
-                f"{len(self.action_low)} low / {len(self.action_high)} high"
-            )
-        numbers = [*self.action_low, *self.action_high, *self.log_std_bounds]
-        numbers += [] if self.obs_clip is None else [self.obs_clip]
-        if not all(
-            isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-            for x in numbers
-        ) or any(lo > hi for lo, hi in zip(self.action_low, self.action_high, strict=False)):
-            raise DataError(
-                "policy spec has non-finite or inverted action bounds, log-std bounds or "
-                "observation clip; restore the policy's JSON from git or re-export it"
-            )
-        if not all(isinstance(h, int) and not isinstance(h, bool) and 0 < h <= 1 << 16
-                   for h in (*self.hidden, self.n_actions, *self.obs_shape)):  # fmt: skip
-            raise DataError(
-                f"bad policy layer sizes: hidden {self.hidden}, {self.n_actions} actions"
-            )
-
-
-@dataclass(frozen=True)
-class Provenance:
-    """How a behaviour policy was trained (written into its JSON metadata)."""
-
-    algorithm: str
-    """Training algorithm ('SAC', 'TD3', 'DQN', or 'scripted')."""
-    env_id: str
-    """Gymnasium id the policy was trained on ('Hopper-v5')."""
-    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
-    """Keyword arguments of the training environment (e.g. Cheetah-dir's direction)."""
-    total_steps: int = 0
-    """Environment steps of training when this actor was exported."""
-    seed: int = 0
-    """Seed of the training run."""
-    wall_time_s: float = 0.0
-    """Training wall-clock seconds up to this export (all resumed segments together)."""
-    hyperparameters: Mapping[str, Any] = field(default_factory=dict)
-    """Algorithm settings that differ from, or define, the run (net_arch, lr, ...)."""
-    versions: Mapping[str, str] = field(default_factory=dict)
-    """Package versions of the training run (python, torch, sb3, gymnasium, mujoco, ...)."""
-    run: str = ""
-    """Name of the zoo run folder the actor came from ('' when unknown)."""
-
-
-@dataclass(frozen=True)
-class Evaluation:
-    """How well a behaviour policy plays, measured by our code over seeded episodes."""
-
-    return_mean: float
-    """Mean undiscounted episode return."""
-    return_std: float
-    """Standard deviation of the episode returns (population, ddof=0)."""
-    episodes: int
-    """Number of episodes (seeds first_seed .. first_seed + episodes - 1)."""
-    first_seed: int
-    """reset(seed=...) of the first episode; episode i used first_seed + i."""
-    env_id: str
-    """Gymnasium id of the evaluation environment."""
-    deterministic: bool = True
-    """True when the policy acted deterministically (mean action / greedy)."""
-    epsilon: float = 0.0
-    """ε of ε-greedy acting during the evaluation (discrete policies)."""
-    length_mean: float = 0.0
-    """Mean episode length in steps."""
-    normalised_score: float | None = None
-    """100·(R − ref_min)/(ref_max − ref_min) with the task's references; None without them."""
-    normalised_std: float | None = None
-    """100·std/(ref_max − ref_min) (a std is scaled, never shifted)."""
-    reference: str = ""
-    """Which references normalised the score ('hopper: D4RL d4rl/infos.py')."""
-    max_episode_steps: int | None = None
-    """Time limit of the evaluation episodes in agent steps when it was shorter than the task's
-    (a zoo run's ``eval_max_episode_steps``); None: the task's own limit (the catalogue's)."""
 
 
 def package_versions() -> dict[str, str]:
-    """Versions of the packages that shape a trained policy (recorded in provenance)."""
-    out = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
-    # Read from the installed metadata, not by importing: importing gymnasium_robotics prints
-    # its Adroit notice on every task, HalfCheetah's too (the same version strings either way).
-    for mod in ("stable_baselines3", "gymnasium", "mujoco", "gymnasium_robotics", "ale_py"):
-        try:
-            out[mod] = importlib.metadata.version(mod)
-        except importlib.metadata.PackageNotFoundError:  # optional: absence recorded by omission
-            continue
-    return out
+    """Versions of the packages that shape a trained policy (recorded in provenance): kept for
+    callers of the old name; it is :func:`pldt_bench.provenance.training_versions`."""
+    return provenance.training_versions()
 
 
 def _mlp(in_dim: int, hidden: tuple[int, ...], activation: str) -> nn.Sequential:
@@ -378,13 +261,11 @@ class BehaviourPolicy(nn.Module):
 
         half=True stores float16 weights (halves the size; loaded back as float32). Only do
         that after checking the returns do not change measurably (the zoo checks it)."""
-        from safetensors.torch import save_file
-
-        stem = _stem(Path(path))
-        stem.parent.mkdir(parents=True, exist_ok=True)
+        base = stem(Path(path))
+        base.parent.mkdir(parents=True, exist_ok=True)
         dtype = torch.float16 if half else torch.float32
         tensors = {k: v.detach().to(dtype).contiguous() for k, v in self.state_dict().items()}
-        weights, meta_path = stem.with_suffix(".safetensors"), stem.with_suffix(".json")
+        weights, meta_path = base.with_suffix(".safetensors"), base.with_suffix(".json")
         tmp_w = weights.with_name(f".{weights.name}.tmp-{os.getpid()}")
         tmp_m = meta_path.with_name(f".{meta_path.name}.tmp-{os.getpid()}")
         try:
@@ -392,7 +273,7 @@ class BehaviourPolicy(nn.Module):
             os.chmod(tmp_w, 0o644)  # safetensors creates 0600 files; these are shared data
             digest = sha256_file(tmp_w)
             meta = self.metadata("float16" if half else "float32", digest)
-            meta["name"] = stem.name  # a policy is called by its file name
+            meta["name"] = base.name  # a policy is called by its file name
             meta["weights"]["file"] = weights.name
             tmp_m.write_text(json.dumps(meta, indent=2, sort_keys=False) + "\n")
             os.replace(tmp_w, weights)
@@ -429,64 +310,8 @@ class BehaviourPolicy(nn.Module):
         )
 
 
-# -------------------------------------------------------------------- loading
-def policies_dir() -> Path:
-    """Where shipped policies live: ``datasets/policies/`` of the catalogue."""
-    return catalog_dir("datasets") / "policies"
-
-
-def list_policies(directory: str | Path | None = None) -> list[str]:
-    """Names of the policies in `directory` (default: the shipped ones), sorted."""
-    d = Path(directory) if directory is not None else policies_dir()
-    if not d.is_dir():
-        return []
-    return sorted(p.stem for p in d.glob("*.json") if p.with_suffix(".safetensors").exists())
-
-
-def resolve_policy(path_or_name: str | Path) -> Path:
-    """The .json path of a policy given by path (with or without suffix) or shipped name."""
-    p = Path(path_or_name)
-    if p.suffix in (".json", ".safetensors") or len(p.parts) > 1 or p.with_suffix(".json").exists():
-        meta = _stem(p).with_suffix(".json")
-        if not meta.exists():
-            raise DataError(
-                f"no policy metadata at {meta}; export the policy again (`pldt-bench policies "
-                "train ...` writes both files) or check the path"
-            )
-        return meta
-    meta = policies_dir() / f"{p.name}.json"
-    if not meta.exists():
-        raise UnknownIdError("policy", str(path_or_name), list_policies(), hint=_LIST_HINT)
-    return meta
-
-
-def read_metadata(path_or_name: str | Path) -> dict[str, Any]:
-    """The JSON metadata of a policy, without loading its weights (for list/show)."""
-    meta_path = resolve_policy(path_or_name)
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DataError(
-            f"{meta_path} is not valid JSON ({exc}); restore it from git or re-export the policy"
-        ) from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise DataError(f"{meta_path} is not a pldt-bench policy file (format != {FORMAT!r})")
-    version = meta.get("format_version", 0)
-    if isinstance(version, bool) or not isinstance(version, int):
-        raise DataError(
-            f"{meta_path}: format_version is {version!r}, not an integer; restore it from git "
-            "or re-export the policy"
-        )
-    if version > FORMAT_VERSION:
-        raise DataError(f"{meta_path} was written by a newer pldt-bench; upgrade the package")
-    return meta
-
-
 def load_policy(path_or_name: str | Path) -> BehaviourPolicy:
     """Load a policy by path or shipped name; verifies the weights' sha256 (no pickle)."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
     meta_path = resolve_policy(path_or_name)
     meta = read_metadata(meta_path)
     weights = meta_path.with_suffix(".safetensors")
@@ -502,12 +327,12 @@ def load_policy(path_or_name: str | Path) -> BehaviourPolicy:
             f"another export); {fix}"
         )
     try:
-        spec = _spec_from_json(meta["spec"])
+        spec = spec_from_json(meta["spec"])
         policy = BehaviourPolicy(
             spec,
             name=meta.get("name") or meta_path.stem,
-            provenance=_from_json(Provenance, meta.get("provenance")),
-            evaluation=_from_json(Evaluation, meta.get("evaluation")),
+            provenance=record_from_json(Provenance, meta.get("provenance")),
+            evaluation=record_from_json(Evaluation, meta.get("evaluation")),
             notes=meta.get("notes", ""),
         )
         tensors = load_file(str(weights))
@@ -521,6 +346,18 @@ def load_policy(path_or_name: str | Path) -> BehaviourPolicy:
 
 
 # -------------------------------------------------------------------- SB3 conversion
+class _SB3Actor(NamedTuple):
+    """The acting part of an SB3 model, taken apart layer by layer."""
+
+    kind: str  # one of KINDS
+    body: list[nn.Module]  # the trunk's layers: Linear and activation modules, in order
+    heads: dict[str, nn.Linear]  # our parameter prefix -> SB3's output layer
+    low: list[float]  # continuous: the action space's bounds ([] for discrete)
+    high: list[float]
+    n_actions: int
+    state: dict[str, torch.Tensor]  # weights outside body and heads (the q_cnn's CNN)
+
+
 def from_sb3(
     model: Any, *, name: str = "", provenance: Provenance | None = None
 ) -> BehaviourPolicy:
@@ -528,6 +365,42 @@ def from_sb3(
 
     Only the part that acts is kept (SAC: latent_pi + mu + log_std; TD3: the actor MLP; DQN: the
     online Q-network). A VecNormalize wrapper's observation statistics are copied when present."""
+    actor = _sb3_actor(model)
+    linears = [m for m in actor.body if isinstance(m, nn.Linear)]
+    act_name = _activation_name(actor.body)
+    vec_norm: Any = (
+        model.get_vec_normalize_env() if hasattr(model, "get_vec_normalize_env") else None
+    )
+    norm = vec_norm is not None and getattr(vec_norm, "norm_obs", False)
+    spec = PolicySpec(
+        kind=actor.kind,
+        obs_shape=tuple(int(d) for d in model.policy.observation_space.shape),
+        n_actions=actor.n_actions,
+        hidden=tuple(m.out_features for m in linears),
+        activation=act_name,
+        action_low=tuple(actor.low),
+        action_high=tuple(actor.high),
+        obs_normalised=bool(norm),
+        obs_clip=float(vec_norm.clip_obs) if norm else None,
+    )
+    state = dict(actor.state)
+    for i, lin in enumerate(linears):
+        state[f"trunk.{2 * i}.weight"] = lin.weight
+        state[f"trunk.{2 * i}.bias"] = lin.bias
+    for prefix, lin in actor.heads.items():
+        state[f"{prefix}.weight"], state[f"{prefix}.bias"] = lin.weight, lin.bias
+    if norm:
+        rms = vec_norm.obs_rms
+        state["obs_mean"] = torch.as_tensor(rms.mean, dtype=torch.float32)
+        state["obs_std"] = torch.as_tensor(np.sqrt(rms.var + vec_norm.epsilon), dtype=torch.float32)
+    out = BehaviourPolicy(spec, name=name, provenance=provenance)
+    out.load_state_dict({k: v.detach().cpu().float().clone() for k, v in state.items()})
+    return out.eval()
+
+
+def _sb3_actor(model: Any) -> _SB3Actor:
+    """Which of our kinds an SB3 model's policy is, and its layers (anything else is refused)."""
+    # Lazy: stable_baselines3 takes seconds to import and only the zoo's export calls this.
     from gymnasium import spaces
     from stable_baselines3.common.torch_layers import FlattenExtractor
     from stable_baselines3.common.torch_layers import NatureCNN as SB3NatureCNN
@@ -536,8 +409,7 @@ def from_sb3(
     from stable_baselines3.td3.policies import TD3Policy
 
     policy = model.policy
-    obs_space, act_space = policy.observation_space, policy.action_space
-    state: dict[str, torch.Tensor] = {}
+    act_space = policy.action_space
     heads: dict[str, Any]
     if isinstance(policy, SACPolicy | TD3Policy):
         actor: Any = policy.actor
@@ -556,12 +428,12 @@ def from_sb3(
         if not isinstance(act_space, spaces.Box):
             raise DataError(f"{type(model).__name__} with a non-Box action space is not supported")
         low, high = act_space.low.astype(float).tolist(), act_space.high.astype(float).tolist()
-        n_actions = int(np.prod(act_space.shape))
-    elif isinstance(policy, DQNPolicy):
+        return _SB3Actor(kind, body, heads, low, high, int(np.prod(act_space.shape)), {})
+    if isinstance(policy, DQNPolicy):
         qnet = policy.q_net
         mods = list(qnet.q_net)
-        body, heads, low, high = mods[:-1], {"head": mods[-1]}, [], []
-        n_actions = int(act_space.n)
+        body, heads = mods[:-1], {"head": mods[-1]}
+        state: dict[str, torch.Tensor] = {}
         if isinstance(qnet.features_extractor, SB3NatureCNN):
             kind = "q_cnn"
             cnn_lin = list(qnet.features_extractor.linear)
@@ -573,12 +445,15 @@ def from_sb3(
             kind = "q_mlp"
         else:
             raise DataError("from_sb3 supports DQN MlpPolicy and CnnPolicy (NatureCNN) only")
-    else:
-        raise DataError(
-            f"from_sb3 supports SAC, TD3 and DQN models, got {type(model).__name__}; convert "
-            "other actors by building a BehaviourPolicy by hand"
-        )
-    linears = [m for m in body if isinstance(m, nn.Linear)]
+        return _SB3Actor(kind, body, heads, [], [], int(act_space.n), state)
+    raise DataError(
+        f"from_sb3 supports SAC, TD3 and DQN models, got {type(model).__name__}; convert "
+        "other actors by building a BehaviourPolicy by hand"
+    )
+
+
+def _activation_name(body: list[nn.Module]) -> str:
+    """The one activation between the trunk's Linear layers (an ACTIVATIONS key; relu if none)."""
     acts = {type(m) for m in body if not isinstance(m, nn.Linear)}
     act_name = "relu"
     for key, cls in ACTIVATIONS.items():
@@ -586,60 +461,17 @@ def from_sb3(
             act_name = key
     if acts and acts != {ACTIVATIONS[act_name]}:
         raise DataError(f"unsupported activation(s) {sorted(a.__name__ for a in acts)}")
-    vec_norm: Any = (
-        model.get_vec_normalize_env() if hasattr(model, "get_vec_normalize_env") else None
-    )
-    norm = vec_norm is not None and getattr(vec_norm, "norm_obs", False)
-    spec = PolicySpec(
-        kind=kind,
-        obs_shape=tuple(int(d) for d in obs_space.shape),
-        n_actions=n_actions,
-        hidden=tuple(m.out_features for m in linears),
-        activation=act_name,
-        action_low=tuple(low),
-        action_high=tuple(high),
-        obs_normalised=bool(norm),
-        obs_clip=float(vec_norm.clip_obs) if norm else None,
-    )
-    for i, lin in enumerate(linears):
-        state[f"trunk.{2 * i}.weight"] = lin.weight
-        state[f"trunk.{2 * i}.bias"] = lin.bias
-    for prefix, lin in heads.items():
-        state[f"{prefix}.weight"], state[f"{prefix}.bias"] = lin.weight, lin.bias
-    if norm:
-        rms = vec_norm.obs_rms
-        state["obs_mean"] = torch.as_tensor(rms.mean, dtype=torch.float32)
-        state["obs_std"] = torch.as_tensor(np.sqrt(rms.var + vec_norm.epsilon), dtype=torch.float32)
-    out = BehaviourPolicy(spec, name=name, provenance=provenance)
-    out.load_state_dict({k: v.detach().cpu().float().clone() for k, v in state.items()})
-    return out.eval()
-
-
-# -------------------------------------------------------------------- helpers
-def _stem(path: Path) -> Path:
-    return path.with_suffix("") if path.suffix in (".json", ".safetensors") else path
-
-
-def _spec_from_json(d: Mapping[str, Any]) -> PolicySpec:
-    d = dict(d)
-    for key in ("obs_shape", "hidden", "action_low", "action_high", "log_std_bounds"):
-        if key in d:
-            d[key] = tuple(d[key])
-    spec = PolicySpec(**d)
-    spec.validate()
-    return spec
-
-
-def _from_json(cls: Any, d: Mapping[str, Any] | None) -> Any:
-    if d is None:
-        return None
-    known = set(cls.__dataclass_fields__)
-    return cls(**{k: v for k, v in d.items() if k in known})
+    return act_name
 
 
 __all__ = [
+    "ACTION_GRID",
+    "ACTIVATIONS",
+    "FORMAT",
     "FORMAT_VERSION",
     "KINDS",
+    "SB3_LOG_STD_BOUNDS",
+    "TIE_MARGIN",
     "BehaviourPolicy",
     "Evaluation",
     "PolicySpec",

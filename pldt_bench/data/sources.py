@@ -14,12 +14,14 @@ import os
 import re
 import tokenize
 import zlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
+from numpy.lib import format as npy
+from tqdm.auto import tqdm
 
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.data.minari_io import DICT_KEYS, read_minari_data
@@ -95,6 +97,7 @@ def _real(f: Any, name: str, path: Path, ndim: int) -> np.ndarray:
     """Dataset `name` of an hdf5 file as a real-valued array with at least `ndim` dims (steps
     first); complex numbers (their imaginary part would be dropped), strings, compound and
     scalar datasets are refused."""
+    # Lazy: h5py's import costs ~0.4 s and only reading a user's D4RL file needs it here.
     import h5py
 
     node = f[name]
@@ -130,6 +133,18 @@ def _flags(f: Any, name: str, path: Path) -> np.ndarray:
     return arr.astype(bool)
 
 
+class _D4RLArrays(NamedTuple):
+    """The arrays of a D4RL file, read and type-checked, before episodes are cut."""
+
+    obs: np.ndarray  # (N, obs_dim) float32
+    act: np.ndarray  # (N, ...) as stored
+    rew: np.ndarray  # (N,) float32
+    terminals: np.ndarray  # (N,) bool
+    timeouts: np.ndarray  # (N,) bool
+    nxt: np.ndarray | None  # (N, obs_dim) float32: next_observations, when the file has them
+    goal: np.ndarray | None  # (N, goal_dim) float32: infos/goal, when asked for
+
+
 def read_d4rl_hdf5(path: str | Path, *, append_goal: bool = False) -> EpisodeSet:
     """Read a D4RL hdf5 file (``observations, actions, rewards, terminals, timeouts``).
 
@@ -140,47 +155,13 @@ def read_d4rl_hdf5(path: str | Path, *, append_goal: bool = False) -> EpisodeSet
     them it is the last observation itself, and ``metadata['final_observations']`` says so.
     `append_goal` appends ``infos/goal`` to every observation (Maze2D: 4 + 2 numbers).
     """
-    import h5py
-
     path = Path(path).expanduser()
     if not path.is_file():
         raise DataError(
             f"no D4RL file at {path}; put the file there (D4RL keeps them in {d4rl_dir()}) "
             "or pass the right path"
         )
-    try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise DataError(f"{path} is truncated or corrupt ({exc}); fetch the file again") from None
-    try:
-        with f:
-            missing = [k for k in _D4RL_REQUIRED if k not in f]
-            if missing:
-                hint = (
-                    " (D4RL v0 files have no 'timeouts'; use the -v1/-v2 file)"
-                    if missing == ["timeouts"] else ""
-                )  # fmt: skip
-                raise DataError(f"{path} lacks the D4RL key {missing[0]!r}{hint}")
-            obs = _real(f, "observations", path, ndim=2).astype(np.float32, copy=False)
-            act = _real(f, "actions", path, ndim=1)
-            rew = _real(f, "rewards", path, ndim=1).astype(np.float32, copy=False).reshape(-1)
-            terminals = _flags(f, "terminals", path)
-            timeouts = _flags(f, "timeouts", path)
-            nxt = (
-                _real(f, "next_observations", path, ndim=2).astype(np.float32, copy=False)
-                if "next_observations" in f else None
-            )  # fmt: skip
-            goal = None
-            if append_goal:
-                if "infos/goal" not in f:
-                    raise DataError(
-                        f"{path} has no 'infos/goal', which this goal-reaching task needs "
-                        "appended to the observation; is it a Maze2D file?"
-                    )
-                goal = _real(f, "infos/goal", path, ndim=2).astype(np.float32, copy=False)
-    except (OSError, KeyError, TypeError, ValueError) as exc:
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
-        raise DataError(f"{path} is truncated or corrupt ({first}); fetch the file again") from None
+    obs, act, rew, terminals, timeouts, nxt, goal = _read_d4rl_arrays(path, append_goal)
     n = rew.shape[0]
     if n == 0:
         raise DataError(f"empty dataset: {path} holds no steps")
@@ -222,6 +203,46 @@ def read_d4rl_hdf5(path: str | Path, *, append_goal: bool = False) -> EpisodeSet
         raise DataError(f"{path}: {exc}") from None
 
 
+def _read_d4rl_arrays(path: Path, append_goal: bool) -> _D4RLArrays:
+    """Every array read_d4rl_hdf5 needs, with a one-line DataError for a bad file."""
+    import h5py  # lazy: see _real
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise DataError(f"{path} is truncated or corrupt ({exc}); fetch the file again") from None
+    try:
+        with f:
+            missing = [k for k in _D4RL_REQUIRED if k not in f]
+            if missing:
+                hint = (
+                    " (D4RL v0 files have no 'timeouts'; use the -v1/-v2 file)"
+                    if missing == ["timeouts"] else ""
+                )  # fmt: skip
+                raise DataError(f"{path} lacks the D4RL key {missing[0]!r}{hint}")
+            obs = _real(f, "observations", path, ndim=2).astype(np.float32, copy=False)
+            act = _real(f, "actions", path, ndim=1)
+            rew = _real(f, "rewards", path, ndim=1).astype(np.float32, copy=False).reshape(-1)
+            terminals = _flags(f, "terminals", path)
+            timeouts = _flags(f, "timeouts", path)
+            nxt = (
+                _real(f, "next_observations", path, ndim=2).astype(np.float32, copy=False)
+                if "next_observations" in f else None
+            )  # fmt: skip
+            goal = None
+            if append_goal:
+                if "infos/goal" not in f:
+                    raise DataError(
+                        f"{path} has no 'infos/goal', which this goal-reaching task needs "
+                        "appended to the observation; is it a Maze2D file?"
+                    )
+                goal = _real(f, "infos/goal", path, ndim=2).astype(np.float32, copy=False)
+    except (OSError, KeyError, TypeError, ValueError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        raise DataError(f"{path} is truncated or corrupt ({first}); fetch the file again") from None
+    return _D4RLArrays(obs, act, rew, terminals, timeouts, nxt, goal)
+
+
 # ---------------------------------------------------------------------------- DQN-replay
 # Dopamine's replay checkpoints (dopamine/replay_memory/circular_replay_buffer.py, `save`):
 # every array of the circular buffer is np.save'd into a gzip file named
@@ -246,8 +267,6 @@ def _replay_logs(folder: Path) -> Path:
 
 
 def _npy_header(f: Any, path: Path) -> tuple[tuple[int, ...], np.dtype]:
-    from numpy.lib import format as npy
-
     try:
         version = npy.read_magic(f)
         if version == (1, 0):
@@ -355,13 +374,43 @@ def read_dqn_replay(
     episode read from a checkpoint may begin mid-game (Dopamine buffers are circular); their
     number is in ``metadata['partial_first_episodes']``. RNG: ``np.random.default_rng(seed)``.
     """
-    from tqdm.auto import tqdm
-
     if n_steps <= 0:
         raise DataError(f"n_steps must be positive, got {n_steps}")
     folder = _replay_logs(Path(folder).expanduser())
     found = sorted(int(m.group(1)) for p in folder.iterdir() if (m := _STORE_RE.match(p.name)))
     candidates = [n for n in found if 50 - num_buffers <= n < 50] or found
+    visits, terminals = _dt_visits(folder, candidates, n_steps, seed, trajectories_per_buffer)
+    obs, act, rew, term = _read_visits(folder, visits, terminals, progress)
+    used = sorted({c for c, _, _ in visits})
+    last = np.flatnonzero(term)  # every visit ends at a terminal, so this covers all steps
+    offsets = np.concatenate([[0], last + 1]).astype(np.int64)
+    first_reads = sum(1 for c in used if any(v[0] == c and v[1] == 0 for v in visits))
+    metadata = {
+        "source": "dqn_replay",
+        "path": str(folder),
+        "protocol": "DT create_dataset.py (kzl/decision-transformer): random checkpoint "
+        f"visits of {trajectories_per_buffer + 1} trajectories until {n_steps} transitions",
+        "seed": seed,
+        "n_steps_requested": n_steps,
+        "visits": [[c, s, e] for c, s, e in visits],
+        "partial_first_episodes": first_reads,
+        "final_observations": "approximate: each episode's last frame (episodes end at game over)",
+    }
+    try:
+        return EpisodeSet(
+            observations=obs, actions=act, rewards=rew, offsets=offsets,
+            terminated=np.ones(last.shape[0], bool), truncated=np.zeros(last.shape[0], bool),
+            final_observations=obs[last], frame_stack=4, metadata=MappingProxyType(metadata),
+        )  # fmt: skip
+    except DataError as exc:
+        raise DataError(f"{folder}: {exc}") from None
+
+
+def _dt_visits(
+    folder: Path, candidates: list[int], n_steps: int, seed: int, trajectories_per_buffer: int
+) -> tuple[list[tuple[int, int, int]], dict[int, np.ndarray]]:
+    """DT's checkpoint visits, (checkpoint, start, end) in visit order, until `n_steps`
+    transitions (read_dqn_replay's docstring), and the terminal flags of each checkpoint read."""
     rng = np.random.default_rng(seed)
     terminals: dict[int, np.ndarray] = {}
     taken = dict.fromkeys(candidates, 0)  # DT's transitions_per_buffer
@@ -389,8 +438,21 @@ def read_dqn_replay(
         visits.append((ckpt, start, end))
         taken[ckpt] = end
         total += end - start
+    return visits, terminals
 
-    used = sorted({c for c, _, _ in visits})
+
+def _read_visits(
+    folder: Path,
+    visits: list[tuple[int, int, int]],
+    terminals: Mapping[int, np.ndarray],
+    progress: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(frames (T, 84, 84) uint8, actions (T,) int64, rewards (T,) float32, terminals (T,)
+    bool) of the visits, concatenated in visit order; each checkpoint is read once."""
+    total = sum(e - s for _, s, e in visits)
+    # A checkpoint's visits tile its prefix [0, end of its last visit) in order.
+    taken = {c: e for c, _, e in visits}
+    used = sorted(taken)
     obs = np.empty((total, 84, 84), np.uint8)
     act = np.empty(total, np.int64)
     rew = np.empty(total, np.float32)
@@ -403,8 +465,7 @@ def read_dqn_replay(
             name: _read_npy_gz(folder / _STORE.format(name=name, n=ckpt), rows).reshape(rows)
             for name in ("action", "reward")
         }
-        # A checkpoint's visits tile its prefix [0, rows) in order, so its frames stream
-        # straight into their places in the output.
+        # ... so its frames stream straight into their places in the output.
         with _NpyGzStream(folder / _STORE.format(name="observation", n=ckpt)) as frames:
             if tuple(frames.shape[1:]) != (84, 84) or frames.dtype != np.uint8:
                 raise DataError(
@@ -417,25 +478,4 @@ def read_dqn_replay(
                     act[o : o + e - s] = small["action"][s:e]
                     rew[o : o + e - s] = small["reward"][s:e]
                     term[o : o + e - s] = terminals[ckpt][s:e]
-    last = np.flatnonzero(term)  # every visit ends at a terminal, so this covers all steps
-    offsets = np.concatenate([[0], last + 1]).astype(np.int64)
-    first_reads = sum(1 for c in used if any(v[0] == c and v[1] == 0 for v in visits))
-    metadata = {
-        "source": "dqn_replay",
-        "path": str(folder),
-        "protocol": "DT create_dataset.py (kzl/decision-transformer): random checkpoint "
-        f"visits of {trajectories_per_buffer + 1} trajectories until {n_steps} transitions",
-        "seed": seed,
-        "n_steps_requested": n_steps,
-        "visits": [[c, s, e] for c, s, e in visits],
-        "partial_first_episodes": first_reads,
-        "final_observations": "approximate: each episode's last frame (episodes end at game over)",
-    }
-    try:
-        return EpisodeSet(
-            observations=obs, actions=act, rewards=rew, offsets=offsets,
-            terminated=np.ones(last.shape[0], bool), truncated=np.zeros(last.shape[0], bool),
-            final_observations=obs[last], frame_stack=4, metadata=MappingProxyType(metadata),
-        )  # fmt: skip
-    except DataError as exc:
-        raise DataError(f"{folder}: {exc}") from None
+    return obs, act, rew, term
