@@ -446,7 +446,8 @@ def _install(
     try:
         tmp.mkdir(parents=True)
         return store.stage(spec, task, ep, tmp, final, origin=origin, force=force,
-                           progress=progress, build=build, spaces=(obs_space, act_space))  # fmt: skip
+                           progress=progress, build=build,
+                           spaces=(obs_space, act_space))  # fmt: skip
     except (OSError, ValueError, RuntimeError) as exc:  # h5py wraps ENOSPC in ValueError
         err = disk_error_any(exc, root)
         if err is None:

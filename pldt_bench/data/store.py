@@ -16,8 +16,9 @@ one (measured ~0.3-1 ms per episode here, see datasets/README.md), so a million 
 steps would take tens of seconds to open; ``episodes.npz`` opens in a fraction of a second
 whatever the episode count. The Minari copy is the interchange format and the source of truth:
 a missing ``episodes.npz`` is re-derived from it (that is not a rebuild), and
-:func:`pldt_bench.data.cache.verify` checks that the two agree. Data imported from elsewhere (Minari, D4RL,
-DQN-replay) is stored as ``episodes.npz`` only: the user already holds the original.
+:func:`pldt_bench.data.cache.verify` checks that the two agree. Data imported from elsewhere
+(Minari, D4RL, DQN-replay) is stored as ``episodes.npz`` only: the user already holds the
+original.
 
 Every build writes into a hidden temporary folder next to the final one and renames it into
 place when complete, so an interrupted build leaves nothing at the final path. Nothing here
