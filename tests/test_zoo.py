@@ -196,7 +196,7 @@ def test_config_json_round_trip_and_bad_hyperparameter(tmp_path, monkeypatch):
 def test_cli_show_list_and_help(tmp_path, monkeypatch, capsys):
     import argparse
 
-    import pldt_bench.data.policy as policy_mod
+    import pldt_bench.data.policy_meta as policy_mod  # decides where shipped policies live
     from pldt_bench.zoo.cli import main, register
 
     parser = argparse.ArgumentParser(prog="pldt-bench")

@@ -16,7 +16,7 @@ fall back to ``minari.MinariDataset``.
 Cost, measured on this project's 2-core machine (datasets/README.md): HDF5 opens every
 episode's datasets separately, about 0.3-1 ms per episode, so a Minari file of 1M steps in
 1000 episodes reads in ~1-2 s, but one of 20k short episodes in ~15-35 s. The cache therefore
-keeps an ``episodes.npz`` beside the Minari copy for opening (see ``cache.py``).
+keeps an ``episodes.npz`` beside the Minari copy for opening (see ``store.py``).
 """
 
 from __future__ import annotations
