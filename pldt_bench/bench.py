@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import platform
 import re
 import time
 from collections.abc import Callable, Sequence
@@ -41,6 +40,7 @@ from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError
 from pldt_bench.paths import home
 from pldt_bench.precision import native_bf16
+from pldt_bench.provenance import cpu_count, cpu_model
 from pldt_bench.runner.runs import load_suite
 from pldt_bench.text import render_table
 
@@ -49,23 +49,10 @@ EVAL_ENVS = (10, 50)
 
 
 # ---------------------------------------------------------------------------- the machine
-def cpu_model() -> str:
-    """The CPU's model name (/proc/cpuinfo, else platform), e.g. 'AMD EPYC'."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def machine_key() -> str:
     """A file-name-safe key for this kind of machine: CPU model and logical CPU count."""
-    import os
-
     slug = re.sub(r"[^A-Za-z0-9]+", "-", cpu_model()).strip("-").lower() or "cpu"
-    return f"{slug}-{os.cpu_count() or 1}cpu"
+    return f"{slug}-{cpu_count() or 1}cpu"
 
 
 def gemm_peak(dtype: str = "fp32", sizes: Sequence[int] = (512, 1024, 2048)) -> float:

@@ -200,7 +200,7 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
     assert "gdt on hopper-medium: no results yet" in text
     # The Data table reads each behaviour policy's measured score from its own metadata, so a
     # medium-expert task whose "expert" half is below expert level says so.
-    from pldt_bench.data.policy import read_metadata
+    from pldt_bench.data.policy_meta import read_metadata
 
     hopper_expert = read_metadata("hopper-expert")["evaluation"]["normalised_score"]
     assert (
@@ -312,13 +312,12 @@ def test_learning_curves_legend_names_every_agent(tmp_path: Path, monkeypatch) -
 
 def test_data_table_says_when_a_behaviour_policy_has_no_score(monkeypatch) -> None:
     from pldt_bench.catalog.datasets import dataset_registry
-    from pldt_bench.data import policy as policy_mod
     from pldt_bench.report import leaderboard
 
-    real = policy_mod.read_metadata
+    real = leaderboard.read_metadata
     unscored = {"hopper-medium": {"evaluation": None},
                 "hopper-expert": {"evaluation": {"normalised_score": None}}}  # fmt: skip
-    monkeypatch.setattr(policy_mod, "read_metadata",
+    monkeypatch.setattr(leaderboard, "read_metadata",
                         lambda name: unscored.get(str(name)) or real(name))  # fmt: skip
     got = leaderboard._behaviour(dataset_registry(), "hopper-medium-expert-v0")
     assert got == ["hopper-medium (no measured score)", "hopper-expert (no measured score)"]

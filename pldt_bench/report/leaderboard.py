@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 from pldt_bench.catalog import get_task
 from pldt_bench.catalog.datasets import dataset_registry
 from pldt_bench.catalog.suites import list_suites
-from pldt_bench.data.policy import read_metadata
+from pldt_bench.data.policy_meta import read_metadata
 from pldt_bench.errors import BenchError
 from pldt_bench.io import atomic_write_text
 from pldt_bench.report import budget_table, render_markdown

@@ -30,8 +30,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from pldt_bench import provenance
 from pldt_bench.catalog import get_task
-from pldt_bench.data.cache import _git_revision, _versions
 from pldt_bench.data.training_set import load_training_set
 from pldt_bench.data.transforms import interval_rewards
 from pldt_bench.errors import BenchError
@@ -57,16 +57,15 @@ class CallbackSink:
 
 @cache
 def versions() -> dict[str, str]:
-    """Versions of the packages that decide the numbers (the dataset cache's list)."""
-
-    return _versions()
+    """Versions of the packages that decide the numbers (the dataset cache's list), once per
+    process."""
+    return provenance.versions()
 
 
 @cache
 def git_revision() -> str | None:
-    """The checkout's HEAD (with '-dirty'), or None for an installed package."""
-
-    return _git_revision()
+    """The checkout's HEAD (with '-dirty'), or None for an installed package, once per process."""
+    return provenance.git_revision()
 
 
 def now() -> str:
