@@ -7,8 +7,8 @@
 from pldt_bench.catalog import TaskSpec, get_task, registry
 from pldt_bench.environments import register_all as _register_all
 from pldt_bench.errors import BenchError
+from pldt_bench.version import __version__
 
-__version__ = "0.1.0"
 __all__ = ["TaskSpec", "__version__", "get_task", "registry"]
 
 try:

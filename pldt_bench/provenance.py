@@ -32,9 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-# `import pldt_bench` and not `from pldt_bench import __version__`: the attribute is read at call
-# time, so this module can be imported while the package's __init__ is still running.
-import pldt_bench
+from pldt_bench.version import __version__
 
 RECORDED_PACKAGES = (
     "numpy", "gymnasium", "gymnasium_robotics", "mujoco", "minari", "h5py", "ale_py", "torch",
@@ -62,7 +60,7 @@ def installed_versions(names: Iterable[str]) -> dict[str, str]:
 def versions() -> dict[str, str]:
     """``pldt_bench`` and :data:`RECORDED_PACKAGES`: what a dataset's provenance and a run's
     ``run.json`` record."""
-    return {"pldt_bench": pldt_bench.__version__, **installed_versions(RECORDED_PACKAGES)}
+    return {"pldt_bench": __version__, **installed_versions(RECORDED_PACKAGES)}
 
 
 def training_versions() -> dict[str, str]:
@@ -79,7 +77,7 @@ def training_versions() -> dict[str, str]:
 def generator_versions() -> dict[str, str]:
     """``pldt_bench`` and :func:`training_versions`: what a generated dataset's recipe record
     holds (its ``versions``, which a dataset's provenance lays over :func:`versions`)."""
-    return {"pldt_bench": pldt_bench.__version__, **training_versions()}
+    return {"pldt_bench": __version__, **training_versions()}
 
 
 def git_revision(repo: Path | None = None) -> str | None:

@@ -46,3 +46,15 @@ def test_wheel_ships_catalogues_and_registry_loads_outside_the_checkout(tmp_path
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["72", "pldt_bench/hopper-medium"]
+
+
+def test_version_is_the_one_pyproject_states() -> None:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+
+    from pldt_bench.version import __version__
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    assert __version__ == project["version"]

@@ -31,6 +31,7 @@ FLOORS: dict[str, int] = {
     "__init__": 2,  # `import pldt_bench` registers the environments with Gymnasium
     "paths": 0,
     "text": 0,
+    "version": 0,
     "errors": 0,
     "io": 0,
     "provenance": 0,
