@@ -21,7 +21,7 @@ from pldt_bench.errors import BenchError
 # Command groups registered from other modules, in the order `--help` shows them.
 _GROUPS = (
     "pldt_bench.data.datasets_cli",
-    "pldt_bench.zoo.cli",
+    "pldt_bench.zoo.commands",
     "pldt_bench.algos.cli",
     "pldt_bench.runner.cli",
     "pldt_bench.bench",

@@ -15,17 +15,12 @@ from gymnasium import spaces
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.data.policy import load_policy, read_metadata
 from pldt_bench.errors import BenchError
-from pldt_bench.zoo.train import (
-    Job,
-    JobConfig,
-    ZooEnv,
-    normalised,
-    quality_of,
-    reexport_replay,
-    ship,
-    ship_stages,
-    stage_snapshots,
-)
+from pldt_bench.zoo.config import JobConfig
+from pldt_bench.zoo.envs import ZooEnv, normalised
+from pldt_bench.zoo.job import Job
+from pldt_bench.zoo.quality import quality_of
+from pldt_bench.zoo.replay import reexport_replay
+from pldt_bench.zoo.ship import ship, ship_stages, stage_snapshots
 
 torch.set_num_threads(1)
 
@@ -197,7 +192,7 @@ def test_cli_show_list_and_help(tmp_path, monkeypatch, capsys):
     import argparse
 
     import pldt_bench.data.policy as policy_mod
-    from pldt_bench.zoo.cli import main, register
+    from pldt_bench.zoo.commands import main, register
 
     parser = argparse.ArgumentParser(prog="pldt-bench")
     register(parser.add_subparsers(dest="command"))
@@ -514,7 +509,7 @@ def test_dqn_cnn_has_the_configured_feature_size_and_exports(tmp_path, monkeypat
     """The Atari DQN's fully connected layer is features_dim wide (256 by default: the shipped
     mixtures' weight budget) and from_sb3 exports it; the key is refused for TD3."""
     from pldt_bench.data.policy import from_sb3
-    from pldt_bench.zoo.train import zoo_env
+    from pldt_bench.zoo.envs import zoo_env
 
     monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
     hp = {"buffer_size": 100, "learning_starts": 10}
@@ -541,7 +536,7 @@ def test_dqn_cnn_has_the_configured_feature_size_and_exports(tmp_path, monkeypat
 def test_zoo_environments_keep_the_catalogue_time_limit():
     """AdroitHandPen-v1 registers 200-step episodes; D4RL's pen (and its references) 100: the
     zoo's training and evaluation environments use the catalogue's 100."""
-    from pldt_bench.zoo.train import env_factory, zoo_env
+    from pldt_bench.zoo.envs import env_factory, zoo_env
 
     for train in (True, False):
         env = env_factory(zoo_env("pen"), train=train)()
@@ -605,7 +600,7 @@ def test_an_evaluation_cap_shortens_episodes_and_travels_to_the_shipped_policy(
     """--eval-max-episode-steps caps a run's evaluation episodes (Seaquest's idle Q-networks ran
     every 27k-step episode to the limit); the cap is recorded, shipping re-measures with it, and
     a resume may change it."""
-    from pldt_bench.zoo.train import env_factory, evaluate
+    from pldt_bench.zoo.evaluation import evaluate
 
     monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path))
     with pytest.raises(BenchError, match="--eval-max-episode-steps must be >= 1"):
@@ -615,7 +610,7 @@ def test_an_evaluation_cap_shortens_episodes_and_travels_to_the_shipped_policy(
     assert [e["length_mean"] <= 4 for e in evals] == [True, True]
     snap = job.dir / f"{evals[-1]['snapshot']}.json"
     assert read_metadata(snap)["evaluation"]["max_episode_steps"] == 4
-    uncapped = evaluate(load_policy(snap), env_factory(TOY), episodes=10, first_seed=1_000_000)
+    uncapped = evaluate(load_policy(snap), TOY, episodes=10, first_seed=1_000_000)
     assert uncapped.length_mean > 4  # so the cap is what shortened the run's episodes
     shipped = read_metadata(ship(snap, "toy-capped", out_dir=tmp_path / "ship", half=False))
     assert shipped["evaluation"]["max_episode_steps"] == 4

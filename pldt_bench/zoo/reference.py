@@ -23,10 +23,17 @@ from datetime import date
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import tomllib
 
+from pldt_bench.catalog import load_family_file, registry
+from pldt_bench.data.policy import load_policy
 from pldt_bench.errors import BenchError, DataError
+from pldt_bench.io import atomic_write_text
+from pldt_bench.paths import catalog_dir
+from pldt_bench.zoo.envs import make_env, zoo_env
+from pldt_bench.zoo.evaluation import evaluate
 
 DEFAULT_EPISODES = 100
 REF_KEYS = ("ref_min", "ref_max", "ref_status", "ref_source")
@@ -39,8 +46,6 @@ class UniformRandomPolicy:
     name = "uniform-random"
 
     def __init__(self, action_space: Any) -> None:
-        import gymnasium as gym
-
         self.space = action_space
         self.discrete = isinstance(action_space, gym.spaces.Discrete)
         if not self.discrete and not isinstance(action_space, gym.spaces.Box):
@@ -96,9 +101,6 @@ class Reference:
 
 def measure(env: str, expert: str | Path, *, episodes: int = DEFAULT_EPISODES) -> Reference:
     """Play uniform-random actions and the expert policy over the same seeded episodes."""
-    from pldt_bench.data.policy import load_policy
-    from pldt_bench.zoo.train import env_factory, evaluate, zoo_env
-
     if episodes < 1:
         raise BenchError(f"--episodes must be >= 1, got {episodes}")
     zenv = zoo_env(env)
@@ -113,12 +115,11 @@ def measure(env: str, expert: str | Path, *, episodes: int = DEFAULT_EPISODES) -
             "pass that environment's policy"
         )
 
-    make = env_factory(zenv)
-    probe = make()
+    probe = make_env(zenv)
     random_policy = UniformRandomPolicy(probe.action_space)
     probe.close()
-    low = evaluate(random_policy, make, episodes=episodes, rng=np.random.default_rng(0))  # type: ignore[arg-type]
-    high = evaluate(policy, make, episodes=episodes, rng=np.random.default_rng(0))
+    low = evaluate(random_policy, zenv, episodes=episodes, rng=np.random.default_rng(0))
+    high = evaluate(policy, zenv, episodes=episodes, rng=np.random.default_rng(0))
     if not high.return_mean > low.return_mean:
         raise DataError(
             f"{policy.name or expert}: mean return {high.return_mean:.1f} is not above uniform "
@@ -134,8 +135,6 @@ def measure(env: str, expert: str | Path, *, episodes: int = DEFAULT_EPISODES) -
 def average(env: str, parts: Sequence[str]) -> Reference:
     """The references of a multi-direction env (``cheetah_dir_multi``): the means of its
     single-direction envs' measured references, as the registry documents."""
-    from pldt_bench.zoo.train import zoo_env
-
     if len(parts) < 2:
         raise BenchError("--average-of needs at least two envs, e.g. the two directions")
     zenvs = [zoo_env(name) for name in parts]
@@ -162,10 +161,6 @@ def average(env: str, parts: Sequence[str]) -> Reference:
 
 def write_reference(ref: Reference) -> Path:
     """Rewrite the ``ref_*`` lines of ``[env.<ref.env>]`` in its catalogue file (atomically)."""
-    from pldt_bench.catalog import load_family_file, registry
-    from pldt_bench.io import atomic_write_text
-    from pldt_bench.paths import catalog_dir
-
     header = re.compile(rf"^\[env\.{re.escape(ref.env)}\]\s*(#.*)?$")
     for path in sorted(catalog_dir("envs").glob("*.toml")):
         lines = path.read_text().splitlines(keepends=True)

@@ -2,7 +2,8 @@
 
 The package CLI calls :func:`register` with its subparsers; every subcommand sets
 ``func(args) -> int`` (exit code) as its default, so the main CLI runs ``args.func(args)``.
-Until the main CLI exists, ``python -m pldt_bench.zoo.cli policies ...`` works the same.
+``python -m pldt_bench.zoo.commands policies ...`` works the same. This module only parses
+arguments and calls the zoo's library modules (job, ship, reference, replay).
 """
 
 from __future__ import annotations
@@ -12,14 +13,22 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError
 from pldt_bench.io import read_json_object
+from pldt_bench.paths import home
+from pldt_bench.zoo.config import ALGORITHMS, JobConfig
+from pldt_bench.zoo.envs import zoo_env
+from pldt_bench.zoo.park import parked_dir
 
-# Kept here, not in train.py, so that building the CLI does not import torch and SB3.
-ALGORITHMS = ("SAC", "TD3", "DQN")
+# The modules that load torch and stable-baselines3 (data.policy, and the zoo's evaluation,
+# job, replay, ship and reference) are imported inside the command that needs them: building
+# the CLI (`pldt-bench --help`) stays fast, the command layer's one exception to imports at
+# the top.
 
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
@@ -84,6 +93,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_train_arguments(t)
     t.set_defaults(func=_train)
 
+    _add_inspect_commands(sub)
+    _add_ship_commands(sub)
+    _add_run_commands(sub)
+
+
+def _add_inspect_commands(sub: argparse._SubParsersAction) -> None:
+    """`policies list`, `show` and `evaluate`: what is shipped and how well it plays."""
     ls = sub.add_parser("list", help="list shipped policies (and zoo runs with --runs)")
     ls.add_argument("--runs", action="store_true", help="also list local zoo runs and progress")
     ls.set_defaults(func=_list)
@@ -100,6 +116,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--epsilon", type=float, default=0.0, help="ε-greedy (discrete policies)")
     ev.set_defaults(func=_evaluate)
 
+
+def _add_ship_commands(sub: argparse._SubParsersAction) -> None:
+    """`policies ship` and `ship-stages`: snapshots of a run into datasets/policies."""
     sp = sub.add_parser(
         "ship",
         help="copy a run snapshot into datasets/policies/NAME, re-measured (float16 if harmless)",
@@ -127,6 +146,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ss.add_argument("--out", default=None, help="target folder (default: datasets/policies)")
     ss.set_defaults(func=_ship_stages)
 
+
+def _add_run_commands(sub: argparse._SubParsersAction) -> None:
+    """`policies park`, `reference` and `replay`: what else a run gives."""
     pk = sub.add_parser(
         "park",
         help="save a zoo run's last checkpoint as portable files in datasets/zoo-runs/RUN",
@@ -167,8 +189,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from pldt_bench.zoo.train import train_main
-
     return train_main(args)
 
 
@@ -188,9 +208,6 @@ def _list(args: argparse.Namespace) -> int:
             f"score {'-' if score is None else f'{score:6.1f}'}"
         )
     if args.runs:
-        from pldt_bench.paths import home
-        from pldt_bench.zoo.park import parked_dir
-
         local = sorted((home() / "zoo").glob("*/state.json"))
         local_names = {p.parent.name for p in local}
         parked = [p for p in sorted(parked_dir("x").parent.glob("*/state.json"))
@@ -217,21 +234,21 @@ def _show(args: argparse.Namespace) -> int:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from pldt_bench.data.policy import load_policy
-    from pldt_bench.zoo.train import _zenv_for, env_factory, evaluate
+    from pldt_bench.zoo.evaluation import evaluate
+    from pldt_bench.zoo.ship import zenv_for
 
     policy = load_policy(args.name)
-    zenv = _zenv_for(policy.provenance)
+    zenv = zenv_for(policy.provenance)
     cap = policy.evaluation.max_episode_steps if policy.evaluation else None  # as it was shipped
     ev = evaluate(
         policy,
-        env_factory(zenv, max_episode_steps=cap),
+        zenv,
         max_episode_steps=cap,
         episodes=args.episodes,
         first_seed=args.seed,
         rng=np.random.default_rng(args.seed),
         deterministic=not args.stochastic,
         epsilon=args.epsilon,
-        zenv=zenv,
     )
     score = "-" if ev.normalised_score is None else f"{ev.normalised_score:.1f}"
     print(
@@ -263,7 +280,7 @@ def _reference(args: argparse.Namespace) -> int:
 
 
 def _ship(args: argparse.Namespace) -> int:
-    from pldt_bench.zoo.train import ship
+    from pldt_bench.zoo.ship import ship
 
     path = ship(
         args.snapshot, args.name, out_dir=args.out, episodes=args.episodes, half=not args.float32
@@ -274,7 +291,7 @@ def _ship(args: argparse.Namespace) -> int:
 
 def _ship_stages(args: argparse.Namespace) -> int:
     from pldt_bench.data.policy import read_metadata
-    from pldt_bench.zoo.train import ship_stages
+    from pldt_bench.zoo.ship import ship_stages
 
     paths = ship_stages(args.run, args.prefix, stages=args.stages, episodes=args.episodes,
                         out_dir=args.out, half=not args.float32)  # fmt: skip
@@ -287,7 +304,7 @@ def _ship_stages(args: argparse.Namespace) -> int:
 
 
 def _park(args: argparse.Namespace) -> int:
-    from pldt_bench.zoo.train import park_run
+    from pldt_bench.zoo.job import park_run
 
     out = park_run(args.run, args.out)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
@@ -297,8 +314,7 @@ def _park(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from pldt_bench.data.episodes import EpisodeSet
-    from pldt_bench.zoo.train import reexport_replay
+    from pldt_bench.zoo.replay import reexport_replay
 
     path = reexport_replay(args.run, args.out)
     es = EpisodeSet.load_npz(path)
@@ -309,8 +325,40 @@ def _replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def config_from_args(args: argparse.Namespace) -> JobConfig:
+    """Build the JobConfig of `policies train` arguments."""
+    zenv = zoo_env(args.env)
+    algo = args.algo or ("DQN" if zenv.family == "atari" else "TD3")
+    hp: dict[str, Any] = {}
+    for item in args.hp:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise BenchError(f"--hp {item!r}: expected KEY=VALUE, e.g. --hp learning_starts=1000")
+        try:
+            hp[key] = json.loads(value)
+        except json.JSONDecodeError:
+            hp[key] = value
+    return JobConfig(
+        env=zenv.name, algorithm=algo, total_steps=args.steps, seed=args.seed,
+        quality=args.quality, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+        checkpoint_every_s=args.checkpoint_every, record_replay=not args.no_replay,
+        hyperparameters=hp, run=args.run, init_from=getattr(args, "init_from", "") or "",
+        eval_max_episode_steps=getattr(args, "eval_max_episode_steps", None),
+    )  # fmt: skip
+
+
+def train_main(args: argparse.Namespace) -> int:
+    """Run `policies train` with parsed arguments."""
+    from pldt_bench.zoo.job import Job
+
+    job = Job(config_from_args(args))
+    job.start(resume=args.resume)
+    state = job.run()
+    return 0 if state.get("status") == "finished" else 3
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Standalone entry point: ``python -m pldt_bench.zoo.cli policies ...``."""
+    """Standalone entry point: ``python -m pldt_bench.zoo.commands policies ...``."""
     parser = argparse.ArgumentParser(prog="pldt-bench")
     register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
