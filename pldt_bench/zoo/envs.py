@@ -49,7 +49,9 @@ class ZooEnv:
 
     @property
     def reference(self) -> Reference:
-        """The references as the catalogue's type (what :mod:`pldt_bench.scoring` takes)."""
+        """The references as the catalogue's type (what :mod:`pldt_bench.scoring` takes); the
+        status is descriptive only (a ZooEnv does not keep the catalogue's: scoring reads min
+        and max)."""
         ready = self.ref_min is not None and self.ref_max is not None
         return Reference(self.ref_min, self.ref_max, self.ref_source,
                          status="measured" if ready else "placeholder")  # fmt: skip
