@@ -58,7 +58,6 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from pldt_bench import provenance
 from pldt_bench.data.policy_meta import (
     ACTIVATION_NAMES,
     FORMAT,
@@ -89,12 +88,6 @@ ACTION_GRID = 2.0**-20
 # act() recomputes in float64 the rows whose best two Q-values are closer than this, times
 # (1 + |best|): float32's differences between CPUs should be ~100x smaller (module docstring).
 TIE_MARGIN = 1e-3
-
-
-def package_versions() -> dict[str, str]:
-    """Versions of the packages that shape a trained policy (recorded in provenance): kept for
-    callers of the old name; it is :func:`pldt_bench.provenance.training_versions`."""
-    return provenance.training_versions()
 
 
 def _mlp(in_dim: int, hidden: tuple[int, ...], activation: str) -> nn.Sequential:
@@ -479,7 +472,6 @@ __all__ = [
     "from_sb3",
     "list_policies",
     "load_policy",
-    "package_versions",
     "policies_dir",
     "read_metadata",
     "resolve_policy",
