@@ -31,7 +31,9 @@ from pathlib import Path
 from typing import Any
 
 from pldt_bench import provenance
+from pldt_bench.algos.registry import make_agent
 from pldt_bench.catalog import get_task
+from pldt_bench.catalog.agents import load_card
 from pldt_bench.data.training_set import load_training_set
 from pldt_bench.data.transforms import interval_rewards
 from pldt_bench.errors import BenchError
@@ -39,6 +41,7 @@ from pldt_bench.evaluation import EvalResult
 from pldt_bench.io import LockHeld, disk_error, file_lock
 from pldt_bench.results import ResultsStore, RunFile, eval_record, read_run
 from pldt_bench.runner.runs import RunSpec
+from pldt_bench.training.trainer import TrainProgress, train
 
 # Event tuples put into the sink: ("start", key, steps), ("step", key, step, steps, loss),
 # ("eval", key, step, score_or_return), ("end", key, status, seconds).
@@ -209,10 +212,6 @@ def _run_one(
                 "error": None,
             }
         put(("start", key, spec.train.steps))
-        from pldt_bench.algos.registry import make_agent
-        from pldt_bench.catalog.agents import load_card
-        from pldt_bench.training.trainer import TrainProgress, train
-
         task = spec.task()
         episodes = load_episodes(spec)
         card = load_card(spec.card)
