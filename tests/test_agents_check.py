@@ -17,8 +17,9 @@ EXAMPLE = ROOT / "examples" / "my_agent"
 def test_the_example_agent_passes(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["agents", "check", str(EXAMPLE / "my_agent.toml"), "--steps", "5"]) == 0
     out = capsys.readouterr().out
-    assert "12 checks, 0 failed" in out and "FAIL" not in out
+    assert "13 checks, 0 failed" in out and "FAIL" not in out
     assert "same seed: weights and actions after 5 updates: identical" in out
+    assert "resume: 2 + 3 updates give the 5-update run: identical" in out
 
 
 def test_layers_built_outside_seeded_are_caught(
@@ -47,3 +48,29 @@ def test_bad_card_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert err.startswith("pldt-bench: error:") and len(err.splitlines()) == 1
     assert main(["agents", "check", str(EXAMPLE / "my_agent.toml"), "--task", "pong-mixed"]) == 2
     assert "pong-mixed" in capsys.readouterr().err
+
+
+def test_a_generator_missing_from_generators_is_caught(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The example drawing observation noise from a generator it keeps but does not declare in
+    # generators(): same seed, same run, but a resumed run draws other noise.
+    src = (EXAMPLE / "my_agent.py").read_text()
+    noisy = src.replace(
+        "        self.opt = torch.optim.Adam(self.net.parameters(), lr=config.lr)\n",
+        "        self.opt = torch.optim.Adam(self.net.parameters(), lr=config.lr)\n"
+        "        self.noise = torch.Generator().manual_seed(seed)\n",
+    ).replace(
+        "loss = ((self.net(b.observations) - b.actions) ** 2).mean()",
+        "x = b.observations + 0.1 * torch.randn(b.observations.shape, generator=self.noise)\n"
+        "        loss = ((self.net(x) - b.actions) ** 2).mean()",
+    )
+    assert noisy.count("self.noise") == 2
+    (tmp_path / "my_noisy.py").write_text(noisy)
+    card = (EXAMPLE / "my_agent.toml").read_text().replace("my_agent:MyAgent", "my_noisy:MyAgent")
+    (tmp_path / "card.toml").write_text(card)
+    assert main(["agents", "check", str(tmp_path / "card.toml"), "--steps", "6"]) == 1
+    out = capsys.readouterr().out
+    assert "same seed: weights and actions after 6 updates: identical" in out
+    assert "FAIL  resume: 3 + 3 updates give the 6-update run: the resumed run differs" in out
+    assert "generators()" in out

@@ -4,6 +4,7 @@ down, the discrete variant runs on frames, seeds reproduce, checkpoints round-tr
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import gymnasium as gym
@@ -12,11 +13,15 @@ import pytest
 import torch
 
 from pldt_bench.algos.base import TaskInfo, config_from_mapping
+from pldt_bench.algos.cards import load_card, make_agent
 from pldt_bench.algos.cql import CQL, CQLConfig
+from pldt_bench.catalog import get_task
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.data.samplers import TransitionBatch
 from pldt_bench.data.transforms import observation_stats
 from pldt_bench.errors import BenchError
+from pldt_bench.training import TrainConfig
+from pldt_bench.training import train as train_run
 
 torch.set_num_threads(1)
 T = 20
@@ -234,25 +239,25 @@ def hopper_episodes(n: int = 3, steps: int = 25) -> EpisodeSet:
 
 
 def test_resume_through_the_trainer_is_exact(tmp_path) -> None:
-    """5 + 5 updates == 10 straight: the trainer checkpoints the generator CQL samples from."""
-    from pldt_bench.algos.cards import make_agent
-    from pldt_bench.catalog import get_task
-    from pldt_bench.training import TrainConfig, train
-    from pldt_bench.training.trainer import find_generators
+    """5 + 5 updates == 10 straight: the trainer checkpoints the generator CQL samples from
+    (declared by CQL.generators()), under the name checkpoints have always used for it."""
 
     task, data = get_task("hopper-medium"), hopper_episodes()
     tiny = {"hidden_dim": 16, "n_hidden_layers": 2, "batch_size": 8, "cql_n_actions": 3}
     agents = [make_agent("cql", task, data, 0, tiny) for _ in range(3)]
-    assert any(g is agents[0].gen for g in find_generators({"agent": agents[0]}).values())
+    assert agents[0].generators() == {"gen": agents[0].gen}
 
     def run(agent: CQL, steps: int, name: str) -> None:
         cfg = TrainConfig(
             steps=steps, eval_every=5, eval_episodes=1, log_every=5, eval_max_episode_steps=5
         )
-        train(agent, data, task, cfg, tmp_path / name, progress=False)
+        train_run(agent, data, task, cfg, tmp_path / name, progress=False)
 
     run(agents[0], 10, "straight")
     run(agents[1], 5, "resumed")
+    state = torch.load(tmp_path / "resumed/checkpoints/step_00000005/trainer.pt", weights_only=True)
+    assert list(json.loads(state["numpy_generators"])) == ["['sampler'].rng"]
+    assert list(state["torch_generators"]) == ["['agent'].gen"]
     run(agents[2], 10, "resumed")
     a, b = agents[0].state_dict(), agents[2].state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -320,8 +325,9 @@ def test_target_network_is_copied_on_its_period() -> None:
 
 # ---------------------------------------------------------------------------- configuration
 def test_config_errors_name_the_hyperparameter() -> None:
-    with pytest.raises(BenchError, match=r"agents/cql\.toml.*'cql_alhpa'"):
-        config_from_mapping(CQLConfig, {"cql_alhpa": 5.0}, "agents/cql.toml")
+    # Unknown names are checked once, by the card layer, which names the table and the fix.
+    with pytest.raises(BenchError, match=r"agents/cql\.toml\) --set: unknown .*'cql_alhpa'"):
+        load_card("cql").config_for(get_task("hopper-medium"), {"cql_alhpa": 5.0})
     with pytest.raises(BenchError, match="tau"):
         config_from_mapping(CQLConfig, {"tau": 0.0}, "agents/cql.toml")
     images = TaskInfo("f", (4, 84, 84), 2, False, 10, 1.0, (1.0,))

@@ -44,7 +44,7 @@ from pldt_bench.paths import catalog_dir
 from pldt_bench.results import ResultsStore, RunFile, eval_record
 from pldt_bench.runner.suite import parse_suite
 from pldt_bench.training import TrainConfig, train
-from pldt_bench.training.trainer import _latest, _load_trainer_state
+from pldt_bench.training.checkpoints import latest, load_trainer_state
 
 # ---------------------------------------------------------------------------- the mutator
 _TOKENS = [b"nan", b"inf", b"-inf", b"1e400", b"-1", b"0", b"9223372036854775807", b'""',
@@ -397,10 +397,10 @@ def test_fuzz_checkpoints(fuzz_cases: int, tmp_path: Path) -> None:
         name = files[int(rng.integers(0, len(files)))]
         path = folder / "run" / name
         path.write_bytes(mutate(path.read_bytes(), rng, name.endswith(".json")))
-        found = _latest(folder / "run")
+        found = latest(folder / "run")
         assert found is not None
         step, where = found
-        _load_trainer_state(where / "trainer.pt", step)
+        load_trainer_state(where / "trainer.pt", step)
         try:
             fresh.load(where / "agent")
         except (ValueError, KeyError, TypeError) as exc:  # what train() turns into one line

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 import torch
 
+from pldt_bench.algos.base import TaskInfo
 from pldt_bench.algos.cards import make_agent
-from pldt_bench.algos.dt import DT
+from pldt_bench.algos.dt import DT, DTConfig
 from pldt_bench.catalog import get_task
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError
-from pldt_bench.training import TrainConfig, latest_checkpoint, train
+from pldt_bench.training import TrainConfig, latest_checkpoint, train, trainer
 
 TASK = get_task("hopper-medium")
 TINY = {"n_layer": 1, "n_embd": 32, "context": 5, "batch_size": 8, "warmup_steps": 4}
@@ -246,3 +247,61 @@ def test_resume_after_the_last_checkpoint_but_before_the_result(
     assert again.resumed_from == 3 and again.final_eval is not None
     np.testing.assert_array_equal(again.final_eval.returns, first.final_eval.returns)  # type: ignore[union-attr]
     assert [int(r["step"]) for r in rows(tmp_path / "evals.csv")] == [3]  # not logged twice
+
+
+# ---------------------------------------------------------------------------- the protocol
+class TwoSets(DT):
+    """A DT that names a second dataset (as PLDT names its prompt set) and records what the
+    trainer hands its make_sampler."""
+
+    def datasets(self) -> dict[str, str]:
+        return {"other": "hopper-expert-v0"}
+
+    def make_sampler(self, episodes, rng, extra=None):  # type: ignore[no-untyped-def]
+        self.seen = extra
+        return super().make_sampler(episodes, rng, extra)
+
+
+def two_sets(episodes: EpisodeSet) -> TwoSets:
+    return TwoSets(TaskInfo.from_task(TASK, episodes), DTConfig(**TINY), 0)
+
+
+def test_the_trainer_loads_the_datasets_an_agent_names_and_hands_them_in(
+    episodes: EpisodeSet, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    other = hopper_episodes(n=2, seed=7)
+    a = two_sets(episodes)
+    train(a, episodes, TASK, cfg(steps=2, eval_every=0), tmp_path / "a", extra={"other": other},
+          progress=False)  # fmt: skip
+    assert a.seen == {"other": other}
+    loaded: list[tuple[str, bool]] = []
+
+    def load(ident: str, progress: bool = True) -> EpisodeSet:
+        loaded.append((ident, progress))
+        return other
+
+    monkeypatch.setattr(trainer, "load_dataset", load)  # the data layer, as the trainer calls it
+    b = two_sets(episodes)
+    train(b, episodes, TASK, cfg(steps=2, eval_every=0), tmp_path / "b", progress=False)
+    assert loaded == [("hopper-expert-v0", False)] and b.seen == {"other": other}
+    with pytest.raises(BenchError, match=r"needs the dataset\(s\) 'other'.*extra="):
+        train(two_sets(episodes), episodes, TASK, cfg(steps=2), tmp_path / "c", extra={},
+              progress=False)  # fmt: skip
+
+
+def test_batch_size_and_warmup_come_from_the_agent(episodes: EpisodeSet) -> None:
+    a = agent(episodes)
+    assert (a.batch_size, a.warmup_steps) == (TINY["batch_size"], TINY["warmup_steps"])
+    cql = make_agent("cql", TASK, episodes, 0, {"hidden_dim": 8, "batch_size": 4})
+    assert (cql.batch_size, cql.warmup_steps) == (4, 0)  # no warm-up field: none
+
+
+def test_a_sampler_outside_the_protocol_is_refused(
+    episodes: EpisodeSet, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    class Bare:
+        def sample(self, batch_size: int) -> None: ...
+
+    monkeypatch.setattr(DT, "make_sampler", lambda self, ep, rng, extra=None: Bare())
+    with pytest.raises(BenchError, match=r"not a Sampler.*subclass pldt_bench\.data\.samplers"):
+        train(agent(episodes), episodes, TASK, cfg(steps=2), tmp_path, progress=False)

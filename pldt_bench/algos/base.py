@@ -6,6 +6,12 @@ for prompts), turns a batch into an update (:meth:`Agent.update` → metrics), h
 :class:`Policy` for evaluation, and saves / loads its weights as safetensors. The trainer,
 evaluator, results store and report never know which agent they run.
 
+What the trainer reads from an agent, all declared here (it looks nowhere else):
+``batch_size`` and ``warmup_steps`` (properties over the Config's fields),
+``modules()`` / ``optimizers()`` (weights and optimiser state to checkpoint), ``generators()``
+(random generators to checkpoint for an exact resume), ``datasets()`` (datasets beside the
+task's that the trainer loads and hands to ``make_sampler``), ``update`` and ``policy``.
+
 A :class:`Policy` is batched over environments: ``reset(n_envs, target_return)``, then
 ``act(obs, last_reward)`` once per step for all environments at once; it keeps its own
 per-environment context (the last K steps for sequence models, the prompt for PLDT).
@@ -23,12 +29,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Protocol, cast, runtime_checkable
 
+import gymnasium as gym
 import numpy as np
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save
 from torch import nn
 
 from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.data.samplers import Sampler, SegmentSampler, TransitionSampler
+from pldt_bench.data.transforms import observation_stats
 from pldt_bench.errors import BenchError
+from pldt_bench.io import atomic_write_bytes, atomic_write_text
 
 CHECKPOINT_FORMAT = 1
 
@@ -70,11 +82,8 @@ class TaskInfo:
     def from_task(
         cls, task: Any, episodes: EpisodeSet | None = None, normalize: bool = True
     ) -> TaskInfo:
-        """From a TaskSpec and its training set (statistics from the data, spaces from the env)."""
-        import gymnasium as gym
-
-        import pldt_bench  # noqa: F401  (registers the environments)
-
+        """From a TaskSpec and its training set (statistics from the data, spaces from the env;
+        importing any pldt_bench module registered the environments)."""
         env = gym.make(task.gym_id)
         try:
             obs_space, act_space = env.observation_space, env.action_space
@@ -85,8 +94,6 @@ class TaskInfo:
         discrete = isinstance(act_space, gym.spaces.Discrete)
         mean = std = None
         if normalize and episodes is not None and len(obs_shape) == 1:
-            from pldt_bench.data.transforms import observation_stats
-
             mean, std = observation_stats(episodes)
         low = high = 0.0
         if isinstance(act_space, gym.spaces.Discrete):
@@ -140,19 +147,12 @@ class Policy(Protocol):
         (None at the first step)."""
 
 
-class Sampler(Protocol):
-    def sample(self, batch_size: int) -> Any: ...
-
-
 def config_from_mapping(config_cls: type, values: Mapping[str, Any], where: str) -> Any:
-    """Build a frozen config dataclass; unknown names and wrong types fail naming them."""
-    known = {f.name: f for f in dataclasses.fields(config_cls)}
-    unknown = sorted(set(values) - set(known))
-    if unknown:
-        raise BenchError(
-            f"{where}: unknown hyperparameter(s) {', '.join(map(repr, unknown))} for "
-            f"{config_cls.__qualname__}; known: {', '.join(sorted(known))}"
-        )
+    """Build a frozen config dataclass from plain values (TOML, JSON): numbers and booleans
+    checked and coerced, lists made tuples; a wrong type or a value the Config refuses fails
+    naming the hyperparameter. The names are checked by the caller that knows where they came
+    from (the agent card names the table: ``AgentCard.config_for``); a name the Config lacks
+    still fails here, as the dataclass's own one-line error."""
     clean = {}
     for name, value in values.items():
         default = getattr(config_cls, name, None)
@@ -189,10 +189,11 @@ class Agent(ABC):
     """Base class of all agents (one level of inheritance, STYLE.md §2).
 
     Subclasses set ``name``, ``Config`` (a frozen dataclass whose fields are the agent's
-    hyperparameters, each with a one-line docstring) and ``batch_kind``; build their networks
-    and optimisers in ``__init__``; implement ``update`` and ``policy``. Everything that holds
-    weights must be reachable from ``modules()`` and ``optimizers()`` so that checkpoints,
-    determinism and resume work without per-agent code.
+    hyperparameters, each with a one-line docstring, ``batch_size`` among them) and
+    ``batch_kind``; build their networks and optimisers in ``__init__``; implement ``update``
+    and ``policy``. Everything that holds weights must be reachable from ``modules()`` and
+    ``optimizers()``, and every random generator the agent draws from from ``generators()``,
+    so that checkpoints, determinism and resume work without per-agent code in the trainer.
     """
 
     name: ClassVar[str] = "agent"
@@ -231,10 +232,46 @@ class Agent(ABC):
         """An evaluation policy (``context``: e.g. ``task=`` for multi-task prompts)."""
 
     # -------------------------------------------------------------- defaults
-    def make_sampler(self, episodes: EpisodeSet, rng: np.random.Generator) -> Sampler:
-        """The sampler the trainer draws batches from (by ``batch_kind``)."""
-        from pldt_bench.data.samplers import SegmentSampler, TransitionSampler
+    @property
+    def batch_size(self) -> int:
+        """Rows per training batch (the trainer draws batches of it): the Config's
+        ``batch_size``, refused unless a positive integer."""
+        value = getattr(self.config, "batch_size", None)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise BenchError(
+                f"agent {self.name!r}: its Config needs a positive integer field 'batch_size' "
+                f"(got {value!r}); the trainer draws batches of that size"
+            )
+        return value
 
+    @property
+    def warmup_steps(self) -> int:
+        """Updates of linear learning-rate warm-up for every optimiser, which the trainer
+        schedules (DT's ``min((t + 1) / warmup_steps, 1)``): the Config's ``warmup_steps``, or
+        0 (no warm-up) for a Config without one (only the DT family has it)."""
+        return int(getattr(self.config, "warmup_steps", 0) or 0)
+
+    def generators(self) -> dict[str, np.random.Generator | torch.Generator]:
+        """Every random generator the agent itself draws from during training (besides
+        torch's global one, which the trainer seeds and checkpoints), by its attribute path
+        from the agent (CQL: ``{"gen": self.gen}``). The trainer saves their states in every
+        checkpoint, as ``['agent'].<path>``, so a resumed run continues the same draws."""
+        return {}
+
+    def datasets(self) -> dict[str, str]:
+        """Datasets this agent trains on beside the task's, by role → dataset or task id
+        (PLDT with ``prompt_dataset``: ``{"prompt": ...}``). The trainer loads them and passes
+        them to :meth:`make_sampler` as ``extra``; the agent does no I/O itself."""
+        return {}
+
+    def make_sampler(
+        self,
+        episodes: EpisodeSet,
+        rng: np.random.Generator,
+        extra: Mapping[str, EpisodeSet] | None = None,
+    ) -> Sampler:
+        """The sampler the trainer draws batches from (by ``batch_kind``); ``extra`` holds the
+        datasets :meth:`datasets` names, by role (the default sampler needs none)."""
         t = self.task
         if self.batch_kind == "transitions":
             return TransitionSampler(episodes, rng, obs_mean=t.obs_mean, obs_std=t.obs_std)
@@ -284,10 +321,6 @@ class Agent(ABC):
 
     def save(self, path: str | Path) -> Path:
         """Write ``<path>.safetensors`` (weights) and ``<path>.json`` (identity), atomically."""
-        from safetensors.torch import save
-
-        from pldt_bench.io import atomic_write_bytes, atomic_write_text
-
         path = Path(path)
         atomic_write_bytes(path.with_suffix(".safetensors"), save(self.state_dict()))
         atomic_write_text(path.with_suffix(".json"), json.dumps(self.describe(), indent=2))
@@ -295,9 +328,6 @@ class Agent(ABC):
 
     def load(self, path: str | Path) -> None:
         """Load weights written by :meth:`save`, refusing another agent's or task's file."""
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
         path = Path(path)
         meta_path, weights_path = path.with_suffix(".json"), path.with_suffix(".safetensors")
         if not meta_path.exists() or not weights_path.exists():

@@ -32,8 +32,9 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -315,6 +316,29 @@ def update_target(target: nn.Module, online: nn.Module, tau: float) -> None:
         t.lerp_(p, tau)
 
 
+class _CriticLosses(NamedTuple):
+    """The critics' side of one continuous CQL update (shapes for twin critics)."""
+
+    critic_loss: torch.Tensor
+    """() TD loss + CQL loss: what the critics minimise."""
+    td_loss: torch.Tensor
+    """() MSE to the TD target, summed over the two critics."""
+    cql_loss: torch.Tensor
+    """() the conservative penalty, weighted (by α′ with cql_lagrange)."""
+    gap: torch.Tensor
+    """(2,) log-sum-exp of Q over sampled actions minus Q at the data action, per critic."""
+    alpha_prime: torch.Tensor
+    """() the Lagrange weight α′ (1 without cql_lagrange)."""
+    alpha_prime_loss: torch.Tensor
+    """() α′'s dual-ascent loss (0 without cql_lagrange)."""
+    q_sampled: torch.Tensor
+    """(2, B, 3n) Q at the n uniform and 2n policy actions."""
+    q_data: torch.Tensor
+    """(2, B) Q at the data action."""
+    target: torch.Tensor
+    """(B,) the TD target."""
+
+
 # ---------------------------------------------------------------------------- agent
 class CQL(Agent):
     """Conservative Q-Learning: SAC-based for continuous actions, DQN-based for discrete."""
@@ -330,8 +354,8 @@ class CQL(Agent):
         if not task.discrete and task.images:
             raise BenchError("continuous CQL takes vector observations, not image frames")
         self.reward_scale = 1.0  # set by make_sampler when normalize_reward
-        # Every sampled action (policy noise, uniform actions) draws from this generator; the
-        # trainer finds it among the agent's attributes and checkpoints its state for resume.
+        # Every sampled action (policy noise, uniform actions) draws from this generator;
+        # generators() hands it to the trainer, which checkpoints its state for resume.
         self.gen = torch.Generator(device=d)
         self.gen.manual_seed(seed)
         with seeded(seed):  # module init draws from torch's default generator
@@ -370,7 +394,16 @@ class CQL(Agent):
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return dict(self.opts)
 
-    def make_sampler(self, episodes: EpisodeSet, rng: np.random.Generator) -> Sampler:
+    def generators(self) -> dict[str, np.random.Generator | torch.Generator]:
+        """The generator every sampled action draws from (checkpointed as ``['agent'].gen``)."""
+        return {"gen": self.gen}
+
+    def make_sampler(
+        self,
+        episodes: EpisodeSet,
+        rng: np.random.Generator,
+        extra: Mapping[str, EpisodeSet] | None = None,
+    ) -> Sampler:
         """Transitions; with normalize_reward, first fixes CORL's reward scale from the data
         (``modify_reward``: r · max_episode_steps / (max return − min return))."""
         if self.config.normalize_reward:
@@ -381,7 +414,7 @@ class CQL(Agent):
                     "set normalize_reward = false for this dataset"
                 )
             self.reward_scale = self.task.max_episode_steps / spread
-        return super().make_sampler(episodes, rng)
+        return super().make_sampler(episodes, rng, extra)
 
     # ------------------------------------------------------------------ update
     def _rewards(self, b: Any) -> torch.Tensor:
@@ -452,19 +485,49 @@ class CQL(Agent):
         }  # fmt: skip
 
     def _update_continuous(self, b: Any, step: int) -> dict[str, float]:
-        cfg, gen = self.config, self.gen
-        obs, act, nxt = b.observations, b.actions, b.next_observations
-        B, A, n = act.shape[0], act.shape[1], cfg.cql_n_actions
-        log_alpha = self.log_alphas["log_alpha"]
+        cfg = self.config
+        obs, act, n = b.observations, b.actions, cfg.cql_n_actions
 
         # π's (mean, log σ) at s (with gradients, for the actor's loss) and at s′: every action
         # below is drawn from these two, the actor network runs on 2B states, not (2 + 2n)B.
         dist = self.actor._mean_log_std(obs)  # (B, A) each
         with torch.no_grad():
-            dist_next = self.actor._mean_log_std(nxt)
+            dist_next = self.actor._mean_log_std(b.next_observations)
 
-        # ---- actor and SAC temperature, against the critics as they are before this update
-        pi, log_pi = self.actor.sample(*dist, gen)  # (B, A), (B,)
+        # Actor and SAC temperature first (against the critics as they are before this update),
+        # then the critics: the order of the draws from self.gen is part of the numbers.
+        policy_loss, alpha_loss, alpha, log_pi = self._actor_losses(obs, act, dist, step)
+        c = self._critic_losses(b, dist, dist_next, alpha)
+
+        # ---- steps (every loss above was computed from the pre-update networks). Each loss
+        # reaches only its own parameters (log α; the actor, through detached critic weights;
+        # the critics; log α′), so one backward of their sum gives each its own gradient.
+        total = policy_loss + c.critic_loss
+        if cfg.auto_entropy:
+            total = total + alpha_loss
+        if cfg.cql_lagrange:
+            total = total + c.alpha_prime_loss
+        for opt in self.opts.values():
+            opt.zero_grad(set_to_none=True)
+        total.backward()
+        for opt in self.opts.values():
+            opt.step()
+        return {
+            "loss": c.critic_loss.item(), "td_loss": c.td_loss.item(),
+            "cql_loss": c.cql_loss.item(), "cql_penalty": c.gap.mean().item(),
+            "policy_loss": policy_loss.item(), "alpha": alpha, "alpha_loss": alpha_loss.item(),
+            "alpha_prime": c.alpha_prime.item(), "log_pi": log_pi.mean().item(),
+            "q_data": c.q_data.mean().item(), "q_random": c.q_sampled[..., :n].mean().item(),
+            "q_target": c.target.mean().item(), "q_policy": c.q_sampled[..., n:].mean().item(),
+        }  # fmt: skip
+
+    def _actor_losses(
+        self, obs: torch.Tensor, act: torch.Tensor, dist: tuple[torch.Tensor, torch.Tensor],
+        step: int,
+    ) -> tuple[torch.Tensor, torch.Tensor, float, torch.Tensor]:  # fmt: skip
+        """(policy loss, SAC temperature loss, α, log π(a|s) of the sampled actions (B,))."""
+        cfg, log_alpha = self.config, self.log_alphas["log_alpha"]
+        pi, log_pi = self.actor.sample(*dist, self.gen)  # (B, A), (B,)
         if cfg.auto_entropy:
             alpha_loss = -(log_alpha * (log_pi.detach() + self.target_entropy)).mean()
             alpha = log_alpha.exp().item() * cfg.alpha_multiplier
@@ -475,8 +538,16 @@ class CQL(Agent):
         else:
             q_pi = self.critic(obs, pi, weight_grads=False).min(0).values  # (B,)
             policy_loss = (alpha * log_pi - q_pi).mean()
+        return policy_loss, alpha_loss, alpha, log_pi
 
-        # ---- critics: TD error + CQL penalty
+    def _critic_losses(
+        self, b: Any, dist: tuple[torch.Tensor, torch.Tensor],
+        dist_next: tuple[torch.Tensor, torch.Tensor], alpha: float,
+    ) -> _CriticLosses:  # fmt: skip
+        """TD error + CQL penalty of both critics (and α′'s dual loss, with cql_lagrange)."""
+        cfg, gen = self.config, self.gen
+        obs, act = b.observations, b.actions
+        B, A, n = act.shape[0], act.shape[1], cfg.cql_n_actions
         target = self.td_target(b, alpha, dist_next)  # (B,)
         # Q at n uniform actions, n actions of π(·|s) and n of π(·|s′) (all scored at s), and
         # at the data action, in one pass: (B, 3n + 1, ·).
@@ -503,6 +574,7 @@ class CQL(Agent):
         lse = torch.logsumexp(ood / cfg.cql_temp, dim=-1) * cfg.cql_temp  # (2, B)
         gap = (lse - q_data).mean(-1)  # (2,) the conservative penalty of each critic
         alpha_prime = torch.ones((), device=obs.device)
+        alpha_prime_loss = torch.zeros((), device=obs.device)
         if cfg.cql_lagrange:
             alpha_prime = self.log_alphas["log_alpha_prime"].exp().clamp(0.0, 1e6)
             # α′ rises while the gap exceeds its target, falls below it (dual ascent, CORL).
@@ -514,29 +586,10 @@ class CQL(Agent):
             ).sum()
         else:
             cql_loss = cfg.cql_alpha * gap.sum()
-        critic_loss = td_loss + cql_loss
-
-        # ---- steps (every loss above was computed from the pre-update networks). Each loss
-        # reaches only its own parameters (log α; the actor, through detached critic weights;
-        # the critics; log α′), so one backward of their sum gives each its own gradient.
-        total = policy_loss + critic_loss
-        if cfg.auto_entropy:
-            total = total + alpha_loss
-        if cfg.cql_lagrange:
-            total = total + alpha_prime_loss
-        for opt in self.opts.values():
-            opt.zero_grad(set_to_none=True)
-        total.backward()
-        for opt in self.opts.values():
-            opt.step()
-        return {
-            "loss": critic_loss.item(), "td_loss": td_loss.item(), "cql_loss": cql_loss.item(),
-            "cql_penalty": gap.mean().item(), "policy_loss": policy_loss.item(),
-            "alpha": alpha, "alpha_loss": alpha_loss.item(), "alpha_prime": alpha_prime.item(),
-            "log_pi": log_pi.mean().item(), "q_data": q_data.mean().item(),
-            "q_random": q_sampled[..., :n].mean().item(), "q_target": target.mean().item(),
-            "q_policy": q_sampled[..., n:].mean().item(),
-        }  # fmt: skip
+        return _CriticLosses(
+            td_loss + cql_loss, td_loss, cql_loss, gap, alpha_prime, alpha_prime_loss,
+            q_sampled, q_data, target,
+        )  # fmt: skip
 
     def policy(self, **context: Any) -> Policy:
         """Deterministic tanh(μ(s)) (continuous) or argmax_a Q(s, a) (discrete)."""

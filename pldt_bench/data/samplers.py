@@ -8,6 +8,10 @@
 - :class:`TransitionSampler` → :class:`TransitionBatch`: uniform (s, a, r, s′, terminated)
   (BC, CQL).
 
+Every sampler is a :class:`Sampler`: ``sample(batch_size)``, and ``generators()`` naming the
+random generators it draws from, which the trainer checkpoints so that a resumed run draws
+the same batches as an uninterrupted one.
+
 Conventions shared by the sequence batches (pinned by tests/test_samplers.py):
 
 - **timesteps** are the 0-based position of the step within its episode (DT's
@@ -27,7 +31,7 @@ from __future__ import annotations
 
 from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING, Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -42,6 +46,25 @@ PAD_SIDES = ("left", "right")
 SAMPLE_BY = ("length", "episode")
 SELECTIONS = ("top_return", "random", "lowest_return")
 WINDOWS = ("last", "first", "random")
+
+
+# ---------------------------------------------------------------------------- the protocol
+@runtime_checkable
+class Sampler(Protocol):
+    """What the trainer draws batches from (``Agent.make_sampler`` builds one).
+
+    Subclass it to inherit ``generators() -> {}``; a sampler that draws random numbers returns
+    its generators there, or a resumed run silently draws other batches."""
+
+    def sample(self, batch_size: int) -> Any:
+        """One training batch of ``batch_size`` rows."""
+        ...
+
+    def generators(self) -> dict[str, np.random.Generator | torch.Generator]:
+        """Every random generator the sampler draws from, by its attribute path from the
+        sampler (``"rng"``, ``"segments.rng"``): the trainer checkpoints their states under
+        ``['sampler'].<path>``, the names checkpoints have always used."""
+        return {}
 
 
 # ---------------------------------------------------------------------------- batches
@@ -231,7 +254,7 @@ class _Steps:
 
 
 # ---------------------------------------------------------------------------- segments
-class SegmentSampler:
+class SegmentSampler(Sampler):
     """K-step windows for sequence models, drawn the way DT draws them.
 
     DT (kzl/decision-transformer gym/experiment.py ``get_batch``) picks a trajectory with
@@ -273,6 +296,10 @@ class SegmentSampler:
         self.ep, self.rng = ep, rng
         self.pad_side, self.sample_by = pad_side, sample_by
         self._steps = _Steps(ep, rtg_scale, obs_mean, obs_std, action_pad, max_ep_len)
+
+    def generators(self) -> dict[str, np.random.Generator | torch.Generator]:
+        """The one generator every draw comes from."""
+        return {"rng": self.rng}
 
     def sample(self, batch_size: int) -> SegmentBatch:
         """``batch_size`` windows, drawn independently (with replacement)."""
@@ -319,7 +346,7 @@ class _PromptPool:
         return PromptBatch(**self.steps.windows(episode, first, length, K, "left"))
 
 
-class PromptSampler:
+class PromptSampler(Sampler):
     """K′-step trajectory prompts for PLDT / Prompt-DT.
 
     ``source`` is the prompt set: the training set itself (the PLDT reference code), another
@@ -412,6 +439,10 @@ class PromptSampler:
             raise DataError(f"this PromptSampler has a single prompt set; drop task={task!r}")
         raise UnknownIdError("prompt task", str(task), known)
 
+    def generators(self) -> dict[str, np.random.Generator | torch.Generator]:
+        """The one generator every draw comes from."""
+        return {"rng": self.rng}
+
     def sample(self, batch_size: int, task: Hashable = None) -> PromptBatch:
         """One prompt per batch row, for training (rows drawn independently)."""
         b = _check_positive_int("batch_size", batch_size)
@@ -443,7 +474,7 @@ class PromptSampler:
 
 
 # ---------------------------------------------------------------------------- transitions
-class TransitionSampler:
+class TransitionSampler(Sampler):
     """Uniform single-step transitions for BC and CQL.
 
     ``next_observations`` of an episode's last step is its ``final_observation`` (never the next
@@ -461,6 +492,10 @@ class TransitionSampler:
     ) -> None:
         self.ep, self.rng = ep, rng
         self.obs_mean, self.obs_std = _check_stats(ep, obs_mean, obs_std)
+
+    def generators(self) -> dict[str, np.random.Generator | torch.Generator]:
+        """The one generator every draw comes from."""
+        return {"rng": self.rng}
 
     def sample(self, batch_size: int) -> TransitionBatch:
         """``batch_size`` transitions uniform over all steps (with replacement)."""

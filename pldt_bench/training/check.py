@@ -1,13 +1,17 @@
-"""``pldt-bench agents check CARD [--task T]``: does a plug-in agent keep the protocol, and does
-the same seed give the same agent?
+"""``pldt-bench agents check CARD [--task T]``: does a plug-in agent keep the protocol, does the
+same seed give the same agent, and does a resumed run give the uninterrupted one?
 
 Runs in well under a minute on small synthetic data (random-action episodes of the task's own
 environment, so no dataset is built): imports the card, checks the Config, the spaces, the
 sampler, ``update`` and the batched ``policy``, a save / load round trip, then trains a few
-steps three times with the one trainer — twice with seed 0 and once with seed 1 — and compares
-the weights and the actions on fixed observations. Same seed, different weights nearly always
-means layers built outside ``with seeded(seed):`` (they draw from torch's global generator,
-which differs between two constructions in one process and between two processes).
+steps with the one trainer — twice with seed 0, once with seed 1, and once stopped half-way and
+resumed — and compares the weights and the actions on fixed observations. Same seed, different
+weights nearly always means layers built outside ``with seeded(seed):`` (they draw from torch's
+global generator, which differs between two constructions in one process and between two
+processes); a resumed run that differs means a random generator missing from the agent's (or
+its sampler's) ``generators()``, which the trainer checkpoints.
+
+It lives with the trainer (not with the agents) because it trains with it.
 """
 
 from __future__ import annotations
@@ -24,7 +28,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from pldt_bench.algos.base import Agent, TaskInfo
+from pldt_bench.algos.cards import load_card
+from pldt_bench.catalog import TaskSpec, get_task
+from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.environments import make_task_env
 from pldt_bench.errors import BenchError
+from pldt_bench.training.config import TrainConfig
+from pldt_bench.training.trainer import train
 
 DEFAULT_TASKS = {
     "mujoco": "hopper-medium",
@@ -45,12 +56,9 @@ class Check:
     detail: str
 
 
-def synthetic_episodes(task: Any, n: int = 6, steps: int = 40, seed: int = 0) -> Any:
+def synthetic_episodes(task: TaskSpec, n: int = 6, steps: int = 40, seed: int = 0) -> EpisodeSet:
     """``n`` episodes of uniform-random actions in the task's environment (at most ``steps``
     each): an EpisodeSet with the task's spaces, made in a second, for protocol checks only."""
-    from pldt_bench.data.episodes import EpisodeSet
-    from pldt_bench.environments import make_task_env
-
     env = make_task_env(task)
     env.action_space.seed(seed)
     eps: list[dict[str, Any]] = []
@@ -108,24 +116,27 @@ def _actions(agent: Any, obs: np.ndarray, target: float) -> np.ndarray:
     return np.stack([first, second])
 
 
+class _Report:
+    """The checks decided so far; ``log`` gets each line as it is decided."""
+
+    def __init__(self, log: Callable[[Check], None] | None) -> None:
+        self.checks: list[Check] = []
+        self.log = log
+
+    def add(self, name: str, ok: bool, detail: str) -> bool:
+        c = Check(name, ok, detail)
+        self.checks.append(c)
+        if self.log is not None:
+            self.log(c)
+        return ok
+
+
 def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
                 log: Callable[[Check], None] | None = None) -> list[Check]:  # fmt: skip
     """Run every check; ``log`` gets each line as it is decided. A card that does not load or
     a task the card does not cover raises BenchError (a usage error), a failed check does not."""
-    from pldt_bench.algos.base import Agent, TaskInfo
-    from pldt_bench.algos.cards import load_card
-    from pldt_bench.catalog import get_task
-    from pldt_bench.training import TrainConfig, train
-
-    out: list[Check] = []
-
-    def add(name: str, ok: bool, detail: str) -> bool:
-        c = Check(name, ok, detail)
-        out.append(c)
-        if log is not None:
-            log(c)
-        return ok
-
+    report = _Report(log)
+    add = report.add
     card = load_card(card_ref)
     if task_id is None:
         fam = card.families[0] if card.families else "mujoco"
@@ -136,27 +147,8 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
     add("card", True, f"{card.name}: {card.class_path}, an Agent subclass, batch_kind "
         f"{cls.batch_kind!r}")  # fmt: skip
     config = card.config_for(task)
-    cfg_cls = cls.Config
-    frozen = dataclasses.is_dataclass(cfg_cls) and cfg_cls.__dataclass_params__.frozen  # type: ignore[attr-defined]
-    names = (
-        [f.name for f in dataclasses.fields(cfg_cls)] if dataclasses.is_dataclass(cfg_cls) else []
-    )
-    batch = getattr(config, "batch_size", None)
-    ok = bool(frozen) and isinstance(batch, int) and not isinstance(batch, bool) and batch > 0
-    if not add("Config", ok, f"{cfg_cls.__name__}: frozen dataclass, {len(names)} fields, "
-               f"batch_size {batch}" if ok else f"{cfg_cls.__name__} must be a frozen dataclass "
-               f"with a positive integer batch_size field (frozen={bool(frozen)}, "
-               f"batch_size={batch!r})"):  # fmt: skip
-        return out
-    if cls.batch_kind not in ("segments", "transitions") and cls.make_sampler is Agent.make_sampler:
-        add("batch_kind", False, f"{cls.batch_kind!r} is neither 'segments' nor 'transitions' "
-            "and make_sampler is not overridden")  # fmt: skip
-        return out
-    if cls.batch_kind == "segments" and cls.make_sampler is Agent.make_sampler:
-        if not isinstance(getattr(config, "context", None), int):
-            add("batch_kind", False, "batch_kind 'segments' needs an integer Config field "
-                "'context' (the window length K) or an own make_sampler")  # fmt: skip
-            return out
+    if not _check_config(cls, config, add):
+        return report.checks
 
     t0 = time.perf_counter()
     episodes = synthetic_episodes(task)
@@ -165,6 +157,62 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
         f"({episodes.n_steps} steps; synthetic, for these checks only)")  # fmt: skip
 
     agent = cls(info, config, 0, "cpu")
+    # The datasets the agent names beside the task's: the synthetic episodes stand in for them.
+    extra = {role: episodes for role in agent.datasets()}
+    _check_weights(agent, add)
+    if not _check_update(agent, episodes, extra, add):
+        return report.checks
+    n_envs = 3
+    obs_rows = episodes.observations[:n_envs]
+    if episodes.frame_stack > 1:  # (n, H, W) frames → (n, fs, H, W) as the environment gives
+        obs_rows = np.repeat(obs_rows[:, None], episodes.frame_stack, axis=1)
+    target = float(task.rtg_targets[0])
+    acts = _check_policy(agent, info, obs_rows, target, add)
+    if acts is None:
+        return report.checks
+    with tempfile.TemporaryDirectory(prefix="pldt-check-") as tmp:
+        agent.save(Path(tmp) / "agent")
+        other = cls(info, config, 0, "cpu")
+        other.load(Path(tmp) / "agent")
+        add("save / load", _same(_weights(agent), _weights(other))
+            and np.array_equal(_actions(other, obs_rows, target), acts),
+            "safetensors round trip: same weights, same actions")  # fmt: skip
+        updates = _check_seeds(
+            lambda seed: cls(info, config, seed, "cpu"), episodes, extra, task, steps, obs_rows,
+            target, Path(tmp), add,
+        )  # fmt: skip
+    add("time", True, f"{time.perf_counter() - t0:.1f} s for data, checks and {updates} updates")
+    return report.checks
+
+
+def _check_config(cls: type[Agent], config: Any, add: Callable[[str, bool, str], bool]) -> bool:
+    """A frozen dataclass with a positive batch_size, and a batch_kind the default sampler
+    knows (or an own make_sampler)."""
+    cfg_cls = cls.Config
+    frozen = dataclasses.is_dataclass(cfg_cls) and cfg_cls.__dataclass_params__.frozen  # type: ignore[attr-defined]
+    names = (
+        [f.name for f in dataclasses.fields(cfg_cls)] if dataclasses.is_dataclass(cfg_cls) else []
+    )
+    batch = getattr(config, "batch_size", None)  # a plug-in's Config may lack it: report that
+    ok = bool(frozen) and isinstance(batch, int) and not isinstance(batch, bool) and batch > 0
+    if not add("Config", ok, f"{cfg_cls.__name__}: frozen dataclass, {len(names)} fields, "
+               f"batch_size {batch}" if ok else f"{cfg_cls.__name__} must be a frozen dataclass "
+               f"with a positive integer batch_size field (frozen={bool(frozen)}, "
+               f"batch_size={batch!r})"):  # fmt: skip
+        return False
+    if cls.batch_kind not in ("segments", "transitions") and cls.make_sampler is Agent.make_sampler:
+        add("batch_kind", False, f"{cls.batch_kind!r} is neither 'segments' nor 'transitions' "
+            "and make_sampler is not overridden")  # fmt: skip
+        return False
+    if cls.batch_kind == "segments" and cls.make_sampler is Agent.make_sampler:
+        if not isinstance(getattr(config, "context", None), int):
+            add("batch_kind", False, "batch_kind 'segments' needs an integer Config field "
+                "'context' (the window length K) or an own make_sampler")  # fmt: skip
+            return False
+    return True
+
+
+def _check_weights(agent: Agent, add: Callable[[str, bool, str], bool]) -> None:
     mods, opts = agent.modules(), agent.optimizers()
     n_params = sum(p.numel() for m in mods.values() for p in m.parameters())
     ok = bool(mods) and all(isinstance(m, torch.nn.Module) for m in mods.values()) and n_params > 0
@@ -174,32 +222,42 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
     add("optimizers", ok, f"{len(opts)} optimiser(s)" if ok else
         "optimizers() must return {name: torch.optim.Optimizer}")  # fmt: skip
 
-    rng = np.random.default_rng(0)
+
+def _check_update(
+    agent: Agent, episodes: EpisodeSet, extra: Mapping[str, EpisodeSet],
+    add: Callable[[str, bool, str], bool],
+) -> bool:  # fmt: skip
+    """One batch from the agent's sampler and one update with finite scalar metrics."""
+    batch = agent.batch_size
     try:
-        b = agent.make_sampler(episodes, rng).sample(int(batch))  # type: ignore[arg-type]
+        b = agent.make_sampler(episodes, np.random.default_rng(0), extra).sample(batch)
         metrics = agent.update(b, 0)
     except Exception as exc:  # a plug-in's own bug: report it, do not hide it
         add("update", False, f"sampling a batch of {batch} and one update raised "
             f"{type(exc).__name__}: {exc}")  # fmt: skip
-        return out
+        return False
     bad = {
         k: v for k, v in metrics.items() if not isinstance(v, float | int) or not math.isfinite(v)
     }
     add("update", not bad and bool(metrics), f"one step on a {type(b).__name__}: "
         + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()) if not bad and metrics else
         f"update must return finite scalar metrics, got {metrics!r}")  # fmt: skip
+    return True
 
-    n_envs = 3
-    obs_rows = episodes.observations[:n_envs]
-    if episodes.frame_stack > 1:  # (n, H, W) frames → (n, fs, H, W) as the environment gives
-        obs_rows = np.repeat(obs_rows[:, None], episodes.frame_stack, axis=1)
-    target = float(task.rtg_targets[0])
+
+def _check_policy(
+    agent: Agent, info: TaskInfo, obs_rows: np.ndarray, target: float,
+    add: Callable[[str, bool, str], bool],
+) -> np.ndarray | None:  # fmt: skip
+    """Batched actions of the task's shape inside its action space; the actions, or None when
+    the policy raised."""
+    n_envs = obs_rows.shape[0]
     try:
         acts = _actions(agent, obs_rows, target)
     except Exception as exc:
         add("policy", False, f"reset({n_envs}, {target:g}) / act(obs {obs_rows.shape}) raised "
             f"{type(exc).__name__}: {exc}")  # fmt: skip
-        return out
+        return None
     want = (n_envs,) if info.discrete else (n_envs, info.action_dim)
     shape_ok = acts.shape[1:] == want
     if info.discrete:
@@ -211,26 +269,32 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
         f"batched: obs {tuple(obs_rows.shape)} -> actions {tuple(acts.shape[1:])}, within the "
         "action space" if shape_ok and range_ok else f"act(obs {tuple(obs_rows.shape)}) must "
         f"return {want} actions inside the action space; got shape {tuple(acts.shape[1:])}")  # fmt: skip
+    return acts
 
-    with tempfile.TemporaryDirectory(prefix="pldt-check-") as tmp:
-        agent.save(Path(tmp) / "agent")
-        other = cls(info, config, 0, "cpu")
-        other.load(Path(tmp) / "agent")
-        add("save / load", _same(_weights(agent), _weights(other))
-            and np.array_equal(_actions(other, obs_rows, target), acts),
-            "safetensors round trip: same weights, same actions")  # fmt: skip
 
-        # Three short runs with the one trainer, each agent built just before its run, as a
-        # suite's worker builds it.
-        runs: dict[str, tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], np.ndarray]] = {}
-        for label, seed in (("seed 0", 0), ("seed 0 again", 0), ("seed 1", 1)):
-            a = cls(info, config, seed, "cpu")
-            init = _weights(a)
-            cfg = TrainConfig(steps=steps, eval_every=0, eval_episodes=1, checkpoint_every=0,
-                              checkpoint_every_s=0, log_every=steps, seed=seed,
-                              eval_max_episode_steps=5, tensorboard=False)  # fmt: skip
-            train(a, episodes, task, cfg, Path(tmp) / label.replace(" ", "_"), progress=False)
-            runs[label] = (init, _weights(a), _actions(a, obs_rows, target))
+def _check_seeds(
+    build: Callable[[int], Agent], episodes: EpisodeSet, extra: Mapping[str, EpisodeSet],
+    task: TaskSpec, steps: int, obs_rows: np.ndarray, target: float, tmp: Path,
+    add: Callable[[str, bool, str], bool],
+) -> int:  # fmt: skip
+    """Short runs with the one trainer, each agent built just before its run, as a suite's
+    worker builds it: seed 0 twice, seed 1, and seed 0 stopped half-way and resumed. Returns
+    the updates done."""
+
+    def run(label: str, seed: int, n: int, agent: Agent | None = None) -> Agent:
+        a = build(seed) if agent is None else agent
+        cfg = TrainConfig(steps=n, eval_every=0, eval_episodes=1, checkpoint_every=0,
+                          checkpoint_every_s=0, log_every=n, seed=seed,
+                          eval_max_episode_steps=5, tensorboard=False)  # fmt: skip
+        train(a, episodes, task, cfg, tmp / label.replace(" ", "_"), extra=extra, progress=False)
+        return a
+
+    runs: dict[str, tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], np.ndarray]] = {}
+    for label, seed in (("seed 0", 0), ("seed 0 again", 0), ("seed 1", 1)):
+        a = build(seed)
+        init = _weights(a)
+        run(label, seed, steps, a)
+        runs[label] = (init, _weights(a), _actions(a, obs_rows, target))
     (i0, w0, a0), (i0b, w0b, a0b), (_, w1, a1) = runs.values()
     if not _same(i0, i0b):
         diff = _differing(i0, i0b)
@@ -246,12 +310,22 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
         f"{'identical' if same_a else 'differ'}: "
         + ("layers built outside `seeded(seed)`" if not _same(i0, i0b) else
            "a random draw outside the sampler's rng and torch's seeded generator (keep random "
-           "state in a np.random.Generator / torch.Generator attribute)"))  # fmt: skip
+           "state in a np.random.Generator / torch.Generator that generators() returns)"))  # fmt: skip
     differs = not _same(w1, w0) or not np.array_equal(a1, a0)
     add("another seed: other weights", differs, "seed 1 differs from seed 0" if differs else
         "seed 1 gave exactly seed 0's weights and actions: the agent ignores its seed")  # fmt: skip
-    add("time", True, f"{time.perf_counter() - t0:.1f} s for data, checks and 3 × {steps} updates")
-    return out
+    if not (same_w and same_a):
+        return 3 * steps  # a resumed run cannot match a run that does not reproduce itself
+    half = max(1, steps // 2)
+    run("resumed", 0, half)
+    resumed = run("resumed", 0, steps)
+    same = _same(_weights(resumed), w0) and np.array_equal(_actions(resumed, obs_rows, target), a0)
+    add(f"resume: {half} + {steps - half} updates give the {steps}-update run", bool(same),
+        "identical weights and actions" if same else "the resumed run differs from the "
+        "uninterrupted one: return every random generator the agent draws from in its "
+        "generators() (and the sampler's in the sampler's generators()), so the trainer "
+        "checkpoints them")  # fmt: skip
+    return 4 * steps
 
 
 def format_check(c: Check) -> str:
