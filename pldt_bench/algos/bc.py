@@ -14,7 +14,7 @@ the TransitionSampler normalises them — is shared with CQL.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -152,7 +152,12 @@ class BC(Agent):
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"opt": self.opt}
 
-    def make_sampler(self, episodes: EpisodeSet, rng: np.random.Generator) -> Sampler:
+    def make_sampler(
+        self,
+        episodes: EpisodeSet,
+        rng: np.random.Generator,
+        extra: Mapping[str, EpisodeSet] | None = None,
+    ) -> Sampler:
         """Transitions of all trajectories, or of the best ``top_fraction`` by return (CORL's
         ``keep_best_trajectories``, which ranks by the 0.99-discounted return; we rank by the
         undiscounted return, the quantity the benchmark scores). Normalisation keeps the task's
@@ -162,7 +167,7 @@ class BC(Agent):
             n = max(1, int(frac * episodes.n_episodes))
             best = np.argsort(-episodes.returns, kind="stable")[:n]
             episodes = episodes.select(np.sort(best))
-        return super().make_sampler(episodes, rng)
+        return super().make_sampler(episodes, rng, extra)
 
     def update(self, batch: Any, step: int) -> dict[str, float]:
         b = batch.to_torch(self.device)

@@ -65,9 +65,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--target-return", type=float, help="return to condition on (default: the task's)"
     )
     t.add_argument(
-        "--checkpoint-every", type=int, default=10_000, help="checkpoint every N updates"
-    )
-    t.add_argument("--log-every", type=int, default=100, help="metrics.csv row every N updates")
+        "--checkpoint-every", type=int,
+        help="checkpoint every N updates (default: a tenth of the steps)",
+    )  # fmt: skip
+    t.add_argument("--log-every", type=int, help="metrics.csv row every N updates (default 100)")
     t.add_argument("--run-dir", help="where the run lives")
     t.add_argument(
         "--resume", action=argparse.BooleanOptionalAction, default=True,
@@ -207,19 +208,15 @@ def _train(args: argparse.Namespace) -> int:
     task = get_task(args.task)
     card.check_family(task)
     overrides = parse_overrides(card.agent_class().Config, args.set)
-    budget = card.training_for(task)
-    steps = args.steps if args.steps is not None else budget.get("steps")
-    if steps is None:
-        raise BenchError(f"agent card {card.name!r} sets no training budget; pass --steps N")
-    eval_every = args.eval_every if args.eval_every is not None else budget.get("eval_every", 0)
-    eval_episodes = (
-        args.eval_episodes if args.eval_episodes is not None else budget.get("eval_episodes", 10)
-    )
-    cfg = TrainConfig(
-        steps=steps, eval_every=eval_every, eval_episodes=eval_episodes,
-        checkpoint_every=args.checkpoint_every, log_every=args.log_every, seed=args.seed,
-        device=args.device, target_return=args.target_return,
-        eval_max_episode_steps=args.eval_max_steps,
+    flags = {
+        "steps": args.steps, "eval_every": args.eval_every, "eval_episodes": args.eval_episodes,
+        "checkpoint_every": args.checkpoint_every, "log_every": args.log_every,
+        "eval_max_episode_steps": args.eval_max_steps,
+    }  # fmt: skip
+    cfg = TrainConfig.from_budget(
+        card.training_for(task), {k: v for k, v in flags.items() if v is not None},
+        seed=args.seed, target_return=args.target_return, device=args.device, tensorboard=True,
+        where=f"agent card {card.name!r} on {task.id!r}", fix_steps="pass --steps N",
     )  # fmt: skip
     run_dir = (
         Path(args.run_dir) if args.run_dir else _default_run_dir(card.name, task.id, args.seed)
@@ -439,7 +436,7 @@ def _agents(args: argparse.Namespace) -> int:
 
 
 def _agents_check(args: argparse.Namespace) -> int:
-    from pldt_bench.algos.check import run_check
+    from pldt_bench.training.check import run_check
 
     return run_check(args.card, args.task, args.steps)
 

@@ -30,7 +30,7 @@ reference code normalises main tokens only); the reference code's seed is never 
 from __future__ import annotations
 
 import math
-from collections.abc import Hashable
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, fields
 from typing import Any, Generic
 
@@ -57,6 +57,7 @@ from pldt_bench.data.samplers import (
     ArrayT,
     PromptBatch,
     PromptSampler,
+    Sampler,
     SegmentBatch,
     SegmentSampler,
 )
@@ -470,13 +471,20 @@ def _split_by_task(episodes: EpisodeSet) -> dict[Hashable, EpisodeSet] | Episode
     return {str(k): episodes.select(np.flatnonzero(first == k)) for k in np.unique(first)}
 
 
-class PromptedSampler:
+class PromptedSampler(Sampler):
     """K-step segments plus, per row, a K′-step prompt of the same task (multi-task aware)."""
 
     def __init__(
         self, segments: SegmentSampler, prompts: PromptSampler | None, keys: np.ndarray | None
     ) -> None:
         self.segments, self.prompts, self.keys = segments, prompts, keys
+
+    def generators(self) -> dict[str, np.random.Generator | torch.Generator]:
+        """The segments' generator, then the prompts' (the same one when built by PLDT)."""
+        gens = {f"segments.{k}": g for k, g in self.segments.generators().items()}
+        if self.prompts is not None:
+            gens.update({f"prompts.{k}": g for k, g in self.prompts.generators().items()})
+        return gens
 
     def sample(self, batch_size: int) -> PromptedBatch[np.ndarray]:
         seg = self.segments.sample(batch_size)
@@ -526,7 +534,17 @@ class PLDT(Agent):
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"opt": self.opt}
 
-    def make_sampler(self, episodes: EpisodeSet, rng: np.random.Generator) -> PromptedSampler:
+    def datasets(self) -> dict[str, str]:
+        """The prompt set, when prompts come from another dataset than the training set."""
+        cfg = self.config
+        return {"prompt": cfg.prompt_dataset} if cfg.use_prompt and cfg.prompt_dataset else {}
+
+    def make_sampler(
+        self,
+        episodes: EpisodeSet,
+        rng: np.random.Generator,
+        extra: Mapping[str, EpisodeSet] | None = None,
+    ) -> PromptedSampler:
         cfg, t = self.config, self.task
         segments = SegmentSampler(
             episodes, cfg.context, t.rtg_scale, rng, obs_mean=t.obs_mean, obs_std=t.obs_std,
@@ -536,9 +554,12 @@ class PLDT(Agent):
             return PromptedSampler(segments, None, None)
         source = episodes
         if cfg.prompt_dataset:
-            from pldt_bench.data.cache import load_dataset
-
-            source = load_dataset(cfg.prompt_dataset)
+            if not extra or "prompt" not in extra:
+                raise BenchError(
+                    f"prompt_dataset {cfg.prompt_dataset!r}: pass its EpisodeSet as "
+                    "extra={'prompt': ...} (the trainer loads it: training.load_datasets)"
+                )
+            source = extra["prompt"]
         prompts = PromptSampler(
             _split_by_task(source), t.rtg_scale, rng, K=cfg.prompt_length,
             selection=cfg.prompt_selection, top_k=cfg.prompt_top_k, window=cfg.prompt_window,

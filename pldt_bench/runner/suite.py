@@ -94,9 +94,6 @@ class _IdPattern:
 
 _ID = _IdPattern()
 _MAX_REF = 1024  # a card reference longer than this is a mistake (and beyond a file name's limit)
-# Bookkeeping the runner sets when neither card nor suite does (trainer defaults are for
-# 100k-step runs: checkpoint every 10k would lose a whole short run to a crash).
-_RUNNER_BUDGET = {"eval_every": 0, "eval_episodes": 10, "log_every": 100}
 
 
 @dataclass(frozen=True)
@@ -584,40 +581,12 @@ def parse_suite(doc: Mapping[str, Any], where: str, file: Path | None = None) ->
 def _train_config(
     suite: Suite, agent: AgentEntry, card: Any, task: TaskSpec, entry: TaskEntry, seed: int
 ) -> TrainConfig:
-    from_card = card.training_for(task)
-    ours = {**suite.budget, **agent.budget}
-    if (
-        "steps" in ours
-        and "eval_every" not in ours
-        and from_card.get("eval_every", 0) > ours["steps"]
-    ):
-        from_card = {**from_card, "eval_every": 0}  # the authors' interval is longer than this run
-    merged: dict[str, Any] = {**_RUNNER_BUDGET, **from_card, **ours}
-    if "steps" not in merged:
-        raise BenchError(
-            f"{suite.where}: no training budget for agent {agent.id!r} on {task.id!r} (its card has "
-            "no [training] steps); set [budget] steps or the agent's budget = { steps = N }"
-        )
-    steps = merged["steps"]
-    if merged.get("eval_every", 0) > steps:
-        raise BenchError(
-            f"{suite.where}: agent {agent.id!r}: eval_every = {merged['eval_every']} is more than "
-            f"steps = {steps}; lower eval_every (0 evaluates only at the end)"
-        )
-    merged.setdefault("checkpoint_every", max(1, steps // 10))
-    cfg = TrainConfig(
-        steps=steps, eval_every=merged["eval_every"], eval_episodes=merged["eval_episodes"],
-        checkpoint_every=merged["checkpoint_every"],
-        checkpoint_every_s=float(merged.get("checkpoint_every_s", 300.0)),
-        log_every=min(merged["log_every"], steps), seed=seed, target_return=entry.target_return,
-        eval_max_episode_steps=merged.get("eval_max_episode_steps"),
-        eval_n_envs=merged.get("eval_n_envs"), tensorboard=False,
+    return TrainConfig.from_budget(
+        card.training_for(task), {**suite.budget, **agent.budget}, seed=seed,
+        target_return=entry.target_return,
+        where=f"{suite.where}: agent {agent.id!r} on {task.id!r}",
+        fix_steps="set [budget] steps or the agent's budget = { steps = N }",
     )  # fmt: skip
-    try:
-        cfg.check()
-    except BenchError as exc:
-        raise BenchError(f"{suite.where}: agent {agent.id!r}: {exc}") from None
-    return cfg
 
 
 def expand(suite: Suite) -> list[RunSpec]:
