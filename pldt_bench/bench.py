@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from pldt_bench.errors import BenchError
+from pldt_bench.training.trainer import load_datasets
 
 BENCH_FORMAT = 1
 EVAL_ENVS = (10, 50)
@@ -212,8 +213,8 @@ def bench_agent(
 
     config = card.config_for(spec, overrides)
     agent = card.agent_class()(info, config, 0)
-    batch_size = int(getattr(config, "batch_size", 64))
-    sampler = agent.make_sampler(episodes, np.random.default_rng(0))
+    batch_size = agent.batch_size
+    sampler = agent.make_sampler(episodes, np.random.default_rng(0), load_datasets(agent))
     step = iter(range(10**9))
     for _ in range(2):  # warm-up: allocator, oneDNN kernels
         agent.update(sampler.sample(batch_size), next(step))
