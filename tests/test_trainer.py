@@ -305,3 +305,23 @@ def test_a_sampler_outside_the_protocol_is_refused(
     monkeypatch.setattr(DT, "make_sampler", lambda self, ep, rng, extra=None: Bare())
     with pytest.raises(BenchError, match=r"not a Sampler.*subclass pldt_bench\.data\.samplers"):
         train(agent(episodes), episodes, TASK, cfg(steps=2), tmp_path, progress=False)
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides", "numpy_names"),
+    [
+        ("dt", TINY, ["['sampler'].rng"]),
+        ("bc", {"hidden_dim": 8, "batch_size": 4}, ["['sampler'].rng"]),
+        ("pldt", {**TINY, "prompt_length": 3}, ["['sampler'].segments.rng"]),
+    ],
+)
+def test_checkpoints_name_the_generators_as_they_always_have(
+    episodes: EpisodeSet, tmp_path: Path, name: str, overrides: dict, numpy_names: list[str]
+) -> None:
+    """The names are the attribute paths the trainer used to find generators by (checkpoints
+    written before generators() existed hold them, and resume by them)."""
+    a = make_agent(name, TASK, episodes, 0, overrides)
+    train(a, episodes, TASK, cfg(steps=2, eval_every=0), tmp_path, progress=False)
+    state = torch.load(tmp_path / "checkpoints/step_00000002/trainer.pt", weights_only=True)
+    assert list(json.loads(state["numpy_generators"])) == numpy_names
+    assert state["torch_generators"] == {}
