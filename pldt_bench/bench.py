@@ -43,6 +43,7 @@ from pldt_bench.precision import native_bf16
 from pldt_bench.provenance import cpu_count, cpu_model
 from pldt_bench.runner.runs import load_suite
 from pldt_bench.text import render_table
+from pldt_bench.training.trainer import load_datasets
 
 BENCH_FORMAT = 1
 EVAL_ENVS = (10, 50)
@@ -205,8 +206,8 @@ def bench_agent(
 
     config = config_for(card, spec, overrides)
     agent = agent_class(card)(info, config, 0)
-    batch_size = int(getattr(config, "batch_size", 64))
-    sampler = agent.make_sampler(episodes, np.random.default_rng(0))
+    batch_size = agent.batch_size
+    sampler = agent.make_sampler(episodes, np.random.default_rng(0), load_datasets(agent))
     step = iter(range(10**9))
     for _ in range(2):  # warm-up: allocator, oneDNN kernels
         agent.update(sampler.sample(batch_size), next(step))

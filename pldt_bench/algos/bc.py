@@ -168,7 +168,7 @@ class BC(Agent):
             n = max(1, int(frac * episodes.n_episodes))
             best = np.argsort(-episodes.returns, kind="stable")[:n]
             episodes = episodes.select(np.sort(best))
-        return super().make_sampler(episodes, rng)
+        return super().make_sampler(episodes, rng, extra)
 
     def update(self, batch: Any, step: int) -> dict[str, float]:
         b = batch.to_torch(self.device)

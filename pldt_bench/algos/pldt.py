@@ -63,6 +63,7 @@ from pldt_bench.data.samplers import (
     ArrayT,
     PromptBatch,
     PromptSampler,
+    Sampler,
     SegmentBatch,
     SegmentSampler,
 )
@@ -365,7 +366,7 @@ def _split_by_task(episodes: EpisodeSet) -> dict[Hashable, EpisodeSet] | Episode
     return {str(k): episodes.select(np.flatnonzero(first == k)) for k in np.unique(first)}
 
 
-class PromptedSampler:
+class PromptedSampler(Sampler):
     """K-step segments plus, per row, a K′-step prompt of the same task (multi-task aware)."""
 
     def __init__(
@@ -373,14 +374,12 @@ class PromptedSampler:
     ) -> None:
         self.segments, self.prompts, self.keys = segments, prompts, keys
 
-    def generators(self) -> dict[str, torch.Generator | np.random.Generator]:
-        """The random generators to checkpoint, by the attribute paths the trainer's old
-        ``find_generators`` named them ("segments.rng"; the prompt sampler's only where it is
-        another generator), so checkpoints written before resume."""
-        out: dict[str, torch.Generator | np.random.Generator] = {"segments.rng": self.segments.rng}
-        if self.prompts is not None and self.prompts.rng is not self.segments.rng:
-            out["prompts.rng"] = self.prompts.rng
-        return out
+    def generators(self) -> dict[str, np.random.Generator | torch.Generator]:
+        """The segments' generator, then the prompts' (the same one when built by PLDT)."""
+        gens = {f"segments.{k}": g for k, g in self.segments.generators().items()}
+        if self.prompts is not None:
+            gens.update({f"prompts.{k}": g for k, g in self.prompts.generators().items()})
+        return gens
 
     def sample(self, batch_size: int) -> PromptedBatch[np.ndarray]:
         seg = self.segments.sample(batch_size)
