@@ -28,10 +28,21 @@ def test_no_import_circles() -> None:
     assert picture()["circles"] == []
 
 
+# Imports of own modules that stay inside a function outside the command layer, and why.
+LAZY_ON_PURPOSE = {
+    # the behaviour-policy network imports torch; listing or verifying datasets must not
+    "pldt_bench.data.generate": "data.policy (torch) only when a recipe runs a policy",
+}
+
+
 def test_own_imports_inside_functions_only_in_the_command_layer() -> None:
     sites = picture()["lazy_own_import_sites"]
     assert isinstance(sites, list)
-    outside = [s for s in sites if not s.startswith("pldt_bench.cli")]
+    outside = [
+        s
+        for s in sites
+        if not s.startswith("pldt_bench.cli") and s.split(":")[0] not in LAZY_ON_PURPOSE
+    ]
     assert outside == []
 
 

@@ -7,10 +7,10 @@ import dataclasses
 import json
 import math
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import hopper_episodes
 
 from pldt_bench.algos.base import TaskInfo, config_from_mapping
 from pldt_bench.algos.cql import CQL, CQLConfig
@@ -214,36 +214,11 @@ def test_save_load_round_trip(tmp_path) -> None:
     assert all(torch.equal(v, loaded[k]) for k, v in agent.state_dict().items())
 
 
-def hopper_episodes(n: int = 3, steps: int = 25) -> EpisodeSet:
-    """Random-action Hopper-v5 episodes (terminated when the hopper falls)."""
-    env, rng, episodes = gym.make("Hopper-v5"), np.random.default_rng(0), []
-    for i in range(n):
-        obs, _ = env.reset(seed=i)
-        o, a, r, terminated = [obs], [], [], False
-        for _ in range(steps):
-            a.append(rng.uniform(-1, 1, 3).astype(np.float32))
-            obs, rew, terminated, _, _ = env.step(a[-1])
-            o.append(obs), r.append(rew)
-            if terminated:
-                break
-        episodes.append(
-            dict(
-                observations=np.array(o, np.float32),
-                actions=np.array(a),
-                rewards=np.array(r),
-                terminated=terminated,
-                truncated=not terminated,
-            )
-        )
-    env.close()
-    return EpisodeSet.from_episodes(episodes)
-
-
 def test_resume_through_the_trainer_is_exact(tmp_path) -> None:
     """5 + 5 updates == 10 straight: the trainer checkpoints the generator CQL samples from
     (declared by CQL.generators()), under the name checkpoints have always used for it."""
 
-    task, data = get_task("hopper-medium"), hopper_episodes()
+    task, data = get_task("hopper-medium"), hopper_episodes(n=3, steps=25)
     tiny = {"hidden_dim": 16, "n_hidden_layers": 2, "batch_size": 8, "cql_n_actions": 3}
     agents = [make_agent("cql", task, data, 0, tiny) for _ in range(3)]
     assert agents[0].generators() == {"gen": agents[0].gen}

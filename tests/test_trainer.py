@@ -7,10 +7,10 @@ import csv
 import json
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import hopper_episodes
 
 from pldt_bench.algos.base import TaskInfo
 from pldt_bench.algos.dt import DT, DTConfig
@@ -22,24 +22,6 @@ from pldt_bench.training import TrainConfig, latest_checkpoint, train, trainer
 
 TASK = get_task("hopper-medium")
 TINY = {"n_layer": 1, "n_embd": 32, "context": 5, "batch_size": 8, "warmup_steps": 4}
-
-
-def hopper_episodes(n: int = 4, steps: int = 30, seed: int = 0) -> EpisodeSet:
-    """A few random-action Hopper-v5 episodes (terminated when the hopper falls)."""
-    env, rng, eps = gym.make("Hopper-v5"), np.random.default_rng(seed), []
-    for i in range(n):
-        obs, _ = env.reset(seed=seed + i)
-        o, a, r, terminated = [obs], [], [], False
-        for _ in range(steps):
-            act = rng.uniform(-1, 1, 3).astype(np.float32)
-            obs, rew, terminated, _, _ = env.step(act)
-            o.append(obs), a.append(act), r.append(rew)
-            if terminated:
-                break
-        eps.append(dict(observations=np.array(o, np.float32), actions=np.array(a), rewards=np.array(r),
-                        terminated=terminated, truncated=not terminated))  # fmt: skip
-    env.close()
-    return EpisodeSet.from_episodes(eps)
 
 
 @pytest.fixture(scope="module")
