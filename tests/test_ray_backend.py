@@ -5,11 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import gymnasium as gym
-import numpy as np
 import pytest
+from conftest import hopper_episodes
 
-from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.results import ResultsStore, content
 from pldt_bench.runner import load_suite, run_suite
 
@@ -44,20 +42,7 @@ set = { hidden_dim = 32, batch_size = 16 }
 
 
 def tiny_dataset(path: Path) -> None:
-    env, rng, eps = gym.make("Hopper-v5"), np.random.default_rng(0), []
-    for i in range(6):
-        obs, _ = env.reset(seed=i)
-        o, a, r, terminated = [obs], [], [], False
-        for _ in range(40):
-            act = rng.uniform(-1, 1, 3).astype(np.float32)
-            obs, rew, terminated, _, _ = env.step(act)
-            o.append(obs), a.append(act), r.append(rew)
-            if terminated:
-                break
-        eps.append(dict(observations=np.array(o, np.float32), actions=np.array(a), rewards=np.array(r),
-                        terminated=terminated, truncated=not terminated))  # fmt: skip
-    env.close()
-    EpisodeSet.from_episodes(eps).save_npz(path)
+    hopper_episodes(n=6, steps=40).save_npz(path)
 
 
 @pytest.mark.slow
