@@ -14,7 +14,7 @@ from conftest import hopper_episodes
 
 from pldt_bench.algos.base import TaskInfo, config_from_mapping
 from pldt_bench.algos.cql import CQL, CQLConfig
-from pldt_bench.algos.registry import make_agent
+from pldt_bench.algos.registry import config_for, make_agent
 from pldt_bench.catalog import get_task
 from pldt_bench.catalog.agents import load_card
 from pldt_bench.data.episodes import EpisodeSet
@@ -303,7 +303,7 @@ def test_target_network_is_copied_on_its_period() -> None:
 def test_config_errors_name_the_hyperparameter() -> None:
     # Unknown names are checked once, by the card layer, which names the table and the fix.
     with pytest.raises(BenchError, match=r"agents/cql\.toml\) --set: unknown .*'cql_alhpa'"):
-        load_card("cql").config_for(get_task("hopper-medium"), {"cql_alhpa": 5.0})
+        config_for(load_card("cql"), get_task("hopper-medium"), {"cql_alhpa": 5.0})
     with pytest.raises(BenchError, match="tau"):
         config_from_mapping(CQLConfig, {"tau": 0.0}, "agents/cql.toml")
     images = TaskInfo("f", (4, 84, 84), 2, False, 10, 1.0, (1.0,))

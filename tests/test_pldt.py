@@ -11,6 +11,7 @@ from pldt_bench.algos.dt import DT, DTConfig
 from pldt_bench.algos.gdt import GDT, GDTConfig
 from pldt_bench.algos.pldt import PLDT, PLDTConfig
 from pldt_bench.errors import BenchError
+from pldt_bench.training.checkpoints import run_generators
 
 
 def test_pldt_asks_for_its_prompt_dataset_only_when_it_uses_one() -> None:
@@ -53,11 +54,16 @@ def test_generators_are_the_samplers_rng_under_its_old_name() -> None:
     agent = make(PLDT, PLDTConfig)
     sampler = agent.make_sampler(toy_episodes(), rng)
     assert agent.generators() == {}
-    assert sampler.generators() == {"segments.rng": rng}
+    # One generator, listed under both samplers; the checkpoint keeps each object once.
+    assert run_generators(agent, sampler, rng) == {"['sampler'].segments.rng": rng}
     no_prompt = make(PLDT, PLDTConfig, use_prompt=False)
-    assert no_prompt.make_sampler(toy_episodes(), rng).generators() == {"segments.rng": rng}
+    no_prompt_sampler = no_prompt.make_sampler(toy_episodes(), rng)
+    assert run_generators(no_prompt, no_prompt_sampler, rng) == {"['sampler'].segments.rng": rng}
     assert sampler.prompts is not None
     sampler.prompts.rng = other = np.random.default_rng(1)  # a sampler given two generators
-    assert sampler.generators() == {"segments.rng": rng, "prompts.rng": other}
+    assert run_generators(agent, sampler, rng) == {
+        "['sampler'].segments.rng": rng,
+        "['sampler'].prompts.rng": other,
+    }
     for cls, cfg in ((DT, DTConfig), (GDT, GDTConfig)):
         assert make(cls, cfg).generators() == {}  # torch's global generator: the trainer's
