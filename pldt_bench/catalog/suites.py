@@ -55,6 +55,8 @@ from typing import Any
 from pldt_bench.catalog.agents import load_card
 from pldt_bench.catalog.tasks import (
     MAX_COUNT,
+    TaskRegistry,
+    TaskSpec,
     display_path,
     is_finite_number,
     read_toml,
@@ -283,7 +285,8 @@ def agent_entry(card_ref: str, where: str = "--agent") -> AgentEntry:
 
 def suite_from_doc(doc: Mapping[str, Any], where: str, file: Path | None = None) -> Suite:
     """Validate a suite's parsed TOML (``where`` names it in errors); ids are checked against
-    the task registry and the agent cards."""
+    the task registry and the agent cards. Sections are read in the file's order of meaning:
+    name, tasks (with their ``[task.<id>]`` tables), seeds, reward intervals, budget, agents."""
     unknown = sorted(set(doc) - SUITE_FIELDS)
     if unknown:
         raise CatalogError(
@@ -295,133 +298,13 @@ def suite_from_doc(doc: Mapping[str, Any], where: str, file: Path | None = None)
     if file is not None and file.stem != name:
         raise CatalogError(f"{where}: name = {name!r} must match the file name {file.stem!r}")
     base = file.parent if file is not None else None
-
-    tasks_raw = doc.get("tasks")
-    if (
-        not isinstance(tasks_raw, list)
-        or not tasks_raw
-        or not all(isinstance(t, str) for t in tasks_raw)
-    ):
-        raise _bad(where, "tasks", "a non-empty list of task ids", tasks_raw)
-    if len(set(tasks_raw)) != len(tasks_raw):
-        raise CatalogError(f"{where}: field 'tasks' lists a task twice; list each once")
     reg = registry()
-    for t in tasks_raw:
-        if t not in reg:
-            raise UnknownIdError(
-                "task", t, reg.tasks, hint=f"(in {where}; `pldt-bench tasks` lists them)"
-            )
-    per_task = doc.get("task", {})
-    if not isinstance(per_task, dict):
-        raise _bad(where, "task", "tables [task.<id>]", per_task)
-    for tid in per_task:
-        if tid not in tasks_raw:
-            raise CatalogError(
-                f"{where}: [task.{tid}] names a task not in `tasks`; add it there or remove the table"
-            )
-    tasks = []
-    for tid in tasks_raw:
-        t = per_task.get(tid, {})
-        if not isinstance(t, dict):
-            raise _bad(where, f"task.{tid}", "a table", t)
-        bad = sorted(set(t) - TASK_FIELDS)
-        if bad:
-            raise CatalogError(
-                f"{where}: [task.{tid}] field {bad[0]!r} unknown; allowed: {', '.join(sorted(TASK_FIELDS))}"
-            )
-        dataset_file = t.get("dataset_file")
-        if dataset_file is not None:
-            if not isinstance(dataset_file, str):
-                raise _bad(where, f"task.{tid}.dataset_file", "a path", dataset_file)
-            p = Path(dataset_file).expanduser()
-            p = p if p.is_absolute() or base is None else base / p
-            if not p.is_file():
-                raise CatalogError(
-                    f"{where}: [task.{tid}] dataset_file {dataset_file!r} does not exist (paths are relative to the suite file)"
-                )
-            dataset_file = str(p.resolve())
-        target = t.get("target_return")
-        if target is not None and not is_finite_number(target):
-            raise _bad(where, f"task.{tid}.target_return", "a finite number", target)
-        tasks.append(TaskEntry(tid, dataset_file, None if target is None else float(target)))
-
-    seeds = doc.get("seeds", [0])
-    if (
-        not isinstance(seeds, list) or not seeds
-        or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 1000 for s in seeds)
-    ):  # fmt: skip
-        raise _bad(where, "seeds", "a non-empty list of integers in [0, 1000)", seeds)
-    if len(set(seeds)) != len(seeds):
-        raise CatalogError(f"{where}: field 'seeds' lists a seed twice")
-
-    intervals_raw = doc.get("reward_intervals")
-    intervals: tuple[int | None, ...] = (None,)
-    if intervals_raw is not None:
-        if (
-            not isinstance(intervals_raw, list) or not intervals_raw
-            or not all(isinstance(k, int) and not isinstance(k, bool) and k >= 1 for k in intervals_raw)
-        ):  # fmt: skip
-            raise _bad(
-                where,
-                "reward_intervals",
-                "a non-empty list of integers >= 1 (steps)",
-                intervals_raw,
-            )
-        intervals = tuple(intervals_raw)
-        for tid in tasks_raw:
-            if reg[tid].reward_transform is not None:
-                raise CatalogError(
-                    f"{where}: task {tid!r} already transforms its rewards; reward_intervals needs dense tasks (use {reg[tid].parent!r})"
-                )
-
+    tasks = _read_tasks(doc, where, base, reg)
+    task_ids = [t.id for t in tasks]
+    seeds = _read_seeds(doc, where)
+    intervals = _read_intervals(doc, where, task_ids, reg)
     budget = _check_budget(doc.get("budget", {}), where, "budget")
-
-    agents_raw = doc.get("agent")
-    if not isinstance(agents_raw, list) or not agents_raw:
-        raise CatalogError(f'{where}: needs at least one [[agent]] entry (card = "dt")')
-    agents: list[AgentEntry] = []
-    for i, a in enumerate(agents_raw):
-        if not isinstance(a, dict):
-            raise CatalogError(f"{where}: each [[agent]] must be a table")
-        aw = f"{where}: [[agent]] #{i + 1}"
-        bad = sorted(set(a) - AGENT_FIELDS)
-        if bad:
-            raise CatalogError(
-                f"{aw}: unknown field {bad[0]!r}; allowed: {', '.join(sorted(AGENT_FIELDS))}"
-            )
-        card_ref = a.get("card")
-        if not isinstance(card_ref, str) or not card_ref or len(card_ref) > _MAX_REF:
-            shown = card_ref if not isinstance(card_ref, str) else card_ref[:60]
-            raise _bad(
-                aw, "card", f"a card name or .toml path (at most {_MAX_REF} characters)", shown
-            )
-        ref = _card_ref(card_ref, base)
-        card = load_card(ref)
-        aid = a.get("id", card.name)
-        if not isinstance(aid, str) or not _ID.match(aid):
-            raise _bad(aw, "id", "a label of letters, digits, '-', '_', '.', '+'", aid)
-        if any(x.id == aid for x in agents):
-            raise CatalogError(f"{aw}: id {aid!r} is used twice; give each [[agent]] its own id")
-        overrides = a.get("set", {})
-        if not isinstance(overrides, dict):
-            raise _bad(aw, "set", "a table of hyperparameters", overrides)
-        for tid in tasks_raw:  # hyperparameter names and types: runner.runs.expand
-            card.check_family(reg[tid])
-        for k in ("ms_per_step", "eval_s"):
-            v = a.get(k)
-            if v is not None and (not is_finite_number(v) or v < 0):
-                raise _bad(aw, k, "a finite number >= 0", v)
-        note = a.get("note", "")
-        if not isinstance(note, str):
-            raise _bad(aw, "note", "a string", note)
-        agents.append(
-            AgentEntry(
-                id=aid, card=ref, overrides=MappingProxyType(dict(overrides)),
-                budget=MappingProxyType(_check_budget(a.get("budget", {}), aw, "budget")),
-                ms_per_step=None if a.get("ms_per_step") is None else float(a["ms_per_step"]),
-                eval_s=None if a.get("eval_s") is None else float(a["eval_s"]), note=note,
-            )
-        )  # fmt: skip
+    agents = _read_agents(doc, where, base, [reg[tid] for tid in task_ids])
 
     ref_agent = doc.get("reference_agent")
     if ref_agent is not None and ref_agent not in [a.id for a in agents]:
@@ -436,9 +319,152 @@ def suite_from_doc(doc: Mapping[str, Any], where: str, file: Path | None = None)
     description = doc.get("description", "")
     if not isinstance(description, str):
         raise _bad(where, "description", "a string", description)
-    suite = Suite(
+    return Suite(
         name=name, description=description, agents=tuple(agents), tasks=tuple(tasks),
         seeds=tuple(seeds), budget=MappingProxyType(budget), reward_intervals=intervals,
         reference_agent=ref_agent, notes=tuple(notes), file=file,
     )  # fmt: skip
-    return suite
+
+
+def _read_tasks(doc: Mapping[str, Any], where: str, base: Path | None, reg: Any) -> list[TaskEntry]:
+    """``tasks`` (registry ids, each once) and their optional ``[task.<id>]`` tables."""
+    tasks_raw = doc.get("tasks")
+    if (
+        not isinstance(tasks_raw, list)
+        or not tasks_raw
+        or not all(isinstance(t, str) for t in tasks_raw)
+    ):
+        raise _bad(where, "tasks", "a non-empty list of task ids", tasks_raw)
+    if len(set(tasks_raw)) != len(tasks_raw):
+        raise CatalogError(f"{where}: field 'tasks' lists a task twice; list each once")
+    for t in tasks_raw:
+        if t not in reg:
+            raise UnknownIdError(
+                "task", t, reg.tasks, hint=f"(in {where}; `pldt-bench tasks` lists them)"
+            )
+    per_task = doc.get("task", {})
+    if not isinstance(per_task, dict):
+        raise _bad(where, "task", "tables [task.<id>]", per_task)
+    for tid in per_task:
+        if tid not in tasks_raw:
+            raise CatalogError(
+                f"{where}: [task.{tid}] names a task not in `tasks`; add it there or remove the table"
+            )
+    return [_task_entry(tid, per_task.get(tid, {}), where, base) for tid in tasks_raw]
+
+
+def _task_entry(tid: str, t: Any, where: str, base: Path | None) -> TaskEntry:
+    if not isinstance(t, dict):
+        raise _bad(where, f"task.{tid}", "a table", t)
+    bad = sorted(set(t) - TASK_FIELDS)
+    if bad:
+        raise CatalogError(
+            f"{where}: [task.{tid}] field {bad[0]!r} unknown; allowed: {', '.join(sorted(TASK_FIELDS))}"
+        )
+    dataset_file = t.get("dataset_file")
+    if dataset_file is not None:
+        if not isinstance(dataset_file, str):
+            raise _bad(where, f"task.{tid}.dataset_file", "a path", dataset_file)
+        p = Path(dataset_file).expanduser()
+        p = p if p.is_absolute() or base is None else base / p
+        if not p.is_file():
+            raise CatalogError(
+                f"{where}: [task.{tid}] dataset_file {dataset_file!r} does not exist (paths are relative to the suite file)"
+            )
+        dataset_file = str(p.resolve())
+    target = t.get("target_return")
+    if target is not None and not is_finite_number(target):
+        raise _bad(where, f"task.{tid}.target_return", "a finite number", target)
+    return TaskEntry(tid, dataset_file, None if target is None else float(target))
+
+
+def _read_seeds(doc: Mapping[str, Any], where: str) -> list[int]:
+    seeds = doc.get("seeds", [0])
+    if (
+        not isinstance(seeds, list) or not seeds
+        or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 1000 for s in seeds)
+    ):  # fmt: skip
+        raise _bad(where, "seeds", "a non-empty list of integers in [0, 1000)", seeds)
+    if len(set(seeds)) != len(seeds):
+        raise CatalogError(f"{where}: field 'seeds' lists a seed twice")
+    return seeds
+
+
+def _read_intervals(
+    doc: Mapping[str, Any], where: str, task_ids: Sequence[str], reg: TaskRegistry
+) -> tuple[int | None, ...]:
+    """``reward_intervals`` (None: the tasks as registered); only dense tasks take them."""
+    intervals_raw = doc.get("reward_intervals")
+    if intervals_raw is None:
+        return (None,)
+    if (
+        not isinstance(intervals_raw, list) or not intervals_raw
+        or not all(isinstance(k, int) and not isinstance(k, bool) and k >= 1 for k in intervals_raw)
+    ):  # fmt: skip
+        raise _bad(
+            where, "reward_intervals", "a non-empty list of integers >= 1 (steps)", intervals_raw
+        )
+    for tid in task_ids:
+        if reg[tid].reward_transform is not None:
+            raise CatalogError(
+                f"{where}: task {tid!r} already transforms its rewards; reward_intervals needs dense tasks (use {reg[tid].parent!r})"
+            )
+    return tuple(intervals_raw)
+
+
+def _read_agents(
+    doc: Mapping[str, Any], where: str, base: Path | None, task_specs: Sequence[TaskSpec]
+) -> list[AgentEntry]:
+    """The ``[[agent]]`` entries: each card found, each id unique, each family supported."""
+    agents_raw = doc.get("agent")
+    if not isinstance(agents_raw, list) or not agents_raw:
+        raise CatalogError(f'{where}: needs at least one [[agent]] entry (card = "dt")')
+    agents: list[AgentEntry] = []
+    for i, a in enumerate(agents_raw):
+        if not isinstance(a, dict):
+            raise CatalogError(f"{where}: each [[agent]] must be a table")
+        entry = _agent_entry(a, f"{where}: [[agent]] #{i + 1}", base, task_specs)
+        if any(x.id == entry.id for x in agents):
+            raise CatalogError(
+                f"{where}: [[agent]] #{i + 1}: id {entry.id!r} is used twice; give each "
+                "[[agent]] its own id"
+            )
+        agents.append(entry)
+    return agents
+
+
+def _agent_entry(
+    a: Mapping[str, Any], aw: str, base: Path | None, task_specs: Sequence[TaskSpec]
+) -> AgentEntry:
+    bad = sorted(set(a) - AGENT_FIELDS)
+    if bad:
+        raise CatalogError(
+            f"{aw}: unknown field {bad[0]!r}; allowed: {', '.join(sorted(AGENT_FIELDS))}"
+        )
+    card_ref = a.get("card")
+    if not isinstance(card_ref, str) or not card_ref or len(card_ref) > _MAX_REF:
+        shown = card_ref if not isinstance(card_ref, str) else card_ref[:60]
+        raise _bad(aw, "card", f"a card name or .toml path (at most {_MAX_REF} characters)", shown)
+    ref = _card_ref(card_ref, base)
+    card = load_card(ref)
+    aid = a.get("id", card.name)
+    if not isinstance(aid, str) or not _ID.match(aid):
+        raise _bad(aw, "id", "a label of letters, digits, '-', '_', '.', '+'", aid)
+    overrides = a.get("set", {})
+    if not isinstance(overrides, dict):
+        raise _bad(aw, "set", "a table of hyperparameters", overrides)
+    for spec in task_specs:  # hyperparameter names and types: runner.runs.expand
+        card.check_family(spec)
+    for k in ("ms_per_step", "eval_s"):
+        v = a.get(k)
+        if v is not None and (not is_finite_number(v) or v < 0):
+            raise _bad(aw, k, "a finite number >= 0", v)
+    note = a.get("note", "")
+    if not isinstance(note, str):
+        raise _bad(aw, "note", "a string", note)
+    return AgentEntry(
+        id=aid, card=ref, overrides=MappingProxyType(dict(overrides)),
+        budget=MappingProxyType(_check_budget(a.get("budget", {}), aw, "budget")),
+        ms_per_step=None if a.get("ms_per_step") is None else float(a["ms_per_step"]),
+        eval_s=None if a.get("eval_s") is None else float(a["eval_s"]), note=note,
+    )  # fmt: skip
