@@ -362,3 +362,80 @@ def test_learning_curves_axis_follows_the_budgets(tmp_path: Path, monkeypatch) -
     assert [n for n in notes if n.startswith("no stored")] == [
         "no stored evaluation, not drawn: a7"
     ] * 2
+
+
+CLAIMS = """
+[[claim]]
+claim = "PLDT beats DT"
+source = "seed paper Table 2"
+better = "pldt"
+worse = "dt"
+
+[[claim]]
+claim = "DT beats PLDT on hopper"
+source = "a made-up claim"
+better = "dt"
+worse = "pldt"
+tasks = ["hopper-medium"]
+
+[[claim]]
+claim = "BC beats DT"
+source = "another"
+better = "bc"
+worse = "dt"
+"""
+
+
+def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
+    from pldt_bench.report.summary import claim_verdict, collect
+
+    path = tmp_path / "rep.toml"
+    path.write_text(SUITE + CLAIMS)
+    st = ResultsStore(tmp_path / "results")
+    fill(st, path, FINAL)
+    suite = load_suite(path)
+    res = collect(suite, st, only_stored=True)
+    holds, opposite, few = (claim_verdict(res, c, reps=500) for c in suite.claims)
+    # PLDT above DT on every seed of both tasks: P = 1, its CI above 0.5.
+    assert "PLDT beats DT (seed paper Table 2): **holds**" in holds, holds
+    assert "3 seeds on hopper-medium, walker2d-medium" in holds
+    assert "**does not hold** (pldt scores higher)" in opposite, opposite
+    assert opposite.endswith("3 seeds on hopper-medium.")
+    assert "**undecided** (2 seeds, a verdict needs 3)" in few, few  # bc lacks seed 2
+    # Mixed on walker2d (PLDT 58, 61, 64 against DT's 60s): P = 0.83, but its CI reaches 0.5.
+    mixed = ResultsStore(tmp_path / "mixed")
+    fill(mixed, path, {**FINAL, ("pldt", "walker2d-medium"): [58.0, 61.0, 64.0]})
+    verdict = claim_verdict(collect(suite, mixed, only_stored=True), suite.claims[0], reps=500)
+    assert "**not distinguishable at this budget**: P(pldt > dt) = 0.83" in verdict, verdict
+
+
+def test_claims_are_checked_when_the_suite_is_read(tmp_path: Path) -> None:
+    from pldt_bench.errors import BenchError
+
+    cases = {
+        'better = "pldt-typo"': "unknown agent 'pldt-typo'",
+        'tasks = ["halfcheetah-medium"]': "unknown task 'halfcheetah-medium'",
+        'better = "dt"': "better and worse name the same agent",
+        'sauce = "x"': "unknown field 'sauce'",
+    }
+    base = '[[claim]]\nclaim = "x"\nsource = "y"\nbetter = "pldt"\nworse = "dt"\n'
+    for change, message in cases.items():
+        key = change.split(" = ")[0]
+        text = (
+            "\n".join(line for line in base.splitlines() if not line.startswith(key + " ="))
+            + f"\n{change}\n"
+        )
+        path = tmp_path / "rep.toml"
+        path.write_text(SUITE + text)
+        with pytest.raises(BenchError, match=message) as e:
+            load_suite(path)
+        assert "\n" not in str(e.value)
+
+
+def test_leaderboard_lists_the_shipped_suites_claims(tmp_path: Path) -> None:
+    from pldt_bench.report.leaderboard import claims_section
+
+    lines = claims_section(ResultsStore(tmp_path / "empty"), reps=200)
+    text = "\n".join(lines)
+    assert lines and lines[0] == "## The seed paper's claims, judged"
+    assert "`cpu-leaderboard`: PLDT beats DT" in text and "**undecided**" in text

@@ -32,6 +32,13 @@ hyperparameters against its agent's Config. Fields (``docs/runner.md`` walks thr
                                          # the task's cached dataset
     target_return = 3600.0               # conditioning return (default: the task's first)
 
+    [[claim]]                            # optional: a claim of the seed paper this suite tests
+    claim = "PLDT beats DT"              # one sentence; leaderboard.md gives its verdict
+    source = "seed paper Table 2"
+    better = "pldt"                      # agent ids of this suite
+    worse = "dt"
+    tasks = ["hopper-medium"]            # optional: the tasks it is judged on (default: all)
+
 Budgets merge in this order: the agent card's ``[training]`` table for the task's family (the
 authors' protocol), the suite's ``[budget]``, the agent entry's ``budget``. A suite without a
 ``[budget]`` therefore runs every agent at its authors' budget (``paper-table2``).
@@ -67,8 +74,9 @@ from pldt_bench.paths import catalog_dir
 
 SUITE_FIELDS = {
     "name", "description", "tasks", "seeds", "reward_intervals", "reference_agent", "notes",
-    "budget", "agent", "task",
+    "budget", "agent", "task", "claim",
 }  # fmt: skip
+CLAIM_FIELDS = {"claim", "source", "better", "worse", "tasks"}
 AGENT_FIELDS = {"id", "card", "set", "budget", "ms_per_step", "eval_s", "note"}
 TASK_FIELDS = {"dataset_file", "target_return"}
 BUDGET_INT_FIELDS = {
@@ -125,6 +133,22 @@ class TaskEntry:
 
 
 @dataclass(frozen=True)
+class Claim:
+    """A claim of the seed paper that a suite tests: ``better`` scores above ``worse``."""
+
+    claim: str
+    """The claim as a sentence ('expert prompts beat random prompts')."""
+    source: str
+    """Where the paper makes it ('seed paper Fig. 8')."""
+    better: str
+    """Agent id the claim says scores higher."""
+    worse: str
+    """Agent id it says scores lower."""
+    tasks: tuple[str, ...] = ()
+    """Task labels it is judged on (empty: every normalised task of the suite)."""
+
+
+@dataclass(frozen=True)
 class Suite:
     """A benchmark suite (see the module docstring for the TOML it is read from)."""
 
@@ -146,6 +170,8 @@ class Suite:
     """Agent id whose probability of improvement over each other agent is reported."""
     notes: tuple[str, ...] = ()
     """Budget reasoning and caveats, printed with the report."""
+    claims: tuple[Claim, ...] = ()
+    """The seed paper's claims this suite tests (``[[claim]]``), each judged in leaderboard.md."""
     file: Path | None = None
     """The TOML file the suite was read from."""
 
@@ -319,11 +345,49 @@ def suite_from_doc(doc: Mapping[str, Any], where: str, file: Path | None = None)
     description = doc.get("description", "")
     if not isinstance(description, str):
         raise _bad(where, "description", "a string", description)
+    claims = _read_claims(doc, where, [a.id for a in agents], task_ids, intervals)
     return Suite(
         name=name, description=description, agents=tuple(agents), tasks=tuple(tasks),
         seeds=tuple(seeds), budget=MappingProxyType(budget), reward_intervals=intervals,
-        reference_agent=ref_agent, notes=tuple(notes), file=file,
+        reference_agent=ref_agent, notes=tuple(notes), claims=claims, file=file,
     )  # fmt: skip
+
+
+def _read_claims(
+    doc: Mapping[str, Any], where: str, agent_ids: Sequence[str], task_ids: Sequence[str],
+    intervals: tuple[int | None, ...],
+) -> tuple[Claim, ...]:  # fmt: skip
+    """``[[claim]]`` tables: a sentence, its source, two of the suite's agents, its tasks."""
+    raw = doc.get("claim", [])
+    if not isinstance(raw, list):
+        raise _bad(where, "claim", "[[claim]] tables", raw)
+    labels = [tid if k is None else f"{tid}@interval{k}" for tid in task_ids for k in intervals]
+    claims = []
+    for i, c in enumerate(raw):
+        cw = f"{where}: [[claim]] #{i + 1}"
+        if not isinstance(c, dict):
+            raise CatalogError(f"{cw}: must be a table")
+        bad = sorted(set(c) - CLAIM_FIELDS)
+        if bad:
+            raise CatalogError(
+                f"{cw}: unknown field {bad[0]!r}; allowed: {', '.join(sorted(CLAIM_FIELDS))}"
+            )
+        for k in ("claim", "source"):
+            if not isinstance(c.get(k), str) or not c[k].strip():
+                raise _bad(cw, k, "a non-empty string", c.get(k))
+        for k in ("better", "worse"):
+            if c.get(k) not in agent_ids:
+                raise UnknownIdError("agent", str(c.get(k)), list(agent_ids), hint=f"({k} in {cw})")
+        if c["better"] == c["worse"]:
+            raise CatalogError(f"{cw}: better and worse name the same agent; name two")
+        tasks = c.get("tasks", [])
+        if not isinstance(tasks, list) or not all(isinstance(x, str) for x in tasks):
+            raise _bad(cw, "tasks", "a list of the suite's task labels", tasks)
+        for x in tasks:
+            if x not in labels:
+                raise UnknownIdError("task", x, labels, hint=f"(tasks in {cw}: the suite's own)")
+        claims.append(Claim(c["claim"], c["source"], c["better"], c["worse"], tuple(tasks)))
+    return tuple(claims)
 
 
 def _read_tasks(doc: Mapping[str, Any], where: str, base: Path | None, reg: Any) -> list[TaskEntry]:

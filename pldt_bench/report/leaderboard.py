@@ -22,7 +22,15 @@ from pldt_bench.errors import BenchError
 from pldt_bench.io import atomic_write_text
 from pldt_bench.report import budget_table, render_markdown
 from pldt_bench.report.plots import draw_figures
-from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, collect, verdict
+from pldt_bench.report.summary import (
+    MIN_RUNS_TO_COMPARE,
+    Aggregates,
+    SuiteResults,
+    aggregates,
+    claim_verdict,
+    collect,
+    verdict,
+)
 from pldt_bench.report.tables import md_table
 from pldt_bench.results import ResultsStore
 from pldt_bench.runner.runs import load_suite, task_label
@@ -209,6 +217,8 @@ def suite_board(
     statement = _pldt_vs_dt(res, agg)
     if statement:
         lines += [f"**{statement}**", ""]
+    if suite.claims:
+        lines += [f"- {claim_verdict(res, c, reps=reps)}" for c in suite.claims] + [""]
     lines += [f"{h}# Budget", "", budget_table(res), ""]
     lines += [f"{h}# Data", "", datasets_table(res), ""]
     lines += [f"- {x}" for x in environment_lines(res)] + [""]
@@ -220,6 +230,38 @@ def suite_board(
     if plots_dir is not None:
         lines += _figures(res, agg, plots_dir, plots_link, f"{h}#")
     return lines
+
+
+def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
+    """Every shipped suite's ``[[claim]]`` with its verdict from the committed results (a suite
+    not run yet says so), as Markdown lines; empty when no suite states a claim."""
+    stored = set(store.suites())
+    lines: list[str] = []
+    for name in list_suites():
+        suite = load_suite(name)
+        if not suite.claims:
+            continue
+        if name in stored:
+            res = collect(suite, store, only_stored=True)
+            verdicts = [claim_verdict(res, c, reps=reps) for c in suite.claims]
+        else:
+            verdicts = [f"{c.claim} ({c.source}): **undecided**: `{name}` has no results yet "
+                        f"(`pldt-bench run {name}`)." for c in suite.claims]  # fmt: skip
+        lines += [f"- `{name}`: {v}" for v in verdicts]
+    if not lines:
+        return []
+    return [
+        "## The seed paper's claims, judged",
+        "",
+        "Each suite that tests a claim of the seed paper states it (`[[claim]]` in its TOML); the "
+        "verdict is read off the 95 % stratified-bootstrap CI of the probability that one agent's "
+        "final score beats the other's: **holds** (above 0.5), **does not hold** (below), **not "
+        "distinguishable at this budget** (the CI includes 0.5), **undecided** (fewer than "
+        f"{MIN_RUNS_TO_COMPARE} complete seeds).",
+        "",
+        *lines,
+        "",
+    ]
 
 
 def render_leaderboard(
@@ -240,6 +282,7 @@ def render_leaderboard(
         "`pldt-bench leaderboard SUITE_OR_FILE [--html DIR]`.",
         "",
     ]
+    lines += claims_section(store, reps=reps)
     if MAIN not in suites:
         lines += [f"No results of `{MAIN}` are committed yet: `pldt-bench run {MAIN} --workers 2` "
                   "(about 6 CPU-hours; resumable), then `pldt-bench leaderboard`.", ""]  # fmt: skip
@@ -341,6 +384,7 @@ def write_suite_leaderboard(
 
 
 __all__: Sequence[str] = [
-    "render_leaderboard", "render_suite_leaderboard", "suite_board", "write_leaderboard",
+    "claims_section", "render_leaderboard", "render_suite_leaderboard", "suite_board",
+    "write_leaderboard",
     "write_suite_leaderboard",
 ]  # fmt: skip

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from pldt_bench.catalog.suites import Suite
+from pldt_bench.catalog.suites import Claim, Suite
 from pldt_bench.results import ResultsStore, RunRecords
 from pldt_bench.runner.runs import RunSpec, expand, task_label
 from pldt_bench.scoring import (
@@ -308,3 +308,33 @@ def verdict(ref: str, other: str, p: Interval, runs: tuple[int, int] = (3, 3)) -
     if p.high < 0.5:
         return f"{other} beats {ref}: {stat}, below 0.5."
     return f"no significant difference between {ref} and {other}: {stat} includes 0.5."
+
+
+def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: int = 0) -> str:
+    """One line judging a seed-paper claim from the stored final evaluations: "holds", "does
+    not hold" or "not distinguishable at this budget", read off the 95 % CI of
+    P(better > worse) over the claim's tasks and seeds; "undecided" while either agent lacks
+    :data:`MIN_RUNS_TO_COMPARE` complete runs on every task. Every seed of one agent above every
+    seed of the other (P = 1 or 0, a zero-width interval) is a verdict, not a degenerate one."""
+    tasks = list(claim.tasks) or res.normalised_tasks
+    head = f"{claim.claim} ({claim.source})"
+    where = ", ".join(tasks)
+    x, y = (score_matrix(res, a, tasks) for a in (claim.better, claim.worse))
+    if x is None or y is None:
+        return f"{head}: **undecided**: no complete runs of both agents on {where} yet."
+    p = probability_of_improvement(x, y, reps=reps, seed=seed)
+    stat = (f"P({claim.better} > {claim.worse}) = {p.estimate:.2f}, 95 % CI [{p.low:.2f}, "
+            f"{p.high:.2f}]; final score {x.mean():.1f} vs {y.mean():.1f}; {min(len(x), len(y))} "
+            f"seeds on {where}")  # fmt: skip
+    n = min(len(x), len(y))
+    if n < MIN_RUNS_TO_COMPARE:
+        return f"{head}: **undecided** ({n} seeds, a verdict needs {MIN_RUNS_TO_COMPARE}): {stat}."
+    # A zero-width interval at 1 (or 0) is complete separation: every seed of one agent above
+    # every seed of the other on every task; anywhere else it is a degenerate resample.
+    if p.high - p.low <= 0 and 0.0 < p.estimate < 1.0 and p.estimate != 0.5:
+        return f"{head}: **undecided** (the interval has zero width): {stat}."
+    if p.low > 0.5 or (p.high - p.low <= 0 and p.estimate == 1.0):
+        return f"{head}: **holds**: {stat}."
+    if p.high < 0.5 or (p.high - p.low <= 0 and p.estimate == 0.0):
+        return f"{head}: **does not hold** ({claim.worse} scores higher): {stat}."
+    return f"{head}: **not distinguishable at this budget**: {stat}."
