@@ -402,6 +402,12 @@ def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
     assert "**does not hold** (pldt scores higher)" in opposite, opposite
     assert opposite.endswith("3 seeds on hopper-medium.")
     assert "**undecided** (2 seeds, a verdict needs 3)" in few, few  # bc lacks seed 2
+    # These runs say they trained on sha256:abab…, which no card pins: the verdict says so.
+    from pldt_bench.report.leaderboard import _rebuilt_note
+
+    assert "† Judged on runs whose data has been rebuilt since (hopper-medium)" in _rebuilt_note(
+        res, ("hopper-medium",)
+    )
     # Mixed on walker2d (PLDT 58, 61, 64 against DT's 60s): P = 0.83, but its CI reaches 0.5.
     mixed = ResultsStore(tmp_path / "mixed")
     fill(mixed, path, {**FINAL, ("pldt", "walker2d-medium"): [58.0, 61.0, 64.0]})

@@ -232,6 +232,21 @@ def suite_board(
     return lines
 
 
+def _rebuilt_note(res: SuiteResults, tasks: Sequence[str]) -> str:
+    """' †: …' when some stored runs on these tasks trained on data their card no longer pins."""
+    pins = _current_checksums(res)
+    labels = set(tasks) or set(res.normalised_tasks)
+    old = sorted({str(h.get("task")) for h in res.headers.values()
+                  if h.get("task") in pins and task_label(str(h.get("task")), None) in labels
+                  and h.get("dataset_checksum") != pins[str(h.get("task"))]})  # fmt: skip
+    if not old:
+        return ""
+    return (
+        f" † Judged on runs whose data has been rebuilt since ({', '.join(old)}): rerun the "
+        f"suite (`pldt-bench run {res.suite.name}` redoes them)."
+    )
+
+
 def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
     """Every shipped suite's ``[[claim]]`` with its verdict from the committed results (a suite
     not run yet says so), as Markdown lines; empty when no suite states a claim."""
@@ -243,7 +258,8 @@ def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
             continue
         if name in stored:
             res = collect(suite, store, only_stored=True)
-            verdicts = [claim_verdict(res, c, reps=reps) for c in suite.claims]
+            verdicts = [claim_verdict(res, c, reps=reps) + _rebuilt_note(res, c.tasks)
+                        for c in suite.claims]  # fmt: skip
         else:
             verdicts = [f"{c.claim} ({c.source}): **undecided**: `{name}` has no results yet "
                         f"(`pldt-bench run {name}`)." for c in suite.claims]  # fmt: skip
