@@ -36,6 +36,7 @@ from pldt_bench.algos.base import TaskInfo
 from pldt_bench.algos.registry import agent_class, config_for
 from pldt_bench.catalog import get_task
 from pldt_bench.catalog.agents import list_cards, load_card
+from pldt_bench.catalog.suites import Suite
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError
 from pldt_bench.paths import home
@@ -410,21 +411,32 @@ def stored(folder: Path | None = None) -> dict[str, Any] | None:
     return data if data.get("format") == BENCH_FORMAT and not data.get("quick") else None
 
 
-def suite_estimates(suite_name: str, eval_episodes: int, folder: Path | None = None) -> tuple[
+def suite_estimates(suite: Suite, eval_episodes: int, folder: Path | None = None) -> tuple[
     dict[str, tuple[float, float]], str
 ]:  # fmt: skip
-    """{agent id: (ms_per_step, eval_s)} from this machine's stored bench of ``suite_name``,
-    and where they came from ('' when nothing is stored). ms_per_step = update + sampling;
-    eval_s = max_episode_steps × (policy step at the nearest measured env count + that many
-    env steps): an upper bound, episodes that end early cost less."""
+    """{agent id: (ms_per_step, eval_s)} from this machine's stored bench of ``suite``, and
+    where they came from ('' when nothing is stored). Only rows measured at the settings the
+    suite gives each agent now count: a bench saved before the suite changed (another Config)
+    is not used for it. ms_per_step = update + sampling; eval_s = max_episode_steps × (policy
+    step at the nearest measured env count + that many env steps): an upper bound, episodes that
+    end early cost less."""
     data = stored(folder)
     if data is None:
         return {}, ""
     out = {}
     envs = sorted(data["env_step_ms"], key=int)
+    entries = {a.id: a for a in suite.agents}
     for r in data["rows"]:
-        if r["settings"] != suite_name:
+        entry = entries.get(r["agent"])
+        if r["settings"] != suite.name or entry is None:
             continue
+        try:
+            now = config_for(load_card(entry.card), get_task(data["task"]), entry.overrides)
+        except BenchError:
+            continue
+        fields = {f.name: getattr(now, f.name) for f in dataclasses.fields(now)}
+        if json.loads(json.dumps(fields, default=str)) != r.get("config"):
+            continue  # measured at other settings
         n = min(envs, key=lambda k: abs(int(k) - eval_episodes))
         per_step = r["eval"][n]["ms_per_step"] + data["env_step_ms"][n] * eval_episodes / int(n)
         out[r["agent"]] = (

@@ -195,7 +195,7 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
     assert "Measured 2026-12-13; seeds 0, 1, 2; 72 evaluations" in text
     assert "between PLDT and DT" in text and "IQM: PLDT" in text  # the headline statement
     for part in ("### Budget", "### Data", "hopper-medium-expert-v0", "400,000 steps",
-                 "Hopper-v5", "gymnasium 1.4.0", "2500"):  # fmt: skip
+                 "Hopper-v5", "gymnasium 1.4.0", "8000"):  # fmt: skip
         assert part in text, part
     assert "gdt on hopper-medium: no results yet" in text
     # The Data table reads each behaviour policy's measured score from its own metadata, so a

@@ -62,13 +62,14 @@ def test_cpu_leaderboard_is_table2_at_about_six_cpu_hours() -> None:
     assert {r.task_id for r in runs} == TABLE2 and {r.seed for r in runs} == {0, 1, 2}
     assert [a.id for a in suite.agents] == FIVE and len(runs) == 90
     hours = estimate_seconds(suite, runs) / 3600  # type: ignore[operator]
-    assert 5.0 <= hours <= 7.0, hours
+    assert 13.0 <= hours <= 15.5, hours  # the issue's ~15 CPU-hours
     by = {r.agent_id: r for r in runs}
     # PLDT and DT share the transformer and the budget (a like-for-like comparison).
     for k in ("n_layer", "n_embd", "context", "batch_size", "lr"):
         assert by["pldt"].config[k] == by["dt"].config[k]
-    assert by["pldt"].train.steps == by["dt"].train.steps == 2500
-    assert by["bc"].train.steps == 10000 and by["cql"].config["batch_size"] == 128
+    assert by["pldt"].train.steps == by["dt"].train.steps == by["cql"].train.steps == 8000
+    assert by["bc"].train.steps == 16000 and by["cql"].config["batch_size"] == 128
+    assert by["pldt"].config["n_layer"] == 1 and by["pldt"].config["n_embd"] == 128
     assert by["pldt"].config["prompt_length"] == 5  # the paper's K′
 
 
@@ -185,7 +186,7 @@ def test_user_card_joins_with_the_suite_budget() -> None:
     card = str(REPO / "examples/my_agent/my_agent.toml")
     bigger = suite.with_agents([agent_entry(card)])
     mine = [r for r in expand(bigger) if r.agent_id == "my_agent"]
-    assert len(mine) == 18 and all(r.train.steps == 2500 for r in mine)
+    assert len(mine) == 18 and all(r.train.steps == 8000 for r in mine)
     assert mine[0].agent_class == "my_agent:MyAgent"
     with pytest.raises(BenchError, match="already in suite"):
         suite.with_agents([agent_entry("dt")])
@@ -204,6 +205,6 @@ def test_dry_run_prints_the_grid_and_its_cost(
     )
     out = capsys.readouterr().out
     assert "pldt/hopper-medium/seed2" in out and "90 runs, 0 complete, 90 to do" in out
-    assert "estimated cost: 5.9 CPU-hours" in out
+    assert "estimated cost: 14.4 CPU-hours" in out
     assert main(["run", "--list"]) == 0
     assert "sparse-sweep" in capsys.readouterr().out

@@ -288,7 +288,7 @@ def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
     from pldt_bench.bench import suite_estimates
 
     n_eval = todo[0].train.eval_episodes if todo else 10
-    measured, bench_source = suite_estimates(suite.name, n_eval)
+    measured, bench_source = suite_estimates(suite, n_eval)
     agents = tuple(
         replace(a, ms_per_step=measured[a.id][0], eval_s=measured[a.id][1])
         if a.id in measured else a

@@ -69,7 +69,7 @@ def test_dry_run_uses_this_machines_stored_bench(
     args = ["run", "cpu-leaderboard", "--dry-run", "--results", str(tmp_path)]
     assert main(args) == 0
     before = capsys.readouterr().out
-    assert "estimate for dt: 60.0 ms/step" in before and "stated in suite" in before
+    assert "estimate for dt: 59.0 ms/step" in before and "stated in suite" in before
     stored = dict(quick, quick=False)  # quick figures are never stored by the CLI
     for r in stored["rows"]:
         r["ms_per_update"], r["sample_ms"] = 1000.0, 0.0  # make the estimate easy to predict
@@ -77,8 +77,16 @@ def test_dry_run_uses_this_machines_stored_bench(
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "estimate for dt: 1000.0 ms/step" in out and "`pldt-bench bench` on this machine" in out
-    assert "estimate for gdt: 86.0 ms/step" in out  # not benched: the suite's figure stays
+    assert "estimate for gdt: 97.5 ms/step" in out  # not benched: the suite's figure stays
     assert "estimated cost:" in out and out != before
+    # A bench measured at other settings (the suite changed since) is not used for that agent.
+    for r in stored["rows"]:
+        if r["agent"] == "dt":
+            r["config"] = dict(r["config"], n_layer=r["config"]["n_layer"] + 1)
+    bench.save(stored)
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "estimate for dt: 59.0 ms/step" in out and "estimate for pldt: 1000.0 ms/step" in out
 
 
 def test_bench_cli_refuses_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
