@@ -257,7 +257,7 @@ def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
         if not suite.claims:
             continue
         if name in stored:
-            res = collect(suite, store, only_stored=True)
+            res = collect(suite, store)  # over every task the suite names, stored or not
             verdicts = [claim_verdict(res, c, reps=reps) + _rebuilt_note(res, c.tasks)
                         for c in suite.claims]  # fmt: skip
         else:
