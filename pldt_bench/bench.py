@@ -428,8 +428,10 @@ def suite_estimates(suite: Suite, eval_episodes: int, folder: Path | None = None
     entries = {a.id: a for a in suite.agents}
     for r in data["rows"]:
         entry = entries.get(r["agent"])
-        if r["settings"] != suite.name or entry is None:
+        if entry is None:
             continue
+        if r["settings"] != (entry.runs_from.name if entry.runs_from else suite.name):
+            continue  # a shared arm is benched with the suite that defines it
         try:
             now = config_for(load_card(entry.card), get_task(data["task"]), entry.overrides)
         except BenchError:

@@ -41,6 +41,7 @@ def test_every_shipped_suite_loads_and_expands() -> None:
     want = {
         "quick", "cpu-leaderboard", "paper-table2", "delayed", "sparse-sweep", "prompt-quality",
         "prompt-selection", "prompt-length", "ablations", "maze2d", "adroit", "atari",
+        "maze2d-cpu", "cheetah-dir",
     }  # fmt: skip
     assert want <= set(list_suites())
     for name in list_suites():
@@ -50,13 +51,46 @@ def test_every_shipped_suite_loads_and_expands() -> None:
         assert len(runs) == n and len({r.key for r in runs}) == n, name
 
 
+SEED_PAPER_EXPERIMENTS = (
+    "prompt-quality", "prompt-selection", "prompt-length", "ablations", "delayed", "maze2d-cpu",
+    "cheetah-dir",
+)  # fmt: skip
+
+
+def test_the_seed_papers_experiments_run_at_the_boards_budget_in_about_ten_cpu_hours() -> None:
+    """Issue 13 §3: every experiment at the board's budget and model size, its reference arms
+    the board's own runs, and its own runs ~10 CPU-hours in all."""
+    board = {r.key: r for r in expand(load_suite("cpu-leaderboard"))}
+    pldt = board["pldt/hopper-medium-expert/seed0"]
+    total = 0.0
+    for name in SEED_PAPER_EXPERIMENTS:
+        suite = load_suite(name)
+        runs = expand(suite)
+        assert suite.claims and len(suite.seeds) >= 3, name
+        shared = [r for r in runs if r.suite != name]
+        for r in shared:
+            assert r.suite == "cpu-leaderboard" and board[r.key].config_hash == r.config_hash
+        for r in runs:
+            assert (r.train.eval_every, r.train.eval_episodes) in ((1000, 10), (2000, 10)), name
+            if r.card in ("pldt", "dt", "gdt"):
+                assert r.train.steps == pldt.train.steps, name
+                for k in ("n_layer", "n_embd", "batch_size", "lr", "warmup_steps", "context"):
+                    assert r.config[k] == pldt.config[k], (name, r.key, k)
+        total += estimate_seconds(suite, [r for r in runs if r.suite == name]) or 0.0
+    assert 9.0 <= total / 3600 <= 12.0, total / 3600
+    # The reference arms are shared wherever the board has the task.
+    assert {r.suite for r in expand(load_suite("ablations")) if r.agent_id in ("pldt", "dt")} == {
+        "cpu-leaderboard"
+    }
+
+
 def test_quick_is_every_agent_once() -> None:
     runs = expand(load_suite("quick"))
     assert sorted(r.agent_id for r in runs) == sorted(FIVE)
     assert {r.seed for r in runs} == {0} and len({r.task_id for r in runs}) == 1
 
 
-def test_cpu_leaderboard_is_table2_at_about_six_cpu_hours() -> None:
+def test_cpu_leaderboard_is_table2_at_about_fifteen_cpu_hours() -> None:
     suite = load_suite("cpu-leaderboard")
     runs = expand(suite)
     assert {r.task_id for r in runs} == TABLE2 and {r.seed for r in runs} == {0, 1, 2}

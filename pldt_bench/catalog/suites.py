@@ -27,6 +27,10 @@ hyperparameters against its agent's Config. Fields (``docs/runner.md`` walks thr
     ms_per_step = 60.0                   # optional: measured cost, for --dry-run's estimate
     eval_s = 5.0                         # optional: measured seconds per evaluation
 
+    [[agent]]                            # a shared arm: this agent as suite cpu-leaderboard
+    id = "pldt"                          # defines it (card, set, budget, costs), and its runs
+    runs_from = "cpu-leaderboard"        # on that suite's tasks are that suite's stored runs
+
     [task.hopper-medium]                 # optional per-task settings
     dataset_file = "tiny.npz"            # an EpisodeSet .npz (relative to the suite) instead of
                                          # the task's cached dataset
@@ -54,7 +58,7 @@ from __future__ import annotations
 import dataclasses
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -77,7 +81,8 @@ SUITE_FIELDS = {
     "budget", "agent", "task", "claim",
 }  # fmt: skip
 CLAIM_FIELDS = {"claim", "source", "better", "worse", "tasks"}
-AGENT_FIELDS = {"id", "card", "set", "budget", "ms_per_step", "eval_s", "note"}
+AGENT_FIELDS = {"id", "card", "set", "budget", "ms_per_step", "eval_s", "note", "runs_from"}
+SHARED_AGENT_FIELDS = {"id", "runs_from", "note"}
 TASK_FIELDS = {"dataset_file", "target_return"}
 BUDGET_INT_FIELDS = {
     # name: minimum
@@ -97,6 +102,7 @@ class _IdPattern:
 
 
 _ID = _IdPattern()
+_READING: set[Path] = set()  # suite files being read (a runs_from circle is refused)
 _MAX_REF = 1024  # a card reference longer than this is a mistake (and beyond a file name's limit)
 
 
@@ -118,6 +124,11 @@ class AgentEntry:
     """Measured seconds per evaluation, if stated."""
     note: str = ""
     """Why this entry is configured as it is (shown by --dry-run and in reports)."""
+    runs_from: Suite | None = field(default=None, compare=False, repr=False)
+    """A shared arm (``runs_from = "SUITE"``): the suite that defines this agent. Its runs on
+    that suite's tasks and seeds are that suite's stored runs (``runner.runs.expand`` stores
+    them there and checks that the two suites configure them alike); the others are this
+    suite's own."""
 
 
 @dataclass(frozen=True)
@@ -283,7 +294,12 @@ def read_suite(name_or_path: str | Path) -> Suite:
     """A shipped suite by name ('quick') or any suite file by path, as the file says it (the
     runner's ``load_suite`` also checks that every run can be built)."""
     path = _suite_path(name_or_path)
-    return suite_from_doc(read_toml(path), display_path(path), path.resolve())
+    own = path.resolve()
+    _READING.add(own)
+    try:
+        return suite_from_doc(read_toml(path), display_path(path), own)
+    finally:
+        _READING.discard(own)
 
 
 def _card_ref(ref: str, base: Path | None) -> str:
@@ -350,6 +366,47 @@ def suite_from_doc(doc: Mapping[str, Any], where: str, file: Path | None = None)
         name=name, description=description, agents=tuple(agents), tasks=tuple(tasks),
         seeds=tuple(seeds), budget=MappingProxyType(budget), reward_intervals=intervals,
         reference_agent=ref_agent, notes=tuple(notes), claims=claims, file=file,
+    )  # fmt: skip
+
+
+def _shared_entry(
+    a: Mapping[str, Any], aw: str, base: Path | None, task_specs: Sequence[TaskSpec]
+) -> AgentEntry:
+    """``runs_from = "SUITE"``: the agent entry ``id`` of that suite, its budget folded in (the
+    suite's ``[budget]`` under the entry's own), so that this suite trains it alike."""
+    bad = sorted(set(a) - SHARED_AGENT_FIELDS)
+    if bad:
+        raise CatalogError(
+            f"{aw}: {bad[0]!r} cannot go with runs_from (the agent is configured where its runs "
+            f"are); keep only {', '.join(sorted(SHARED_AGENT_FIELDS))}"
+        )
+    ref = a["runs_from"]
+    if not isinstance(ref, str) or not ref or len(ref) > _MAX_REF:
+        raise _bad(aw, "runs_from", "a suite name or .toml path", ref)
+    aid = a.get("id")
+    if not isinstance(aid, str) or not _ID.match(aid):
+        raise _bad(aw, "id", "the agent id it has in the runs_from suite", aid)
+    path = _suite_path(_card_ref(ref, base)).resolve()  # a name stays a shipped suite's
+    if path in _READING:
+        raise CatalogError(
+            f"{aw}: runs_from = {ref!r} leads back to a suite being read (a suite cannot share "
+            "runs with itself, nor two suites with each other); define the agent in one of them"
+        )
+    other = read_suite(path)
+    source = other.agent(aid)
+    if source.runs_from is not None:
+        raise CatalogError(
+            f"{aw}: agent {aid!r} of suite {other.name!r} is itself shared from suite "
+            f"{source.runs_from.name!r}; point runs_from at {source.runs_from.name!r}"
+        )
+    for spec in task_specs:
+        load_card(source.card).check_family(spec)
+    note = a.get("note", source.note)
+    if not isinstance(note, str):
+        raise _bad(aw, "note", "a string", note)
+    return dataclasses.replace(
+        source, budget=MappingProxyType({**other.budget, **source.budget}), note=note,
+        runs_from=other,
     )  # fmt: skip
 
 
@@ -505,6 +562,8 @@ def _agent_entry(
         raise CatalogError(
             f"{aw}: unknown field {bad[0]!r}; allowed: {', '.join(sorted(AGENT_FIELDS))}"
         )
+    if "runs_from" in a:
+        return _shared_entry(a, aw, base, task_specs)
     card_ref = a.get("card")
     if not isinstance(card_ref, str) or not card_ref or len(card_ref) > _MAX_REF:
         shown = card_ref if not isinstance(card_ref, str) else card_ref[:60]

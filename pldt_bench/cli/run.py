@@ -264,6 +264,8 @@ def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
             state = f"partial: {s.evals_stored} evals, checkpoint at {s.checkpoint_step or 0}"
         else:
             state = "pending"
+        if s.spec.suite != suite.name:
+            state += f" (stored in {s.spec.suite})"
         t = s.spec.train
         rows.append(
             [s.spec.key, str(t.steps), f"{t.eval_every or t.steps}×{t.eval_episodes}", state]
@@ -295,19 +297,28 @@ def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
         for a in suite.agents
     )  # fmt: skip
     for a in agents:
-        where = bench_source if a.id in measured else f"stated in suite {suite.name}"
+        home = a.runs_from.name if a.runs_from is not None else suite.name
+        where = bench_source if a.id in measured else f"stated in suite {home}"
         cost = "not stated" if a.ms_per_step is None else (
             f"{a.ms_per_step:.1f} ms/step, {a.eval_s or 0.0:.1f} s/evaluation"
         )  # fmt: skip
         print(f"estimate for {a.id}: {cost} ({where})")
     if not measured:
         print("(`pldt-bench bench --suite SUITE --save` measures them on this machine)")
-    est = estimate_seconds(replace(suite, agents=agents), todo)
+    own = [s for s in todo if s.suite == suite.name]
+    est = estimate_seconds(replace(suite, agents=agents), own)
     if est is None:
         print("cost: not stated for every agent (ms_per_step / eval_s in the suite)")
     else:
         print(f"estimated cost: {est / 3600:.1f} CPU-hours (from the per-agent estimates above); "
               f"with --workers {workers}: about {fmt_seconds(est / max(workers, 1))} wall time")  # fmt: skip
+    shared = [s for s in todo if s.suite != suite.name]
+    if shared:
+        homes = sorted({s.suite for s in shared})
+        cost = estimate_seconds(replace(suite, agents=agents), shared)
+        print(f"plus {len(shared)} runs of shared arms still to do in {', '.join(homes)}"
+              + ("" if cost is None else f" ({cost / 3600:.1f} CPU-hours)")
+              + ": they count in that suite's cost, and run here too if not done there first")  # fmt: skip
     return 0
 
 
@@ -315,11 +326,12 @@ def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
 def _report(args: argparse.Namespace) -> int:
     from pldt_bench.report import write_report
     from pldt_bench.results import ResultsStore
+    from pldt_bench.runner.runs import expand, stored_runs
 
     suite = _suite(args)
     results = read_root(suite.name, args.results)
     store = ResultsStore(results)
-    if not store.runs(suite.name):
+    if not stored_runs(store, suite.name, expand(suite)):
         raise BenchError(
             f"no results for suite {suite.name!r} under {results}; run `pldt-bench run {args.suite}` "
             "first (or pass --results DIR)"
@@ -350,6 +362,7 @@ def _results_label(results: Path) -> str:
 def _leaderboard(args: argparse.Namespace) -> int:
     from pldt_bench.report.leaderboard import write_leaderboard, write_suite_leaderboard
     from pldt_bench.results import ResultsStore
+    from pldt_bench.runner.runs import expand, stored_runs
 
     if args.reps < 1:
         raise BenchError(f"--reps must be a positive integer, got {args.reps}")
@@ -359,7 +372,7 @@ def _leaderboard(args: argparse.Namespace) -> int:
     # The whole board keeps naming its root by folder name (`results/`, also for a copy of the
     # committed store); a suite's board names where its results really are.
     label = f"{results.name}/" if suite is None else _results_label(results)
-    if suite is not None and not store.runs(suite.name):
+    if suite is not None and not stored_runs(store, suite.name, expand(suite)):
         raise BenchError(
             f"no results for suite {suite.name!r} under {results}; run `pldt-bench run "
             f"{args.suite}` first (or pass --results DIR)"

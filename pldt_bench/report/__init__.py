@@ -117,6 +117,15 @@ def notes(res: SuiteResults) -> list[str]:
             )
     if res.not_run:
         out.append(f"not run yet, left out of these tables: {', '.join(res.not_run)}")
+    for a in res.suite.agents:
+        if a.runs_from is not None:
+            mine = {t.id for t in res.suite.tasks}
+            there = [t.id for t in a.runs_from.tasks if t.id in mine]
+            if there:
+                out.append(
+                    f"{a.id} on {', '.join(there)}: the runs of suite {a.runs_from.name} (a shared "
+                    "arm: the same configuration, trained and stored once)"
+                )
     return out
 
 

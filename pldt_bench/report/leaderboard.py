@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 from pldt_bench.catalog import get_task
 from pldt_bench.catalog.datasets import dataset_registry
-from pldt_bench.catalog.suites import list_suites
+from pldt_bench.catalog.suites import Suite, list_suites
 from pldt_bench.data.policy_meta import read_metadata
 from pldt_bench.errors import BenchError
 from pldt_bench.io import atomic_write_text
@@ -33,7 +33,7 @@ from pldt_bench.report.summary import (
 )
 from pldt_bench.report.tables import md_table
 from pldt_bench.results import ResultsStore
-from pldt_bench.runner.runs import load_suite, task_label
+from pldt_bench.runner.runs import expand, load_suite, stored_runs, task_label
 
 if TYPE_CHECKING:
     from pldt_bench.catalog.datasets import DatasetRegistry
@@ -247,16 +247,20 @@ def _rebuilt_note(res: SuiteResults, tasks: Sequence[str]) -> str:
     )
 
 
+def _has_results(store: ResultsStore, suite: Suite) -> bool:
+    """Whether anything of the suite is stored (in its folder, or its shared arms' runs)."""
+    return bool(stored_runs(store, suite.name, expand(suite)))
+
+
 def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
     """Every shipped suite's ``[[claim]]`` with its verdict from the committed results (a suite
     not run yet says so), as Markdown lines; empty when no suite states a claim."""
-    stored = set(store.suites())
     lines: list[str] = []
     for name in list_suites():
         suite = load_suite(name)
         if not suite.claims:
             continue
-        if name in stored:
+        if _has_results(store, suite):
             res = collect(suite, store)  # over every task the suite names, stored or not
             verdicts = [claim_verdict(res, c, reps=reps) + _rebuilt_note(res, c.tasks)
                         for c in suite.claims]  # fmt: skip
@@ -286,7 +290,7 @@ def render_leaderboard(
 ) -> str:  # fmt: skip
     """The whole leaderboard.md text. With ``plots_dir``, the main board's figures are drawn
     there as PNG and linked as ``plots_link`` + file name."""
-    suites = [s for s in store.suites() if s in list_suites()]
+    suites = [s for s in list_suites() if _has_results(store, load_suite(s))]
     others = [s for s in store.suites() if s not in list_suites()]
     ordered = ([MAIN] if MAIN in suites else []) + [s for s in suites if s != MAIN]
     lines = [
@@ -301,7 +305,8 @@ def render_leaderboard(
     lines += claims_section(store, reps=reps)
     if MAIN not in suites:
         lines += [f"No results of `{MAIN}` are committed yet: `pldt-bench run {MAIN} --workers 2` "
-                  "(about 6 CPU-hours; resumable), then `pldt-bench leaderboard`.", ""]  # fmt: skip
+                  f"(resumable; `--dry-run` estimates its CPU-hours), then `pldt-bench leaderboard`.",
+                  ""]  # fmt: skip
     for i, name in enumerate(ordered):
         if name == MAIN:
             lines += suite_board(name, store, reps=reps, results_label=results_label,

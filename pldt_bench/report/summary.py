@@ -25,7 +25,7 @@ import numpy as np
 
 from pldt_bench.catalog.suites import Claim, Suite
 from pldt_bench.results import ResultsStore, RunRecords
-from pldt_bench.runner.runs import RunSpec, expand, task_label
+from pldt_bench.runner.runs import RunSpec, expand, stored_runs, task_label
 from pldt_bench.scoring import (
     Interval,
     aggregate_intervals,
@@ -201,8 +201,8 @@ def collect(
     """Read a suite's stored results; agents in the store but not in the suite (added with
     ``--agent``) are included over the suite's tasks and seeds. ``only_stored`` keeps only the
     tasks something is stored for (the leaderboard's sections of partly run suites)."""
-    stored = store.runs(suite.name)
     grid = list(runs) if runs is not None else expand(suite)
+    stored = stored_runs(store, suite.name, grid)
     expected = {r.key: r.config_hash for r in grid}
     agents = [a.id for a in suite.agents]
     for key in stored:

@@ -25,7 +25,7 @@ from pldt_bench.results import ResultsStore
 from pldt_bench.runner.backends import BACKENDS, import_ray, run_local, run_ray
 from pldt_bench.runner.execute import check_store, run_dir
 from pldt_bench.runner.progress import Board
-from pldt_bench.runner.runs import RunSpec, expand
+from pldt_bench.runner.runs import RunSpec, expand, stored_runs
 from pldt_bench.training.trainer import check_device
 
 
@@ -233,6 +233,11 @@ def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path)
             )
 
 
+def _count(store: ResultsStore, suite_name: str, grid: Sequence[RunSpec]) -> int:
+    """Evaluations stored for a suite's grid (its shared arms' where they live)."""
+    return sum(len(r.evals) for r in stored_runs(store, suite_name, grid).values())
+
+
 def run_suite(
     suite: Suite,
     *,
@@ -261,7 +266,7 @@ def run_suite(
     states = plan(grid, store, runs_root)
     todo = [s.spec for s in states if not s.complete]
     out = SuiteOutcome(total=len(grid), already_complete=len(grid) - len(todo))
-    out.evals_before = out.evals_after = store.count(suite.name)
+    out.evals_before = out.evals_after = _count(store, suite.name, grid)
     if not todo:
         out.seconds = time.perf_counter() - t0
         return out
@@ -271,7 +276,7 @@ def run_suite(
             dest = supersede(store, state, runs_root)
             out.superseded.append(f"{state.spec.key}: trained on {state.stale}; kept as {dest}")
     if out.superseded:
-        out.evals_before = out.evals_after = store.count(suite.name)
+        out.evals_before = out.evals_after = _count(store, suite.name, grid)
     if backend == "local" or address is None:  # workers share this machine's cache
         import sys
 
@@ -306,6 +311,6 @@ def run_suite(
                       threads=threads)  # fmt: skip
     finally:
         board.close()
-        out.evals_after = store.count(suite.name)
+        out.evals_after = _count(store, suite.name, grid)
         out.seconds = time.perf_counter() - t0
     return out

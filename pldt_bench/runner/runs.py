@@ -24,6 +24,7 @@ from pldt_bench.catalog import TaskSpec, WrapperSpec, get_task
 from pldt_bench.catalog.agents import load_card
 from pldt_bench.catalog.suites import AgentEntry, Suite, TaskEntry, read_suite, suite_from_doc
 from pldt_bench.errors import BenchError
+from pldt_bench.results import ResultsStore, RunRecords
 from pldt_bench.training.trainer import TrainConfig
 
 CONFIG_HASH_VERSION = 1
@@ -165,11 +166,24 @@ def _train_config(
     )  # fmt: skip
 
 
+def _shared_hashes(agent: AgentEntry) -> dict[str, str]:
+    """A shared arm's runs in the suite that defines it: run key → config hash."""
+    if agent.runs_from is None:
+        return {}
+    return {r.key: r.config_hash for r in expand(agent.runs_from) if r.agent_id == agent.id}
+
+
 def expand(suite: Suite) -> list[RunSpec]:
-    """Every run of the suite, in table order: agent, task, reward interval, seed."""
+    """Every run of the suite, in table order: agent, task, reward interval, seed.
+
+    A shared arm's run (``runs_from``) that the defining suite also has is that suite's run:
+    its ``RunSpec.suite`` names the defining suite, so it is trained, stored and resumed once,
+    there. Its config hash must equal the defining suite's, or the two suites would disagree on
+    what the stored numbers are."""
 
     runs = []
     for agent in suite.agents:
+        shared = _shared_hashes(agent)
         card = load_card(agent.card)
         cls_path = card.class_path
         for entry in suite.tasks:
@@ -181,19 +195,47 @@ def expand(suite: Suite) -> list[RunSpec]:
                 dataset = entry.dataset_file or task.dataset_id
                 for seed in suite.seeds:
                     train = _train_config(suite, agent, card, task, entry, seed)
-                    runs.append(
-                        RunSpec(
-                            suite=suite.name, agent_id=agent.id, card=agent.card,
-                            agent_class=cls_path, overrides=dict(agent.overrides), config=config,
-                            task_id=entry.id, reward_interval=interval, seed=seed, train=train,
-                            dataset_file=entry.dataset_file,
-                            config_hash=config_hash(
-                                cls_path, hashed_config(cfg_obj), entry.id, interval, seed, train,
-                                Path(dataset).name if entry.dataset_file else dataset,
-                            ),
-                        )
+                    spec = RunSpec(
+                        suite=suite.name, agent_id=agent.id, card=agent.card,
+                        agent_class=cls_path, overrides=dict(agent.overrides), config=config,
+                        task_id=entry.id, reward_interval=interval, seed=seed, train=train,
+                        dataset_file=entry.dataset_file,
+                        config_hash=config_hash(
+                            cls_path, hashed_config(cfg_obj), entry.id, interval, seed, train,
+                            Path(dataset).name if entry.dataset_file else dataset,
+                        ),
                     )  # fmt: skip
+                    runs.append(_placed(spec, agent, shared, suite))
     return runs
+
+
+def _placed(spec: RunSpec, agent: AgentEntry, shared: Mapping[str, str], suite: Suite) -> RunSpec:
+    """The run stored where it lives: in the defining suite when the arm shares it."""
+    theirs = shared.get(spec.key)
+    if theirs is None or agent.runs_from is None:
+        return spec
+    if theirs != spec.config_hash:
+        raise BenchError(
+            f"{suite.where}: agent {agent.id!r} shares its runs with suite "
+            f"{agent.runs_from.name!r}, but run {spec.key} is configured differently here "
+            f"({spec.config_hash} vs {theirs}); a budget field of this suite's [budget] "
+            "(evaluation steps or episodes, target_return, dataset_file) differs from that "
+            "suite's: make them equal, or give this agent its own [[agent]] entry"
+        )
+    return dataclasses.replace(spec, suite=agent.runs_from.name)
+
+
+def stored_runs(
+    store: ResultsStore, suite_name: str, grid: Sequence[RunSpec]
+) -> dict[str, RunRecords]:
+    """A suite's stored runs by key: its own folder's, and its shared arms' where they live."""
+    out = store.runs(suite_name)
+    for spec in grid:
+        if spec.suite != suite_name:
+            out.pop(spec.key, None)  # a copy in this suite's folder is not the shared run
+            if store.run_path(spec.suite, spec.key).is_file():
+                out[spec.key] = store.read(spec.suite, spec.key)
+    return out
 
 
 def estimate_seconds(suite: Suite, runs: Sequence[RunSpec]) -> float | None:

@@ -1,0 +1,160 @@
+"""Shared arms (``runs_from``): a suite reuses another suite's agent and its stored runs, so
+an experiment's reference arm (PLDT at the board's budget) is trained once. The shared runs are
+stored where they are defined, a configuration that differs is refused before anything runs,
+and a suite cannot share with itself or in a circle."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from test_runner import tiny_suite
+
+from pldt_bench.cli import main
+from pldt_bench.errors import BenchError, CatalogError, UnknownIdError
+from pldt_bench.report.summary import collect
+from pldt_bench.results import ResultsStore
+from pldt_bench.runner import expand, load_suite, run_suite
+
+
+def sharing_suite(folder: Path, name: str = "exp", *, tasks: str = '["hopper-medium"]',
+                  extra_task: str = "", shared: str = 'id = "dt"\nruns_from = "tiny.toml"') -> Path:  # fmt: skip
+    """Suite `exp`: the tiny suite's DT as a shared arm, and a BC of its own."""
+    path = folder / f"{name}.toml"
+    path.write_text(f"""
+name = "{name}"
+tasks = {tasks}
+seeds = [0]
+
+[budget]
+steps = 20
+eval_every = 10
+eval_episodes = 2
+eval_max_episode_steps = 30
+checkpoint_every = 10
+
+[task.hopper-medium]
+dataset_file = "tiny.npz"
+{extra_task}
+[[agent]]
+{shared}
+
+[[agent]]
+id = "bc-own"
+card = "bc"
+set = {{ hidden_dim = 16, batch_size = 16 }}
+""")
+    return path
+
+
+def test_a_shared_arm_is_trained_once_where_it_is_defined(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "suites"
+    base = tiny_suite(folder)
+    exp = sharing_suite(folder)
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    first = run_suite(load_suite(base), results_root=results, runs_root=runs, progress=False)
+    assert sorted(first.done) == ["bc/hopper-medium/seed0", "dt/hopper-medium/seed0"]
+    shared_file = results / "tiny/dt/hopper-medium/seed0.jsonl"
+    before = shared_file.read_bytes()
+
+    assert main(["run", str(exp), "--dry-run", "--results", str(results), "--runs-dir",
+                 str(runs)]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    assert "dt/hopper-medium/seed0" in out and "complete (stored in tiny)" in out
+    assert "2 runs, 1 complete, 1 to do" in out
+
+    second = run_suite(load_suite(exp), results_root=results, runs_root=runs, progress=False)
+    assert second.already_complete == 1 and second.done == ["bc-own/hopper-medium/seed0"]
+    assert shared_file.read_bytes() == before  # not retrained, not appended to
+    store = ResultsStore(results)
+    assert sorted(store.runs("exp")) == ["bc-own/hopper-medium/seed0"]  # nothing copied
+
+    res = collect(load_suite(exp), store)
+    dt, bc = res.cell("dt", "hopper-medium"), res.cell("bc-own", "hopper-medium")
+    assert dt is not None and bc is not None and dt.n == 1 and bc.n == 1
+    theirs = collect(load_suite(base), store).cell("dt", "hopper-medium")
+    assert theirs is not None and dt.final == theirs.final
+    assert second.evals_after == 4  # the suite's evaluations, the shared run's included
+
+
+def test_runs_on_tasks_the_defining_suite_lacks_are_the_suites_own(tmp_path: Path) -> None:
+    folder = tmp_path / "suites"
+    tiny_suite(folder)
+    exp = sharing_suite(
+        folder,
+        tasks='["hopper-medium", "hopper-medium-delayed"]',
+        extra_task='[task.hopper-medium-delayed]\ndataset_file = "tiny.npz"\n',
+    )
+    where = {s.key: s.suite for s in expand(load_suite(exp))}
+    assert where == {
+        "dt/hopper-medium/seed0": "tiny",
+        "dt/hopper-medium-delayed/seed0": "exp",
+        "bc-own/hopper-medium/seed0": "exp",
+        "bc-own/hopper-medium-delayed/seed0": "exp",
+    }
+
+
+def test_a_shared_arm_configured_differently_is_refused_before_anything_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "suites"
+    tiny_suite(folder)
+    exp = sharing_suite(folder, extra_task="target_return = 1234.0\n")
+    with pytest.raises(BenchError, match=r"shares its runs with suite 'tiny', but run "
+                       r"dt/hopper-medium/seed0 is configured differently"):  # fmt: skip
+        load_suite(exp)
+    results = tmp_path / "results"
+    assert main(["run", str(exp), "--results", str(results), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "make them equal" in err and "Traceback" not in err
+    assert not results.exists()
+
+
+@pytest.mark.parametrize(
+    "shared, error, match",
+    [
+        (
+            'id = "dt"\nruns_from = "tiny.toml"\ncard = "dt"',
+            CatalogError,
+            r"'card' cannot go with runs_from",
+        ),
+        (
+            'id = "dt"\nruns_from = "tiny.toml"\nset = { n_layer = 2 }',
+            CatalogError,
+            r"'set' cannot go with runs_from",
+        ),
+        ('id = "gdt"\nruns_from = "tiny.toml"', UnknownIdError, r"gdt"),
+        ('id = "dt"\nruns_from = "no-such-suite"', UnknownIdError, r"no-such-suite"),
+        ('id = "dt"\nruns_from = "missing.toml"', CatalogError, r"no suite file"),
+        ('id = "dt"\nruns_from = 3', CatalogError, r"runs_from"),
+        ('runs_from = "tiny.toml"', CatalogError, r"'id'"),
+        ('id = "dt"\nruns_from = "exp.toml"', CatalogError, r"leads back to a suite"),
+    ],
+)
+def test_bad_runs_from_is_one_line_naming_the_fix(
+    tmp_path: Path, shared: str, error: type[Exception], match: str
+) -> None:
+    folder = tmp_path / "suites"
+    tiny_suite(folder)
+    with pytest.raises(error, match=match):
+        load_suite(sharing_suite(folder, shared=shared))
+
+
+def test_two_suites_sharing_with_each_other_are_refused(tmp_path: Path) -> None:
+    folder = tmp_path / "suites"
+    tiny_suite(folder)
+    sharing_suite(folder, "one", shared='id = "dt"\nruns_from = "two.toml"')
+    two = sharing_suite(folder, "two", shared='id = "dt"\nruns_from = "one.toml"')
+    with pytest.raises(CatalogError, match="leads back to a suite being read"):
+        load_suite(two)
+
+
+def test_a_chain_of_shares_names_the_suite_that_defines_the_agent(tmp_path: Path) -> None:
+    folder = tmp_path / "suites"
+    tiny_suite(folder)
+    sharing_suite(folder, "one")
+    two = sharing_suite(folder, "two", shared='id = "dt"\nruns_from = "one.toml"')
+    with pytest.raises(CatalogError, match="itself shared from suite 'tiny'; point runs_from at"):
+        load_suite(two)
