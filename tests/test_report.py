@@ -134,12 +134,13 @@ def test_tables_and_statistics(store: tuple[Path, ResultsStore]) -> None:
     # says nothing about the spread, so no "beats".
     assert "too few runs to compare pldt and dt: the interval has zero width" in md
     assert "beats" not in md
-    # Reported numbers: their own table, never in a measured one.
-    rep = md.split("Reported by others", 1)[1]
-    assert (
-        "69.4 [1]" in _row(rep, "|", "hopper-medium")[1]
-        and "69.4" not in md.split("Reported by others")[0]
-    )
+    # Reported numbers: their own tables, never in a measured one; the seed paper's Table 2 in
+    # a table of its own, before everyone else's.
+    measured, paper = md.split("The seed paper's own numbers", 1)
+    paper, others = paper.split("Reported by others", 1)
+    assert "69.4" not in measured
+    assert "69.4 [1]" in _row(paper, "|", "hopper-medium")[1] and "Seed paper" in paper
+    assert "69.4" not in others and "Seed paper" not in others and "CORL" in others
 
 
 def test_verdict_reads_the_interval() -> None:

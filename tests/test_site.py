@@ -72,7 +72,9 @@ def test_site_is_self_contained_with_every_part(site: Path) -> None:
     for name in ("learning_curves.png", "aggregates.png", "performance_profile.png"):
         assert f'src="{name}"' in page and (site / "web" / name).stat().st_size > 1000
     assert page.count('class="sortable') >= 5  # final, best, aggregates, improvement, budget…
-    assert "Reported by others — not measured here" in page and "69.4 [1]" in page
+    assert "Reported by others — not measured here" in page
+    paper = page.split('id="reported-paper"')[1].split("</section>")[0]
+    assert "69.4 [1]" in paper and "own numbers" in paper
     final = page.split('id="final"')[1].split("</section>")[0]
     assert "69.4" not in final  # the paper's numbers are never in a measured table
     # Each score cell carries its provenance.

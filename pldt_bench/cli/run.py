@@ -315,9 +315,9 @@ def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
     shared = [s for s in todo if s.suite != suite.name]
     if shared:
         homes = sorted({s.suite for s in shared})
-        cost = estimate_seconds(replace(suite, agents=agents), shared)
+        theirs = estimate_seconds(replace(suite, agents=agents), shared)
         print(f"plus {len(shared)} runs of shared arms still to do in {', '.join(homes)}"
-              + ("" if cost is None else f" ({cost / 3600:.1f} CPU-hours)")
+              + ("" if theirs is None else f" ({theirs / 3600:.1f} CPU-hours)")
               + ": they count in that suite's cost, and run here too if not done there first")  # fmt: skip
     return 0
 

@@ -117,14 +117,14 @@ def notes(res: SuiteResults) -> list[str]:
             )
     if res.not_run:
         out.append(f"not run yet, left out of these tables: {', '.join(res.not_run)}")
-    for a in res.suite.agents:
-        if a.runs_from is not None:
-            mine = {t.id for t in res.suite.tasks}
-            there = [t.id for t in a.runs_from.tasks if t.id in mine]
+    mine = {t.id for t in res.suite.tasks}
+    for entry in res.suite.agents:
+        if entry.runs_from is not None:
+            there = [t.id for t in entry.runs_from.tasks if t.id in mine]
             if there:
                 out.append(
-                    f"{a.id} on {', '.join(there)}: the runs of suite {a.runs_from.name} (a shared "
-                    "arm: the same configuration, trained and stored once)"
+                    f"{entry.id} on {', '.join(there)}: the runs of suite {entry.runs_from.name} "
+                    "(a shared arm: the same configuration, trained and stored once)"
                 )
     return out
 
@@ -155,6 +155,24 @@ def variant_section(res: SuiteResults, h: str = "#") -> list[str]:
     for task, cols in groups:
         lines += [f"**{task}**", "", variant_table(res, cols), ""]
     return lines
+
+
+REPORTED = {
+    True: (
+        "The seed paper's own numbers — reported, not measured here",
+        "PLDT's paper's table for these tasks, all five agents as it reports them: D4RL's v2 "
+        "MuJoCo environments and datasets, its authors' budgets (on a GPU, 7-125× the updates "
+        "above). The claims judged above are read off this table; its numbers are the scale of "
+        "what the paper saw, not a column to compare the tables above with.",
+    ),
+    False: (
+        "Reported by others — not measured here",
+        "Published numbers for the same task names (agent cards, task registry). They were "
+        "measured on other environment versions (D4RL's v2 MuJoCo), other data and far larger "
+        "budgets: context, not a column to compare the tables above with.",
+    ),
+}
+"""The two tables of reported scores: the seed paper's own (its Table 2), then everyone else's."""
 
 
 def render_markdown(
@@ -199,15 +217,12 @@ def render_markdown(
                 for a, p in agg.improvement.items()
             ]
             lines.append("")
-    reported = reported_table(res)
-    if reported is not None:
-        table, sources = reported
-        lines += [f"{h}# Reported by others — not measured here",
-                  "",
-                  "Published numbers for the same task names (agent cards, task registry). They "
-                  "were measured on other environment versions (D4RL's v2 MuJoCo), other data and "
-                  "far larger budgets: context, not a column to compare the tables above with.",
-                  "", table, ""] + [f"{s_}  " for s_ in sources] + [""]  # fmt: skip
+    for seed_paper, (title, text) in REPORTED.items():
+        reported = reported_table(res, seed_paper)
+        if reported is not None:
+            table, sources = reported
+            lines += [f"{h}# {title}", "", text, "", table, ""] + [f"{s_}  " for s_ in sources]
+            lines.append("")
     if plots:
         lines += [f"{h}# Plots", ""] + [f"![{Path(p).stem}]({Path(p).name})" for p in plots] + [""]
     note = notes(res)

@@ -247,6 +247,23 @@ def _rebuilt_note(res: SuiteResults, tasks: Sequence[str]) -> str:
     )
 
 
+NOT_JUDGED = [
+    "**Not judged here** (their suites, `adroit` and `atari`, run at the cards' budgets, but our "
+    "data for them would make any result say nothing about the agents):",
+    "",
+    "- Adroit: D4RL's human and cloned demonstrations cannot be made here, and our expert-slot "
+    "data comes from TD3 policies trained from scratch that play near random "
+    '([datasets/README.md](datasets/README.md), "Adroit expert"); with your own D4RL or Minari '
+    "files (`pldt-bench datasets import`) the suite runs on the real data.",
+    "- Atari: our `<game>-mixed` data comes from 20k-50k-step DQN snapshots that play at random "
+    "level (Breakout, Qbert, Pong) or up to 4× random (Seaquest) "
+    "([datasets/README.md](datasets/README.md)), not DQN-replay's 50M-step agent; import "
+    "DQN-replay files to run it on the real data.",
+    "",
+]
+"""The two families the board leaves out, and why (issue 13: one line each)."""
+
+
 def _has_results(store: ResultsStore, suite: Suite) -> bool:
     """Whether anything of the suite is stored (in its folder, or its shared arms' runs)."""
     return bool(stored_runs(store, suite.name, expand(suite)))
@@ -303,6 +320,7 @@ def render_leaderboard(
         "",
     ]
     lines += claims_section(store, reps=reps)
+    lines += NOT_JUDGED
     if MAIN not in suites:
         lines += [f"No results of `{MAIN}` are committed yet: `pldt-bench run {MAIN} --workers 2` "
                   f"(resumable; `--dry-run` estimates its CPU-hours), then `pldt-bench leaderboard`.",

@@ -28,7 +28,7 @@ from typing import Any
 
 from pldt_bench.catalog.suites import list_suites
 from pldt_bench.io import atomic_write_text
-from pldt_bench.report import budget_table, notes
+from pldt_bench.report import REPORTED, budget_table, notes
 from pldt_bench.report.leaderboard import (
     MAIN,
     PLOTS,
@@ -254,16 +254,14 @@ def render_page(
     if agg.improvement:
         parts.append(_section(f"Probability of improvement of {agg.reference}", "improvement",
                               md_table_html(improvement_table(agg))))  # fmt: skip
-    reported = reported_table(res)
-    if reported is not None:
-        table, sources = reported
-        parts.append(_section(
-            "Reported by others — not measured here", "reported",
-            '<div class="reported"><p>Published numbers for the same task names (agent cards, '
-            "task registry), measured on other environment versions (D4RL's v2 MuJoCo), other "
-            "data and far larger budgets: context, not a column to compare the tables above "
-            "with.</p>" + md_table_html(table) + "<p>"
-            + "<br>".join(_e(x) for x in sources) + "</p></div>"))  # fmt: skip
+    for seed_paper, (title, text) in REPORTED.items():
+        reported = reported_table(res, seed_paper)
+        if reported is not None:
+            table, sources = reported
+            parts.append(_section(
+                title, "reported-paper" if seed_paper else "reported",
+                f'<div class="reported"><p>{_e(text)}</p>' + md_table_html(table) + "<p>"
+                + "<br>".join(_e(x) for x in sources) + "</p></div>"))  # fmt: skip
     if figures:
         figs = "".join(f'<figure><img src="{_e(name)}" alt="{_e(cap)}" loading="eager">'
                        f"<figcaption>{_e(cap)}</figcaption></figure>" for name, cap in figures)  # fmt: skip

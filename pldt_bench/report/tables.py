@@ -165,9 +165,17 @@ def improvement_table(agg: Aggregates) -> str:
     return md_table(["comparison", f"P({ref} > other)", "95 % CI", "reading"], rows)
 
 
-def reported_table(res: SuiteResults) -> tuple[str, list[str]] | None:
+SEED_PAPER_SOURCE = "Seed paper"
+"""How a reported score's source names the seed paper (the task registry's paper scores)."""
+
+
+def reported_table(
+    res: SuiteResults, seed_paper: bool | None = None
+) -> tuple[str, list[str]] | None:
     """Reported scores of the suite's agents on its tasks: a Markdown table whose cells cite
-    their sources as [n], and the numbered sources; None when nothing is reported."""
+    their sources as [n], and the numbered sources; None when nothing is reported.
+    ``seed_paper``: True keeps only the seed paper's own numbers (its Table 2 / 5), False only
+    everyone else's, None all of them."""
 
     if res.suite.reward_intervals != (None,):
         return None  # interval variants have no reported numbers
@@ -179,6 +187,8 @@ def reported_table(res: SuiteResults) -> tuple[str, list[str]] | None:
         card = load_card(entry.card)
         for t in tasks:
             for score, source in card.paper_scores(get_task(t.id)):
+                if seed_paper is not None and source.startswith(SEED_PAPER_SOURCE) != seed_paper:
+                    continue
                 if source not in sources:
                     sources.append(source)
                 cells.setdefault((entry.id, t.id), []).append(
