@@ -164,6 +164,40 @@ def test_mixture_concatenates_components_in_order(monkeypatch) -> None:
     assert ds.metadata["components"][0]["checksum"] == parts["b-v0"].checksum()
 
 
+def test_a_multi_direction_mixture_labels_every_step_with_its_direction() -> None:
+    """cheetah-dir-expert: PLDT gives each training segment and each evaluated direction the
+    prompt of its own direction, read off the 'direction' extra; without it PLDT had only a
+    'default' prompt and failed at its first evaluation ("no prompt for task '1.0'")."""
+    from conftest import hopper_episodes
+
+    from pldt_bench.algos.pldt import _split_by_task
+
+    def part(task: str, n: int, seed: int) -> EpisodeSet:
+        ds = hopper_episodes(n=n, steps=20, seed=seed)
+        return dataclasses.replace(ds, metadata=MappingProxyType({**ds.metadata, "task": task}))
+
+    parts = {"f-v0": part("cheetah-dir-forward-expert", 3, 0),
+             "b-v0": part("cheetah-dir-backward-expert", 2, 1)}  # fmt: skip
+    n = parts["f-v0"].n_steps + parts["b-v0"].n_steps
+    spec = card("mixture", task="cheetah-dir-expert", components=("f-v0", "b-v0"), n_steps=n)
+    ds = generate(spec, get_task("cheetah-dir-expert"), load=parts.__getitem__)
+    d = ds.extras["direction"]
+    k = parts["f-v0"].n_steps
+    assert d.shape == (n,) and (d[:k] == 1.0).all() and (d[k:] == -1.0).all()
+    by_task = _split_by_task(ds)
+    assert isinstance(by_task, dict) and sorted(by_task) == ["-1.0", "1.0"]
+    assert by_task["1.0"].n_episodes == 3 and by_task["-1.0"].n_episodes == 2
+    # A one-task mixture (medium-expert) gets no label; a component of no direction is refused.
+    plain = generate(card("mixture", task="hopper-medium-expert", components=("f-v0",),
+                          n_steps=k), get_task("hopper-medium-expert"), load=parts.__getitem__)  # fmt: skip
+    assert "direction" not in plain.extras
+    parts["h-v0"] = part("hopper-medium", 2, 2)
+    bad = card("mixture", task="cheetah-dir-expert", components=("f-v0", "h-v0"),
+               n_steps=k + parts["h-v0"].n_steps)  # fmt: skip
+    with pytest.raises(DataError, match="must come from a task of one of its directions"):
+        generate(bad, get_task("cheetah-dir-expert"), load=parts.__getitem__)
+
+
 def test_waypoint_recipe() -> None:
     spec = card("waypoint", task="maze2d-umaze", n_steps=650, seed=4, params={"n_envs": 2})
     ds = generate(spec, get_task("maze2d-umaze"))

@@ -115,7 +115,7 @@ def generate(
     if task.parent is not None:  # a delayed variant: generate on the dense parent's env
         env_task = get_task(task.parent)
     if recipe == "mixture":
-        ds, extra = _mixture(spec, load)
+        ds, extra = _mixture(spec, load, task)
     else:
         ds, extra = _RECIPE_FNS[recipe](spec, env_task, params, progress)
     # A replay file's own metadata goes under "source_metadata", not over ours.
@@ -197,7 +197,11 @@ def _replay(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any
     }
 
 
-def _mixture(spec: Any, load: Loader | None) -> Any:
+def _mixture(spec: Any, load: Loader | None, task: TaskSpec) -> Any:
+    """The components concatenated in order. For a multi-task set (a task of several
+    Cheetah-dir directions) every step is labelled with its component's direction (extra
+    ``direction``), which is how PLDT knows which prompt a training segment gets and the
+    evaluator which direction a prompt is for."""
     if not spec.components:
         raise DataError(f"dataset {spec.id!r}: recipe 'mixture' needs components; list them")
     if spec.id in spec.components:
@@ -208,6 +212,10 @@ def _mixture(spec: Any, load: Loader | None) -> Any:
             "build it with `pldt-bench datasets build` (or pass generate(..., load=...))"
         )
     parts = [load(cid) for cid in spec.components]
+    if len(task.directions) > 1:
+        parts = [
+            _with_direction(p, cid, task) for cid, p in zip(spec.components, parts, strict=True)
+        ]
     ds = EpisodeSet.concatenate(parts)
     _check_size(spec, ds)
     return ds, {
@@ -217,6 +225,21 @@ def _mixture(spec: Any, load: Loader | None) -> Any:
         ],
         "n_envs": None,
     }
+
+
+def _with_direction(part: EpisodeSet, cid: str, task: TaskSpec) -> EpisodeSet:
+    """A one-direction component of a multi-direction mixture, each step labelled with it."""
+    own = (
+        get_task(str(part.metadata.get("task", ""))).directions if part.metadata.get("task") else ()
+    )
+    if len(own) != 1 or own[0] not in task.directions:
+        raise DataError(
+            f"dataset component {cid!r} of multi-direction task {task.id!r} must come from a "
+            f"task of one of its directions {list(task.directions)} (its task has {list(own)}); "
+            "fix the card's components"
+        )
+    label = np.full(part.n_steps, own[0], dtype=np.float32)
+    return dataclasses.replace(part, extras=MappingProxyType({**part.extras, "direction": label}))
 
 
 def _waypoint(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any:
