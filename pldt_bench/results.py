@@ -309,12 +309,17 @@ class ResultsStore:
         for records in self.runs(suite).values():
             yield from records.evals
 
-    def export_csv(self, suite: str, path: str | Path | None = None) -> str:
-        """Every evaluation of a suite as CSV (one row each); written to ``path`` if given."""
+    def export_csv(
+        self, suite: str, path: str | Path | None = None,
+        runs: Mapping[str, RunRecords] | None = None,
+    ) -> str:  # fmt: skip
+        """Every evaluation of a suite as CSV (one row each); written to ``path`` if given.
+        ``runs``: the suite's runs by key when not only its own folder's (shared arms)."""
         out = io.StringIO()
         w = csv.DictWriter(out, CSV_FIELDS, extrasaction="ignore", lineterminator="\n")
         w.writeheader()
-        for e in self.iter_evals(suite):
+        evals = (e for r in runs.values() for e in r.evals) if runs is not None else None
+        for e in evals if evals is not None else self.iter_evals(suite):
             w.writerow(csv_row(e))
         text = out.getvalue()
         if path is not None:

@@ -77,6 +77,13 @@ def test_a_shared_arm_is_trained_once_where_it_is_defined(
     theirs = collect(load_suite(base), store).cell("dt", "hopper-medium")
     assert theirs is not None and dt.final == theirs.final
     assert second.evals_after == 4  # the suite's evaluations, the shared run's included
+    # The suite's report and its evaluations.csv include the shared run (stored under `tiny`).
+    assert main(["report", str(exp), "--results", str(results), "--out", str(tmp_path / "rep"),
+                 "--no-plots"]) == 0  # fmt: skip
+    rows = (tmp_path / "rep" / "evaluations.csv").read_text().splitlines()
+    assert len(rows) == 1 + 4 and sum(r.startswith("tiny,") for r in rows[1:]) == 2
+    report = (tmp_path / "rep" / "report.md").read_text()
+    assert "dt on hopper-medium: the runs of suite tiny (a shared arm" in report
 
 
 def test_runs_on_tasks_the_defining_suite_lacks_are_the_suites_own(tmp_path: Path) -> None:

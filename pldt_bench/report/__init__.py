@@ -29,7 +29,7 @@ from pldt_bench.report.tables import (
 )
 from pldt_bench.results import ResultsStore
 from pldt_bench.runner.progress import fmt_seconds
-from pldt_bench.runner.runs import RunSpec, expand
+from pldt_bench.runner.runs import RunSpec, expand, stored_runs
 
 FORMATS = ("md", "csv", "latex")
 
@@ -265,7 +265,9 @@ def write_report(
     if "csv" in formats:
         written["csv"] = atomic_write_text(out / "summary.csv", summary_csv(res))
         written["evaluations"] = out / "evaluations.csv"
-        store.export_csv(suite.name, written["evaluations"])
+        store.export_csv(
+            suite.name, written["evaluations"], runs=stored_runs(store, suite.name, expand(suite))
+        )
     if "latex" in formats:
         tex = (
             "\n\n".join(f"% {WHICH[w]}\n{score_table(res, w, 'latex')}" for w in ("final", "best"))
