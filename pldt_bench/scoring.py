@@ -12,6 +12,7 @@ performance profiles. rliable is used for the bootstrap rather than re-implement
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -160,6 +161,18 @@ def probability_of_improvement(
     )
     low, high = np.ravel(ci["pair"])
     return Interval(float(np.ravel(point["pair"])[0]), float(low), float(high))
+
+
+def separation_p_value(n: int, m: int, tasks: int = 1) -> float:
+    """Two-sided exact p-value of complete separation: with no difference between two agents
+    (every split of a task's n + m runs into the two agents equally likely, tasks independent),
+    the chance that one agent's runs all score above the other's on every task, in either
+    direction: 2 / C(n + m, n) ** tasks. This is what a P(X > Y) of exactly 1 (or 0) means,
+    where the bootstrap interval has zero width and says nothing (rliable resamples within each
+    agent's runs, so every resample separates too). 3 vs 3 runs on one task: 0.10."""
+    if min(n, m, tasks) < 1:
+        raise BenchError(f"separation needs runs of both agents on some task: {n}, {m}, {tasks}")
+    return min(1.0, 2.0 / math.comb(n + m, n) ** tasks)
 
 
 def performance_profile(scores: np.ndarray, thresholds: np.ndarray) -> np.ndarray:

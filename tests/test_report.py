@@ -130,10 +130,13 @@ def test_tables_and_statistics(store: tuple[Path, ResultsStore]) -> None:
     assert agg.runs["bc"] == 2 and agg.runs["pldt"] == 3
     assert agg.improvement["dt"].estimate == pytest.approx(1.0)  # every pldt run beats every dt run
     assert agg.improvement["my_agent"].estimate == pytest.approx(0.0)
-    # Every pldt run beats every dt run: every resample gives P = 1, a zero-width interval that
-    # says nothing about the spread, so no "beats".
-    assert "too few runs to compare pldt and dt: the interval has zero width" in md
-    assert "beats" not in md
+    # Every pldt run beats every dt run on both tasks: every resample gives P = 1, a zero-width
+    # interval that says nothing, so the exact p-value of complete separation judges it:
+    # 2 / C(6, 3)^2 = 0.005 for 3 vs 3 runs on two tasks.
+    assert ("pldt beats dt: every run of pldt above every run of dt on every task "
+            "(P(pldt > dt) = 1.00, 95 % CI [1.00, 1.00]; the interval is degenerate, exact "
+            "two-sided p = 0.005)") in md  # fmt: skip
+    assert "pldt beats my_agent" not in md and "my_agent beats pldt" in md
     # Reported numbers: their own tables, never in a measured one; the seed paper's Table 2 in
     # a table of its own, before everyone else's.
     measured, paper = md.split("The seed paper's own numbers", 1)
@@ -152,8 +155,30 @@ def test_verdict_reads_the_interval() -> None:
     two = verdict("a", "b", Interval(0.9, 0.8, 0.95), (2, 3))
     assert two.startswith("too few runs to compare a and b: 2 runs per task") and "beats" not in two
     assert verdict("a", "b", Interval(0.9, 0.8, 0.95), (3, 3)).startswith("a beats b")
-    zero = verdict("a", "b", Interval(1.0, 1.0, 1.0), (3, 5))
+    # Complete separation (P = 1 or 0): the exact p-value decides, not the degenerate interval.
+    one = verdict("a", "b", Interval(1.0, 1.0, 1.0), (3, 3))  # 2 / C(6, 3) = 0.1
+    assert one.startswith("no significant difference between a and b: every run of a above")
+    assert "p = 0.1); a p above 0.05, more runs would decide." in one and "beats" not in one
+    assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (4, 4)).startswith("a beats b")  # 1/35
+    assert verdict("a", "b", Interval(0.0, 0.0, 0.0), (3, 3), 2).startswith("b beats a")
+    zero = verdict("a", "b", Interval(0.5, 0.5, 0.5), (3, 5))  # ties everywhere: no verdict
     assert zero.startswith("too few runs to compare") and "zero width" in zero
+
+
+def test_separation_p_value_is_the_exact_chance_of_complete_separation() -> None:
+    import itertools
+    import math
+
+    from pldt_bench.scoring import separation_p_value
+
+    # By enumeration: of the C(n + m, n) equally likely splits of distinct scores, exactly one
+    # puts all of a's runs on top, and one all of b's.
+    for n, m in ((3, 3), (2, 4), (4, 5)):
+        splits = list(itertools.combinations(range(n + m), n))
+        top = sum(set(c) == set(range(m, n + m)) or set(c) == set(range(n)) for c in splits)
+        assert separation_p_value(n, m) == pytest.approx(top / len(splits))
+    assert separation_p_value(3, 3, 2) == pytest.approx(2 / 400) and separation_p_value(1, 1) == 1
+    assert separation_p_value(3, 3, 6) == pytest.approx(2 / math.comb(6, 3) ** 6)
 
 
 def test_report_files(store: tuple[Path, ResultsStore], tmp_path: Path) -> None:
@@ -400,8 +425,11 @@ def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
     # PLDT above DT on every seed of both tasks: P = 1, its CI above 0.5.
     assert "PLDT beats DT (seed paper Table 2): **holds**" in holds, holds
     assert "3 seeds on hopper-medium, walker2d-medium" in holds
-    assert "**does not hold** (pldt scores higher)" in opposite, opposite
-    assert opposite.endswith("3 seeds on hopper-medium.")
+    assert "exact two-sided p = 0.005" in holds  # complete separation on two tasks
+    # DT above PLDT is the opposite, on one task only: every PLDT seed above every DT seed, but
+    # 3 vs 3 seeds complete separation has p = 0.1: not enough for a verdict.
+    assert "**not distinguishable at this budget** (complete separation, but 3 vs 3" in opposite
+    assert opposite.endswith("exact two-sided p = 0.1."), opposite
     assert "**undecided** (2 seeds, a verdict needs 3)" in few, few  # bc lacks seed 2
     # These runs say they trained on sha256:abab…, which no card pins: the verdict says so.
     from pldt_bench.report.leaderboard import _rebuilt_note

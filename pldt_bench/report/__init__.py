@@ -213,7 +213,7 @@ def render_markdown(
                       improvement_table(agg), ""]  # fmt: skip
             ref = str(agg.reference)
             lines += [
-                f"- {verdict(ref, a, p, (agg.runs[ref], agg.runs[a]))}"
+                f"- {verdict(ref, a, p, (agg.runs[ref], agg.runs[a]), len(agg.tasks))}"
                 for a, p in agg.improvement.items()
             ]
             lines.append("")

@@ -381,7 +381,7 @@ def _pldt_vs_dt(res: SuiteResults, agg: object) -> str | None:
         return None
     p = agg.improvement["dt"]
     iqm = agg.intervals
-    text = verdict("PLDT", "DT", p, (agg.runs["pldt"], agg.runs["dt"]))
+    text = verdict("PLDT", "DT", p, (agg.runs["pldt"], agg.runs["dt"]), len(agg.tasks))
     text = text[0].upper() + text[1:]
     if "pldt" in iqm and "dt" in iqm:
         a, b = iqm["pldt"]["iqm"], iqm["dt"]["iqm"]

@@ -238,7 +238,8 @@ def render_page(
     if agg.improvement and agg.reference is not None:
         ref = agg.reference
         lines = [
-            verdict(ref, a, p, (agg.runs[ref], agg.runs[a])) for a, p in agg.improvement.items()
+            verdict(ref, a, p, (agg.runs[ref], agg.runs[a]), len(agg.tasks))
+            for a, p in agg.improvement.items()
         ]
         parts.append('<div class="headline"><ul>'
                      + "".join(f"<li>{_e(x)}</li>" for x in lines)

@@ -30,6 +30,7 @@ from pldt_bench.scoring import (
     Interval,
     aggregate_intervals,
     probability_of_improvement,
+    separation_p_value,
     summarize_seeds,
 )
 
@@ -287,11 +288,26 @@ MIN_RUNS_TO_COMPARE = 3
 the stratified bootstrap draws from 4 arrangements per task, and its interval says little."""
 
 
-def verdict(ref: str, other: str, p: Interval, runs: tuple[int, int] = (3, 3)) -> str:
+SEPARATION_ALPHA = 0.05
+"""Complete separation (P = 1 or 0) is a verdict when its exact two-sided p-value
+(:func:`~pldt_bench.scoring.separation_p_value`) is at most this: the 95 % of the intervals."""
+
+
+def _separation(p: Interval, n: int, m: int, tasks: int) -> float | None:
+    """The exact p-value of a zero-width interval at P = 1 or 0 (None for any other interval)."""
+    if p.high - p.low > 0 or p.estimate not in (0.0, 1.0):
+        return None
+    return separation_p_value(n, m, tasks)
+
+
+def verdict(
+    ref: str, other: str, p: Interval, runs: tuple[int, int] = (3, 3), tasks: int = 1
+) -> str:
     """One sentence on whether ``ref`` beats ``other``, read off the CI of P(ref > other);
-    ``runs`` are the two agents' runs per task. Below :data:`MIN_RUNS_TO_COMPARE` runs per task,
-    or when the interval has zero width (every resample gave the same P), it never says
-    "beats": the sentence starts "too few runs to compare"."""
+    ``runs`` are the two agents' runs per task, ``tasks`` how many tasks P averages over. Below
+    :data:`MIN_RUNS_TO_COMPARE` runs per task it never says "beats": the sentence starts "too
+    few runs to compare". Complete separation (P = 1 or 0: the bootstrap interval has zero
+    width) is judged by its exact p-value instead; another zero-width interval is no verdict."""
     stat = f"P({ref} > {other}) = {p.estimate:.2f}, 95 % CI [{p.low:.2f}, {p.high:.2f}]"
     n = min(runs)
     if n < 2:
@@ -300,6 +316,15 @@ def verdict(ref: str, other: str, p: Interval, runs: tuple[int, int] = (3, 3)) -
     if n < MIN_RUNS_TO_COMPARE:
         return (f"too few runs to compare {ref} and {other}: {n} runs per task, a verdict needs "
                 f"{MIN_RUNS_TO_COMPARE} ({stat}).")  # fmt: skip
+    sep = _separation(p, *runs, tasks)
+    if sep is not None:
+        top, low = (ref, other) if p.estimate == 1.0 else (other, ref)
+        said = (f"every run of {top} above every run of {low} on every task ({stat}; the "
+                f"interval is degenerate, exact two-sided p = {sep:.3g})")  # fmt: skip
+        if sep <= SEPARATION_ALPHA:
+            return f"{top} beats {low}: {said}."
+        return (f"no significant difference between {ref} and {other}: {said}; a p above "
+                f"{SEPARATION_ALPHA}, more runs would decide.")  # fmt: skip
     if p.high - p.low <= 0:
         return (f"too few runs to compare {ref} and {other}: the interval has zero width, every "
                 f"bootstrap resample gave the same value ({stat}).")  # fmt: skip
@@ -315,7 +340,9 @@ def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: in
     not hold" or "not distinguishable at this budget", read off the 95 % CI of
     P(better > worse) over the claim's tasks and seeds; "undecided" while either agent lacks
     :data:`MIN_RUNS_TO_COMPARE` complete runs on every task. Every seed of one agent above every
-    seed of the other (P = 1 or 0, a zero-width interval) is a verdict, not a degenerate one."""
+    seed of the other (P = 1 or 0, a zero-width interval) is judged by its exact p-value
+    (:func:`~pldt_bench.scoring.separation_p_value`): 3 vs 3 seeds on one task is 0.10, not
+    enough; on two tasks 0.005."""
     tasks = list(claim.tasks) or res.normalised_tasks
     head = f"{claim.claim} ({claim.source})"
     where = ", ".join(tasks)
@@ -330,11 +357,19 @@ def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: in
     if n < MIN_RUNS_TO_COMPARE:
         return f"{head}: **undecided** ({n} seeds, a verdict needs {MIN_RUNS_TO_COMPARE}): {stat}."
     # A zero-width interval at 1 (or 0) is complete separation: every seed of one agent above
-    # every seed of the other on every task; anywhere else it is a degenerate resample.
-    if p.high - p.low <= 0 and 0.0 < p.estimate < 1.0 and p.estimate != 0.5:
+    # every seed of the other on every task, judged by its exact p-value; anywhere else it is a
+    # degenerate resample.
+    sep = _separation(p, len(x), len(y), len(tasks))
+    if sep is not None:
+        stat += f"; every seed of one above every seed of the other: exact two-sided p = {sep:.3g}"
+        if sep > SEPARATION_ALPHA:
+            return (f"{head}: **not distinguishable at this budget** (complete separation, but "
+                    f"{len(x)} vs {len(y)} seeds cannot rule out chance at {SEPARATION_ALPHA}: "
+                    f"more seeds would decide): {stat}.")  # fmt: skip
+    elif p.high - p.low <= 0:
         return f"{head}: **undecided** (the interval has zero width): {stat}."
-    if p.low > 0.5 or (p.high - p.low <= 0 and p.estimate == 1.0):
+    if p.low > 0.5 or (sep is not None and p.estimate == 1.0):
         return f"{head}: **holds**: {stat}."
-    if p.high < 0.5 or (p.high - p.low <= 0 and p.estimate == 0.0):
+    if p.high < 0.5 or (sep is not None and p.estimate == 0.0):
         return f"{head}: **does not hold** ({claim.worse} scores higher): {stat}."
     return f"{head}: **not distinguishable at this budget**: {stat}."

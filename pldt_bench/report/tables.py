@@ -160,7 +160,12 @@ def improvement_table(agg: Aggregates) -> str:
         runs = (agg.runs[ref], agg.runs[a])
         ci = f"[{p.low:.2f}, {p.high:.2f}]" if min(runs) > 1 else "no CI (1 run)"
         rows.append(
-            [f"{ref} > {a}", f"{p.estimate:.2f}", ci, verdict(ref, a, p, runs).split(":")[0]]
+            [
+                f"{ref} > {a}",
+                f"{p.estimate:.2f}",
+                ci,
+                verdict(ref, a, p, runs, len(agg.tasks)).split(":")[0],
+            ]
         )
     return md_table(["comparison", f"P({ref} > other)", "95 % CI", "reading"], rows)
 
