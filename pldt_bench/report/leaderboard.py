@@ -294,7 +294,9 @@ def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
         "verdict is read off the 95 % stratified-bootstrap CI of the probability that one agent's "
         "final score beats the other's: **holds** (above 0.5), **does not hold** (below), **not "
         "distinguishable at this budget** (the CI includes 0.5), **undecided** (fewer than "
-        f"{MIN_RUNS_TO_COMPARE} complete seeds).",
+        f"{MIN_RUNS_TO_COMPARE} complete seeds). Where every seed of one agent is above every "
+        "seed of the other (P = 1 or 0, a degenerate interval), the exact two-sided p-value of "
+        'that separation decides instead, at 0.05 (docs/runner.md, "Claims").',
         "",
         *lines,
         "",
