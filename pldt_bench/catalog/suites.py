@@ -399,8 +399,9 @@ def _shared_entry(
             f"{aw}: agent {aid!r} of suite {other.name!r} is itself shared from suite "
             f"{source.runs_from.name!r}; point runs_from at {source.runs_from.name!r}"
         )
+    card = load_card(source.card)
     for spec in task_specs:
-        load_card(source.card).check_family(spec)
+        card.check_family(spec)
     note = a.get("note", source.note)
     if not isinstance(note, str):
         raise _bad(aw, "note", "a string", note)

@@ -229,9 +229,8 @@ def _mixture(spec: Any, load: Loader | None, task: TaskSpec) -> Any:
 
 def _with_direction(part: EpisodeSet, cid: str, task: TaskSpec) -> EpisodeSet:
     """A one-direction component of a multi-direction mixture, each step labelled with it."""
-    own = (
-        get_task(str(part.metadata.get("task", ""))).directions if part.metadata.get("task") else ()
-    )
+    component_task = part.metadata.get("task")
+    own = get_task(str(component_task)).directions if component_task else ()
     if len(own) != 1 or own[0] not in task.directions:
         raise DataError(
             f"dataset component {cid!r} of multi-direction task {task.id!r} must come from a "

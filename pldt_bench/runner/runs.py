@@ -170,7 +170,7 @@ def _shared_hashes(agent: AgentEntry) -> dict[str, str]:
     """A shared arm's runs in the suite that defines it: run key → config hash."""
     if agent.runs_from is None:
         return {}
-    return {r.key: r.config_hash for r in expand(agent.runs_from) if r.agent_id == agent.id}
+    return {r.key: r.config_hash for r in expand(agent.runs_from.filtered(agents=[agent.id]))}
 
 
 def expand(suite: Suite) -> list[RunSpec]:
