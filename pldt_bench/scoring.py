@@ -12,6 +12,7 @@ performance profiles. rliable is used for the bootstrap rather than re-implement
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -173,6 +174,71 @@ def separation_p_value(n: int, m: int, tasks: int = 1) -> float:
     if min(n, m, tasks) < 1:
         raise BenchError(f"separation needs runs of both agents on some task: {n}, {m}, {tasks}")
     return min(1.0, 2.0 / math.comb(n + m, n) ** tasks)
+
+
+RANK_TEST_MAX_SPLITS = 200_000
+"""Splits of one task's runs the exact rank test enumerates; beyond it (11 vs 11 runs and up)
+it draws this many random splits instead (seeded)."""
+
+
+def _task_splits(pooled: np.ndarray, n: int, rng: np.random.Generator | None) -> np.ndarray:
+    """2U (twice the Mann-Whitney count, ties as halves) of the first agent for every split of
+    one task's ``pooled`` runs into n and the rest: all C(len, n) splits, or random ones."""
+    k = len(pooled)
+    # gain[i, j]: 2 when run i beats run j, 1 on a tie; 2U sums it over i in X, j in Y.
+    gain = 2 * (pooled[:, None] > pooled[None, :]) + (pooled[:, None] == pooled[None, :])
+    if rng is None:
+        rows = np.array(list(itertools.combinations(range(k), n)), dtype=np.intp)
+        mask = np.zeros((len(rows), k))
+        np.put_along_axis(mask, rows, 1.0, axis=1)
+    else:
+        order = rng.permuted(np.tile(np.arange(k), (RANK_TEST_MAX_SPLITS, 1)), axis=1)
+        mask = (order < n).astype(np.float64)
+    return (
+        np.einsum("ci,ij,cj->c", mask, gain.astype(np.float64), 1.0 - mask).round().astype(np.int64)
+    )
+
+
+def rank_test_p_value(x: np.ndarray, y: np.ndarray, *, seed: int = 0) -> float:
+    """Two-sided p-value of the stratified permutation test of P(X > Y), the statistic
+    :func:`probability_of_improvement` estimates (the mean over tasks of the Mann-Whitney
+    P(x > y), ties counted as halves).
+
+    Null hypothesis: within each task, which runs are the first agent's is a random split of
+    the task's pooled runs, the tasks independent. The p-value is the chance under it of a
+    statistic at least as far from 1/2 as the one observed. It is exact (every split of every
+    task enumerated, the tasks' distributions convolved) unless a task has more than
+    :data:`RANK_TEST_MAX_SPLITS` splits; then it is estimated from that many seeded random
+    splits per task, (hits + 1) / (draws + 1). Unlike the bootstrap interval it does not grow
+    lenient at 3 seeds: 3 vs 3 runs on one task can reach no p below 0.10, the p of complete
+    separation (:func:`separation_p_value`).
+
+    ``x`` and ``y`` have shape (n_runs, n_tasks) over the same tasks."""
+    x, y = _check_matrix("x", x), _check_matrix("y", y)
+    if x.shape[1] != y.shape[1]:
+        raise BenchError(f"both agents need the same tasks: {x.shape[1]} vs {y.shape[1]} columns")
+    n, m, tasks = x.shape[0], y.shape[0], x.shape[1]
+    exact = math.comb(n + m, n) <= RANK_TEST_MAX_SPLITS
+    rng = None if exact else np.random.default_rng(seed)
+    # Each task's 2U lies in 0 … 2nm with mean nm under the null; the statistic is their sum.
+    observed = 0
+    null = np.ones(1)
+    draws: list[np.ndarray] = []
+    for t in range(tasks):
+        pooled = np.concatenate([x[:, t], y[:, t]])
+        xt, yt = x[:, t, None], y[None, :, t]
+        observed += int((2 * (xt > yt) + (xt == yt)).sum())
+        values = _task_splits(pooled, n, rng)
+        if exact:
+            null = np.convolve(null, np.bincount(values, minlength=2 * n * m + 1) / len(values))
+        else:
+            draws.append(values)
+    centre = tasks * n * m
+    far = abs(observed - centre)
+    if exact:
+        return float(min(1.0, null[np.abs(np.arange(len(null)) - centre) >= far].sum()))
+    hits = int((np.abs(np.sum(draws, axis=0) - centre) >= far).sum())
+    return (hits + 1) / (RANK_TEST_MAX_SPLITS + 1)
 
 
 def performance_profile(scores: np.ndarray, thresholds: np.ndarray) -> np.ndarray:

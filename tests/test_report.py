@@ -131,11 +131,10 @@ def test_tables_and_statistics(store: tuple[Path, ResultsStore]) -> None:
     assert agg.improvement["dt"].estimate == pytest.approx(1.0)  # every pldt run beats every dt run
     assert agg.improvement["my_agent"].estimate == pytest.approx(0.0)
     # Every pldt run beats every dt run on both tasks: every resample gives P = 1, a zero-width
-    # interval that says nothing, so the exact p-value of complete separation judges it:
+    # interval that says nothing, so the exact rank test's p of complete separation judges it:
     # 2 / C(6, 3)^2 = 0.005 for 3 vs 3 runs on two tasks.
     assert ("pldt beats dt: every run of pldt above every run of dt on every task "
-            "(P(pldt > dt) = 1.00, 95 % CI [1.00, 1.00]; the interval is degenerate, exact "
-            "two-sided p = 0.005)") in md  # fmt: skip
+            "(P(pldt > dt) = 1.00, 95 % CI [1.00, 1.00]; exact rank test p = 0.005).") in md  # fmt: skip
     assert "pldt beats my_agent" not in md and "my_agent beats pldt" in md
     # Reported numbers: their own tables, never in a measured one; the seed paper's Table 2 in
     # a table of its own, before everyone else's.
@@ -146,23 +145,28 @@ def test_tables_and_statistics(store: tuple[Path, ResultsStore]) -> None:
     assert "69.4" not in others and "Seed paper" not in others and "CORL" in others
 
 
-def test_verdict_reads_the_interval() -> None:
-    assert verdict("a", "b", Interval(0.7, 0.55, 0.85)).startswith("a beats b")
-    assert verdict("a", "b", Interval(0.3, 0.1, 0.45)).startswith("b beats a")
-    assert verdict("a", "b", Interval(0.6, 0.4, 0.8)).startswith("no significant difference")
-    assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (1, 1)).startswith("too few runs")
+def test_verdict_needs_the_interval_and_the_rank_test() -> None:
+    runs = (3, 3)
+    assert verdict("a", "b", Interval(0.7, 0.55, 0.85), runs, 0.01).startswith("a beats b")
+    assert verdict("a", "b", Interval(0.3, 0.1, 0.45), runs, 0.01).startswith("b beats a")
+    wide = verdict("a", "b", Interval(0.6, 0.4, 0.8), runs, 0.01)
+    assert wide.startswith("no significant difference") and "includes 0.5" in wide
+    # The bootstrap is lenient at 3 seeds: an interval above 0.5 at a rank-test p of 0.2 is no
+    # verdict.
+    lenient = verdict("a", "b", Interval(0.89, 0.6, 1.0), runs, 0.2)
+    assert lenient.startswith("no significant difference") and "p = 0.2, above 0.05" in lenient
+    assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (1, 1), 1.0).startswith("too few runs")
     # Never "beats" below 3 runs per task, however clear the interval looks (issue 16).
-    two = verdict("a", "b", Interval(0.9, 0.8, 0.95), (2, 3))
+    two = verdict("a", "b", Interval(0.9, 0.8, 0.95), (2, 3), 0.01)
     assert two.startswith("too few runs to compare a and b: 2 runs per task") and "beats" not in two
-    assert verdict("a", "b", Interval(0.9, 0.8, 0.95), (3, 3)).startswith("a beats b")
-    # Complete separation (P = 1 or 0): the exact p-value decides, not the degenerate interval.
-    one = verdict("a", "b", Interval(1.0, 1.0, 1.0), (3, 3))  # 2 / C(6, 3) = 0.1
+    # Complete separation (P = 1 or 0): the p-value decides, not the degenerate interval.
+    one = verdict("a", "b", Interval(1.0, 1.0, 1.0), runs, 0.1)  # 2 / C(6, 3)
     assert one.startswith("no significant difference between a and b: every run of a above")
-    assert "p = 0.1); a p above 0.05, more runs would decide." in one and "beats" not in one
-    assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (4, 4)).startswith("a beats b")  # 1/35
-    assert verdict("a", "b", Interval(0.0, 0.0, 0.0), (3, 3), 2).startswith("b beats a")
-    zero = verdict("a", "b", Interval(0.5, 0.5, 0.5), (3, 5))  # ties everywhere: no verdict
-    assert zero.startswith("too few runs to compare") and "zero width" in zero
+    assert "p = 0.1), above 0.05; more runs would decide." in one and "beats" not in one
+    assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (4, 4), 2 / 70).startswith("a beats b")
+    assert verdict("a", "b", Interval(0.0, 0.0, 0.0), runs, 0.005).startswith("b beats a")
+    ties = verdict("a", "b", Interval(0.5, 0.5, 0.5), (3, 5), 1.0)  # ties everywhere
+    assert ties.startswith("no significant difference")
 
 
 def test_separation_p_value_is_the_exact_chance_of_complete_separation() -> None:
@@ -425,11 +429,11 @@ def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
     # PLDT above DT on every seed of both tasks: P = 1, its CI above 0.5.
     assert "PLDT beats DT (seed paper Table 2): **holds**" in holds, holds
     assert "3 seeds on hopper-medium, walker2d-medium" in holds
-    assert "exact two-sided p = 0.005" in holds  # complete separation on two tasks
+    assert "exact rank test p = 0.005, every seed of one" in holds  # separated on two tasks
     # DT above PLDT is the opposite, on one task only: every PLDT seed above every DT seed, but
     # 3 vs 3 seeds complete separation has p = 0.1: not enough for a verdict.
-    assert "**not distinguishable at this budget** (complete separation, but 3 vs 3" in opposite
-    assert opposite.endswith("exact two-sided p = 0.1."), opposite
+    assert "**not distinguishable at this budget** (the rank test's p is above 0.05" in opposite
+    assert opposite.endswith("p = 0.1, every seed of one above every seed of the other."), opposite
     assert "**undecided** (2 seeds, a verdict needs 3)" in few, few  # bc lacks seed 2
     # These runs say they trained on sha256:abab…, which no card pins: the verdict says so.
     from pldt_bench.report.leaderboard import _rebuilt_note
@@ -441,7 +445,8 @@ def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
     mixed = ResultsStore(tmp_path / "mixed")
     fill(mixed, path, {**FINAL, ("pldt", "walker2d-medium"): [58.0, 61.0, 64.0]})
     verdict = claim_verdict(collect(suite, mixed, only_stored=True), suite.claims[0], reps=500)
-    assert "**not distinguishable at this budget**: P(pldt > dt) = 0.83" in verdict, verdict
+    assert "**not distinguishable at this budget** (" in verdict, verdict
+    assert "): P(pldt > dt) = 0.83" in verdict, verdict
 
 
 def test_claims_are_checked_when_the_suite_is_read(tmp_path: Path) -> None:

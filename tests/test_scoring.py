@@ -87,3 +87,74 @@ def test_performance_profile_is_monotone() -> None:
         np.array([[10.0, 50.0], [90.0, 120.0]]), np.array([0, 50, 100, 200])
     )
     assert prof.tolist() == [1.0, 0.5, 0.25, 0.0]
+
+
+def _mean_p(x: np.ndarray, y: np.ndarray) -> float:
+    """P(x > y) averaged over tasks, ties as halves, by brute force."""
+    per = [((x[:, t, None] > y[None, :, t]) + 0.5 * (x[:, t, None] == y[None, :, t])).mean()
+           for t in range(x.shape[1])]  # fmt: skip
+    return float(np.mean(per))
+
+
+def test_rank_test_is_the_permutation_test_of_p_by_enumeration() -> None:
+    import itertools
+
+    from pldt_bench.scoring import rank_test_p_value
+
+    rng = np.random.default_rng(3)
+    # Two tasks, 3 vs 3 runs, scores rounded so that some tie: every joint split enumerated.
+    x, y = rng.normal(1, 1, (3, 2)).round(), rng.normal(0, 1, (3, 2)).round()
+    observed = abs(_mean_p(x, y) - 0.5)
+    splits = list(itertools.combinations(range(6), 3))
+    hits = 0
+    for a in splits:
+        for b in splits:
+            cols = []
+            for t, chosen in enumerate((a, b)):
+                pooled = np.concatenate([x[:, t], y[:, t]])
+                rest = [i for i in range(6) if i not in chosen]
+                cols.append((pooled[list(chosen)], pooled[rest]))
+            xs = np.stack([c[0] for c in cols], 1)
+            ys = np.stack([c[1] for c in cols], 1)
+            hits += abs(_mean_p(xs, ys) - 0.5) >= observed - 1e-12
+    assert rank_test_p_value(x, y) == pytest.approx(hits / len(splits) ** 2)
+    assert rank_test_p_value(x, y) == pytest.approx(rank_test_p_value(y, x))  # two-sided
+
+
+def test_rank_test_at_three_seeds_is_not_lenient() -> None:
+    from pldt_bench.scoring import probability_of_improvement, rank_test_p_value
+
+    low = np.array([[0.0], [1.0], [2.0]])
+    # 8 of the 9 pairs ordered: the bootstrap puts P's interval above 0.5 ...
+    near = np.array([[3.0], [4.0], [1.5]])
+    assert probability_of_improvement(near, low, reps=500).low > 0.5
+    # ... but 4 of the 20 splits are as far from 1/2 (2U = 16, 18 and their mirrors): p = 0.2.
+    assert rank_test_p_value(near, low) == pytest.approx(0.2)
+    # Complete separation is the closed form's 2 / C(n + m, n) ** tasks.
+    for n, m, tasks in ((3, 3, 1), (2, 4, 1), (4, 5, 1), (3, 3, 2), (5, 5, 1)):
+        x = np.arange(n * tasks, dtype=float).reshape(n, tasks) + 100
+        y = np.arange(m * tasks, dtype=float).reshape(m, tasks)
+        assert rank_test_p_value(x, y) == pytest.approx(scoring.separation_p_value(n, m, tasks))
+    same = np.ones((3, 2))
+    assert rank_test_p_value(same, same) == 1.0
+
+
+def test_rank_test_draws_splits_beyond_its_enumeration_limit(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from pldt_bench import scoring
+
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(0.6, 1, (7, 2)), rng.normal(0, 1, (7, 2))
+    exact = scoring.rank_test_p_value(x, y)  # C(14, 7) = 3432 splits per task
+    monkeypatch.setattr(scoring, "RANK_TEST_MAX_SPLITS", 3000)
+    drawn = scoring.rank_test_p_value(x, y, seed=1)
+    assert drawn == scoring.rank_test_p_value(x, y, seed=1)  # seeded
+    assert abs(drawn - exact) < 0.03 and 0 < drawn <= 1, (drawn, exact)
+
+
+def test_rank_test_refuses_bad_matrices() -> None:
+    from pldt_bench.scoring import rank_test_p_value
+
+    with pytest.raises(BenchError, match="same tasks"):
+        rank_test_p_value(np.ones((3, 2)), np.ones((3, 1)))
+    with pytest.raises(BenchError, match="NaN"):
+        rank_test_p_value(np.array([[np.nan]]), np.ones((3, 1)))

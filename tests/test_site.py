@@ -79,9 +79,10 @@ def test_site_is_self_contained_with_every_part(site: Path) -> None:
     assert "69.4" not in final  # the paper's numbers are never in a measured table
     # Each score cell carries its provenance.
     assert 'title="seeds 0, 1, 2; measured 2026-12-14; data cdcdcdcdcdcd; config ' in final
-    # pldt loses every hopper run to dt and wins every walker2d run: each resample gives
-    # P = 0.5 exactly, a zero-width interval, so the page says it cannot compare them.
-    assert "too few runs to compare pldt and dt: the interval has zero width" in page
+    # pldt loses every hopper run to dt and wins every walker2d run: P = 0.5 exactly, and the
+    # rank test finds nothing (p = 1).
+    assert ("no significant difference between pldt and dt: P(pldt &gt; dt) = 0.50, 95 % CI "
+            "[0.50, 0.50]; exact rank test p = 1, above 0.05") in page  # fmt: skip
 
 
 def _chromium() -> str:

@@ -15,7 +15,7 @@ from pldt_bench.catalog.suites import Suite
 from pldt_bench.errors import BenchError
 from pldt_bench.io import atomic_write_text
 from pldt_bench.report.plots import draw_figures
-from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, collect, verdict
+from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, collect
 from pldt_bench.report.tables import (
     WHICH,
     aggregates_table,
@@ -211,11 +211,7 @@ def render_markdown(
         if agg.improvement:
             lines += [f"{h}# Probability of improvement of {agg.reference} (final evaluation)", "",
                       improvement_table(agg), ""]  # fmt: skip
-            ref = str(agg.reference)
-            lines += [
-                f"- {verdict(ref, a, p, (agg.runs[ref], agg.runs[a]), len(agg.tasks))}"
-                for a, p in agg.improvement.items()
-            ]
+            lines += [f"- {agg.verdict(a)}" for a in agg.improvement]
             lines.append("")
     for seed_paper, (title, text) in REPORTED.items():
         reported = reported_table(res, seed_paper)

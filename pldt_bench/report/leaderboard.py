@@ -29,7 +29,6 @@ from pldt_bench.report.summary import (
     aggregates,
     claim_verdict,
     collect,
-    verdict,
 )
 from pldt_bench.report.tables import md_table
 from pldt_bench.results import ResultsStore
@@ -291,12 +290,13 @@ def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
         "## The seed paper's claims, judged",
         "",
         "Each suite that tests a claim of the seed paper states it (`[[claim]]` in its TOML); the "
-        "verdict is read off the 95 % stratified-bootstrap CI of the probability that one agent's "
-        "final score beats the other's: **holds** (above 0.5), **does not hold** (below), **not "
-        "distinguishable at this budget** (the CI includes 0.5), **undecided** (fewer than "
-        f"{MIN_RUNS_TO_COMPARE} complete seeds). Where every seed of one agent is above every "
-        "seed of the other (P = 1 or 0, a degenerate interval), the exact two-sided p-value of "
-        'that separation decides instead, at 0.05 (docs/runner.md, "Claims").',
+        "verdict reads the probability P that one agent's final score beats the other's: "
+        "**holds** when its 95 % stratified-bootstrap CI is above 0.5 and an exact stratified "
+        "rank test of P gives p ≤ 0.05, **does not hold** when the CI is below 0.5 and p ≤ 0.05, "
+        "**not distinguishable at this budget** otherwise, **undecided** with fewer than "
+        f"{MIN_RUNS_TO_COMPARE} complete seeds. Where every seed of one agent is above every "
+        "seed of the other (P = 1 or 0, a degenerate interval), the p-value alone decides "
+        '(docs/runner.md, "Claims").',
         "",
         *lines,
         "",
@@ -381,9 +381,8 @@ def _pldt_vs_dt(res: SuiteResults, agg: object) -> str | None:
     assert isinstance(agg, Aggregates)
     if agg.reference != "pldt" or "dt" not in agg.improvement:
         return None
-    p = agg.improvement["dt"]
     iqm = agg.intervals
-    text = verdict("PLDT", "DT", p, (agg.runs["pldt"], agg.runs["dt"]), len(agg.tasks))
+    text = agg.verdict("dt", names=("PLDT", "DT"))
     text = text[0].upper() + text[1:]
     if "pldt" in iqm and "dt" in iqm:
         a, b = iqm["pldt"]["iqm"], iqm["dt"]["iqm"]

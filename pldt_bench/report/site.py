@@ -37,7 +37,7 @@ from pldt_bench.report.leaderboard import (
     provenance_table,
 )
 from pldt_bench.report.plots import draw_figures
-from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, collect, verdict
+from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, collect
 from pldt_bench.report.tables import (
     WHICH,
     _best,
@@ -236,11 +236,7 @@ def render_page(
         "provenance; click a column header to sort.</p>"
     )
     if agg.improvement and agg.reference is not None:
-        ref = agg.reference
-        lines = [
-            verdict(ref, a, p, (agg.runs[ref], agg.runs[a]), len(agg.tasks))
-            for a, p in agg.improvement.items()
-        ]
+        lines = [agg.verdict(a) for a in agg.improvement]
         parts.append('<div class="headline"><ul>'
                      + "".join(f"<li>{_e(x)}</li>" for x in lines)
                      + "</ul></div>")  # fmt: skip

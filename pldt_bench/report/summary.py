@@ -30,7 +30,7 @@ from pldt_bench.scoring import (
     Interval,
     aggregate_intervals,
     probability_of_improvement,
-    separation_p_value,
+    rank_test_p_value,
     summarize_seeds,
 )
 
@@ -258,6 +258,15 @@ class Aggregates:
     """other agent → P(reference > other)."""
     left_out: Mapping[str, str]
     """agent → why it is not aggregated."""
+    p_values: Mapping[str, float] = field(default_factory=dict)
+    """other agent → the exact stratified rank test's p of P(reference > other)."""
+
+    def verdict(self, other: str, names: tuple[str, str] | None = None) -> str:
+        """:func:`verdict` of the reference against ``other`` (``names`` to print instead)."""
+        ref = str(self.reference)
+        a, b = names or (ref, other)
+        runs = (self.runs[ref], self.runs[other])
+        return verdict(a, b, self.improvement[other], runs, self.p_values[other])
 
 
 def aggregates(
@@ -275,12 +284,14 @@ def aggregates(
     intervals = aggregate_intervals(mats, reps=reps, seed=seed) if mats else {}
     ref = res.suite.reference_agent
     improvement: dict[str, Interval] = {}
+    p_values: dict[str, float] = {}
     if ref in mats:
         for a, m in mats.items():
             if a != ref:
                 improvement[a] = probability_of_improvement(mats[ref], m, reps=reps, seed=seed)
+                p_values[a] = rank_test_p_value(mats[ref], m, seed=seed)
     return Aggregates(tuple(tasks), intervals, {a: m.shape[0] for a, m in mats.items()}, ref,
-                      improvement, left)  # fmt: skip
+                      improvement, left, p_values)  # fmt: skip
 
 
 MIN_RUNS_TO_COMPARE = 3
@@ -288,26 +299,19 @@ MIN_RUNS_TO_COMPARE = 3
 the stratified bootstrap draws from 4 arrangements per task, and its interval says little."""
 
 
-SEPARATION_ALPHA = 0.05
-"""Complete separation (P = 1 or 0) is a verdict when its exact two-sided p-value
-(:func:`~pldt_bench.scoring.separation_p_value`) is at most this: the 95 % of the intervals."""
+RANK_TEST_ALPHA = 0.05
+"""A verdict needs the exact stratified rank test (:func:`~pldt_bench.scoring.rank_test_p_value`)
+at most this, as well as the interval off 0.5: the 95 % of the intervals."""
 
 
-def _separation(p: Interval, n: int, m: int, tasks: int) -> float | None:
-    """The exact p-value of a zero-width interval at P = 1 or 0 (None for any other interval)."""
-    if p.high - p.low > 0 or p.estimate not in (0.0, 1.0):
-        return None
-    return separation_p_value(n, m, tasks)
-
-
-def verdict(
-    ref: str, other: str, p: Interval, runs: tuple[int, int] = (3, 3), tasks: int = 1
-) -> str:
-    """One sentence on whether ``ref`` beats ``other``, read off the CI of P(ref > other);
-    ``runs`` are the two agents' runs per task, ``tasks`` how many tasks P averages over. Below
-    :data:`MIN_RUNS_TO_COMPARE` runs per task it never says "beats": the sentence starts "too
-    few runs to compare". Complete separation (P = 1 or 0: the bootstrap interval has zero
-    width) is judged by its exact p-value instead; another zero-width interval is no verdict."""
+def verdict(ref: str, other: str, p: Interval, runs: tuple[int, int], p_value: float) -> str:
+    """One sentence on whether ``ref`` beats ``other``: ``p`` is the bootstrap CI of
+    P(ref > other), ``runs`` the two agents' runs per task, ``p_value`` the exact stratified
+    rank test's (:func:`~pldt_bench.scoring.rank_test_p_value`). "beats" needs both the
+    interval off 0.5 and ``p_value`` at most :data:`RANK_TEST_ALPHA`: at 3 seeds the bootstrap
+    alone is lenient (8 of 9 pairs ordered can put its interval above 0.5, at a p of 0.2).
+    Complete separation (P = 1 or 0) has a zero-width interval, so the p-value alone decides
+    it. Below :data:`MIN_RUNS_TO_COMPARE` runs per task it never says "beats"."""
     stat = f"P({ref} > {other}) = {p.estimate:.2f}, 95 % CI [{p.low:.2f}, {p.high:.2f}]"
     n = min(runs)
     if n < 2:
@@ -316,33 +320,30 @@ def verdict(
     if n < MIN_RUNS_TO_COMPARE:
         return (f"too few runs to compare {ref} and {other}: {n} runs per task, a verdict needs "
                 f"{MIN_RUNS_TO_COMPARE} ({stat}).")  # fmt: skip
-    sep = _separation(p, *runs, tasks)
-    if sep is not None:
-        top, low = (ref, other) if p.estimate == 1.0 else (other, ref)
-        said = (f"every run of {top} above every run of {low} on every task ({stat}; the "
-                f"interval is degenerate, exact two-sided p = {sep:.3g})")  # fmt: skip
-        if sep <= SEPARATION_ALPHA:
-            return f"{top} beats {low}: {said}."
-        return (f"no significant difference between {ref} and {other}: {said}; a p above "
-                f"{SEPARATION_ALPHA}, more runs would decide.")  # fmt: skip
-    if p.high - p.low <= 0:
-        return (f"too few runs to compare {ref} and {other}: the interval has zero width, every "
-                f"bootstrap resample gave the same value ({stat}).")  # fmt: skip
-    if p.low > 0.5:
-        return f"{ref} beats {other}: {stat}, above 0.5."
-    if p.high < 0.5:
-        return f"{other} beats {ref}: {stat}, below 0.5."
-    return f"no significant difference between {ref} and {other}: {stat} includes 0.5."
+    top, low = (ref, other) if p.estimate > 0.5 else (other, ref)
+    separated = p.estimate in (0.0, 1.0)
+    stat += f"; exact rank test p = {p_value:.3g}"
+    if separated:
+        stat = f"every run of {top} above every run of {low} on every task ({stat})"
+    if p_value > RANK_TEST_ALPHA:
+        return (f"no significant difference between {ref} and {other}: {stat}, above "
+                f"{RANK_TEST_ALPHA}; more runs would decide.")  # fmt: skip
+    if separated or p.low > 0.5 or p.high < 0.5:
+        return f"{top} beats {low}: {stat}."
+    return (
+        f"no significant difference between {ref} and {other}: {stat}; the interval includes 0.5."
+    )
 
 
 def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: int = 0) -> str:
-    """One line judging a seed-paper claim from the stored final evaluations: "holds", "does
-    not hold" or "not distinguishable at this budget", read off the 95 % CI of
-    P(better > worse) over the claim's tasks and seeds; "undecided" while either agent lacks
-    :data:`MIN_RUNS_TO_COMPARE` complete runs on every task. Every seed of one agent above every
-    seed of the other (P = 1 or 0, a zero-width interval) is judged by its exact p-value
-    (:func:`~pldt_bench.scoring.separation_p_value`): 3 vs 3 seeds on one task is 0.10, not
-    enough; on two tasks 0.005."""
+    """One line judging a seed-paper claim from the stored final evaluations over the claim's
+    tasks and seeds: "holds" or "does not hold" when the 95 % CI of P(better > worse) is off 0.5
+    *and* the exact stratified rank test (:func:`~pldt_bench.scoring.rank_test_p_value`) gives
+    at most :data:`RANK_TEST_ALPHA`; "not distinguishable at this budget" otherwise; and
+    "undecided" while either agent lacks :data:`MIN_RUNS_TO_COMPARE` complete runs on every
+    task. Complete separation (P = 1 or 0, a zero-width interval) is decided by the p-value
+    alone: 3 vs 3 seeds on one task give 0.10, not enough; 5 vs 5, 0.008; 3 vs 3 on two tasks,
+    0.005."""
     tasks = list(claim.tasks) or res.normalised_tasks
     head = f"{claim.claim} ({claim.source})"
     where = ", ".join(tasks)
@@ -350,26 +351,22 @@ def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: in
     if x is None or y is None:
         return f"{head}: **undecided**: no complete runs of both agents on {where} yet."
     p = probability_of_improvement(x, y, reps=reps, seed=seed)
-    stat = (f"P({claim.better} > {claim.worse}) = {p.estimate:.2f}, 95 % CI [{p.low:.2f}, "
-            f"{p.high:.2f}]; final score {x.mean():.1f} vs {y.mean():.1f}; {min(len(x), len(y))} "
-            f"seeds on {where}")  # fmt: skip
     n = min(len(x), len(y))
+    stat = (f"P({claim.better} > {claim.worse}) = {p.estimate:.2f}, 95 % CI [{p.low:.2f}, "
+            f"{p.high:.2f}]; final score {x.mean():.1f} vs {y.mean():.1f}; {len(x)} vs {len(y)} "
+            f"seeds on {where}")  # fmt: skip
     if n < MIN_RUNS_TO_COMPARE:
         return f"{head}: **undecided** ({n} seeds, a verdict needs {MIN_RUNS_TO_COMPARE}): {stat}."
-    # A zero-width interval at 1 (or 0) is complete separation: every seed of one agent above
-    # every seed of the other on every task, judged by its exact p-value; anywhere else it is a
-    # degenerate resample.
-    sep = _separation(p, len(x), len(y), len(tasks))
-    if sep is not None:
-        stat += f"; every seed of one above every seed of the other: exact two-sided p = {sep:.3g}"
-        if sep > SEPARATION_ALPHA:
-            return (f"{head}: **not distinguishable at this budget** (complete separation, but "
-                    f"{len(x)} vs {len(y)} seeds cannot rule out chance at {SEPARATION_ALPHA}: "
-                    f"more seeds would decide): {stat}.")  # fmt: skip
-    elif p.high - p.low <= 0:
-        return f"{head}: **undecided** (the interval has zero width): {stat}."
-    if p.low > 0.5 or (sep is not None and p.estimate == 1.0):
-        return f"{head}: **holds**: {stat}."
-    if p.high < 0.5 or (sep is not None and p.estimate == 0.0):
+    p_value = rank_test_p_value(x, y, seed=seed)
+    separated = p.estimate in (0.0, 1.0)
+    stat += f"; exact rank test p = {p_value:.3g}"
+    if separated:
+        stat += ", every seed of one above every seed of the other"
+    if p_value > RANK_TEST_ALPHA:
+        why = f"the rank test's p is above {RANK_TEST_ALPHA}: more seeds would decide"
+        return f"{head}: **not distinguishable at this budget** ({why}): {stat}."
+    if separated or p.low > 0.5 or p.high < 0.5:
+        if p.estimate > 0.5:
+            return f"{head}: **holds**: {stat}."
         return f"{head}: **does not hold** ({claim.worse} scores higher): {stat}."
-    return f"{head}: **not distinguishable at this budget**: {stat}."
+    return f"{head}: **not distinguishable at this budget** (the interval includes 0.5): {stat}."

@@ -16,7 +16,7 @@ import numpy as np
 
 from pldt_bench.catalog import get_task
 from pldt_bench.catalog.agents import load_card
-from pldt_bench.report.summary import Aggregates, SuiteResults, verdict
+from pldt_bench.report.summary import Aggregates, SuiteResults
 from pldt_bench.runner.runs import task_label
 from pldt_bench.scoring import Interval
 
@@ -160,14 +160,11 @@ def improvement_table(agg: Aggregates) -> str:
         runs = (agg.runs[ref], agg.runs[a])
         ci = f"[{p.low:.2f}, {p.high:.2f}]" if min(runs) > 1 else "no CI (1 run)"
         rows.append(
-            [
-                f"{ref} > {a}",
-                f"{p.estimate:.2f}",
-                ci,
-                verdict(ref, a, p, runs, len(agg.tasks)).split(":")[0],
-            ]
-        )
-    return md_table(["comparison", f"P({ref} > other)", "95 % CI", "reading"], rows)
+            [f"{ref} > {a}", f"{p.estimate:.2f}", ci, f"{agg.p_values[a]:.3g}",
+             agg.verdict(a).split(":")[0]]
+        )  # fmt: skip
+    headers = ["comparison", f"P({ref} > other)", "95 % CI", "rank test p", "reading"]
+    return md_table(headers, rows)
 
 
 SEED_PAPER_SOURCE = "Seed paper"
