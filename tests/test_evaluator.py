@@ -145,6 +145,13 @@ def test_cheetah_dir_evaluates_both_directions() -> None:
     back = EvalResult.from_json(json.loads(json.dumps(r.to_json())))
     np.testing.assert_array_equal(back.per_direction[-1.0].returns, bwd.returns)
     assert back.to_json() == r.to_json()
+    # The report splits a stored evaluation by this layout (equal counts, the task's order).
+    from pldt_bench.report.summary import direction_scores
+
+    key = "normalized" if ready else "returns"
+    record = {"score": 1.0 if ready else None, key: list(getattr(r, key))}
+    split = direction_scores(record, get_task("cheetah-dir-expert").directions)
+    assert split == pytest.approx({d: getattr(x, key).mean() for d, x in r.per_direction.items()})
 
 
 def test_agent_evaluation_is_deterministic() -> None:

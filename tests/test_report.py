@@ -479,3 +479,43 @@ def test_leaderboard_lists_the_shipped_suites_claims(tmp_path: Path) -> None:
     text = "\n".join(lines)
     assert lines and lines[0] == "## The seed paper's claims, judged"
     assert "`cpu-leaderboard`: PLDT beats DT" in text and "**undecided**" in text
+
+
+def test_a_multi_direction_task_is_also_shown_per_direction(tmp_path: Path) -> None:
+    from pldt_bench.report import render_markdown
+    from pldt_bench.report.summary import collect
+
+    path = tmp_path / "dir" / "rep.toml"
+    path.parent.mkdir()
+    path.write_text(SUITE.replace('["hopper-medium", "walker2d-medium"]', '["cheetah-dir-expert"]'))
+    st = ResultsStore(tmp_path / "dir-results")
+    # The evaluator's layout: each direction's episodes in the task's order (+1, then -1).
+    halves = {"pldt": ([60.0, 62.0], [90.0, 92.0]), "dt": ([-10.0, 10.0], [0.0, 4.0])}
+    for spec in expand(load_suite(path)):
+        if spec.agent_id not in halves or spec.seed > 1:
+            continue
+        fwd, bwd = halves[spec.agent_id]
+        normalized = [x + spec.seed for x in fwd + bwd]
+        rf = st.run_file(spec.suite, spec.key)
+        rf.write_header({"run": spec.key, "config_hash": spec.config_hash, "task": spec.task_id})
+        rf.write_eval({"run": spec.key, "step": 100, "steps": 100, "returns": normalized,
+                       "lengths": [200] * 4, "normalized": normalized,
+                       "return_mean": float(np.mean(normalized)),
+                       "score": float(np.mean(normalized)), "time": "2026-12-18T00:00:00Z"})  # fmt: skip
+    res = collect(load_suite(path), st)
+    cell = res.cell("pldt", "cheetah-dir-expert")
+    assert cell is not None and cell.by_direction == {
+        1.0: {0: 61.0, 1: 62.0},
+        -1.0: {0: 91.0, 1: 92.0},
+    }
+    md = render_markdown(res, None)
+    table = md.split("## Per direction (final evaluation)", 1)[1]
+    assert "| agent | forward (+1) | backward (−1) | both | seeds |" in table
+    assert "| pldt | 61.5 ± 0.5 | 91.5 ± 0.5 | 76.5 ± 0.5 | 2 of 3 |" in table
+    assert "| dt | 0.5 ± 0.5 | 2.5 ± 0.5 | 1.5 ± 0.5 | 2 of 3 |" in table
+    assert "| bc |" not in table  # nothing stored
+    # Other tasks have no such section.
+    other = tmp_path / "rep.toml"
+    other.write_text(SUITE)
+    fill(plain := ResultsStore(tmp_path / "results"), other, FINAL)
+    assert "Per direction" not in render_markdown(collect(load_suite(other), plain), None)

@@ -19,6 +19,8 @@ from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, coll
 from pldt_bench.report.tables import (
     WHICH,
     aggregates_table,
+    direction_table,
+    direction_tasks,
     improvement_table,
     md_table,
     reported_table,
@@ -145,6 +147,26 @@ VARIANT_HEADINGS = {
 }
 
 
+DIRECTION_HEADING = (
+    "Per direction (final evaluation)",
+    "A multi-direction task's score is the mean over its directions' episodes (the same number "
+    "each), every episode normalised by its own direction's references. Here each direction is "
+    "shown alone: mean ± std over seeds of that direction's episodes.",
+)
+
+
+def direction_section(res: SuiteResults, h: str = "#") -> list[str]:
+    """Markdown lines of the per-direction tables (one per multi-direction task)."""
+    tasks = direction_tasks(res)
+    if not tasks:
+        return []
+    title, text = DIRECTION_HEADING
+    lines = [f"{h}# {title}", "", text, ""]
+    for task in tasks:
+        lines += [f"**{task}**", "", direction_table(res, task), ""]
+    return lines
+
+
 def variant_section(res: SuiteResults, h: str = "#") -> list[str]:
     """Markdown lines of the reward-variant tables (one per task); none without variants."""
     kind, groups = variant_groups(res)
@@ -198,6 +220,7 @@ def render_markdown(
     for which in ("final", "best"):
         lines += [f"{h}# {WHICH[which]}", "", score_table(res, which), ""]
     lines += variant_section(res, h)
+    lines += direction_section(res, h)
     if agg is not None and agg.intervals:
         lines += [
             f"{h}# Aggregate statistics (final evaluation)",

@@ -28,7 +28,7 @@ from typing import Any
 
 from pldt_bench.catalog.suites import list_suites
 from pldt_bench.io import atomic_write_text
-from pldt_bench.report import REPORTED, budget_table, notes
+from pldt_bench.report import DIRECTION_HEADING, REPORTED, budget_table, notes
 from pldt_bench.report.leaderboard import (
     MAIN,
     PLOTS,
@@ -43,6 +43,8 @@ from pldt_bench.report.tables import (
     _best,
     aggregates_table,
     average_row,
+    direction_table,
+    direction_tasks,
     improvement_table,
     reported_table,
     row_values,
@@ -242,6 +244,11 @@ def render_page(
                      + "</ul></div>")  # fmt: skip
     for which in ("final", "best"):
         parts.append(_section(WHICH[which], which, score_table_html(res, which)))
+    if direction_tasks(res):
+        title, text = DIRECTION_HEADING
+        parts.append(_section(title, "directions", f"<p>{_e(text)}</p>" + "".join(
+            f"<p><b>{_e(t)}</b></p>" + md_table_html(direction_table(res, t))
+            for t in direction_tasks(res))))  # fmt: skip
     if agg.intervals:
         parts.append(_section(
             "Aggregate statistics (final evaluation)", "aggregates",

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from pldt_bench.catalog import get_task
 from pldt_bench.catalog.suites import Claim, Suite
 from pldt_bench.results import ResultsStore, RunRecords
 from pldt_bench.runner.runs import RunSpec, expand, stored_runs, task_label
@@ -99,6 +100,9 @@ class Cell:
     """Seed → training wall time of the complete run (seconds)."""
     provenance: Provenance = Provenance()
     """Seeds, dates, data, configuration and code of the cell's own runs."""
+    by_direction: Mapping[float, Mapping[int, float]] = field(default_factory=dict)
+    """Multi-direction Cheetah-dir: direction → seed → final score over that direction's
+    episodes alone (empty for other tasks; see :func:`direction_scores`)."""
 
     @property
     def n(self) -> int:
@@ -161,9 +165,22 @@ class SuiteResults:
         ]
 
 
+def direction_scores(e: Mapping[str, Any], directions: Sequence[float]) -> dict[float, float]:
+    """One evaluation's mean score per direction of a multi-direction task: the evaluator runs
+    the same number of episodes for each direction, in the task's ``directions`` order, and
+    stores them concatenated (:func:`pldt_bench.evaluation.evaluate`; a test pins that layout),
+    each normalised by its own direction's references. Empty when the episodes do not split."""
+    per = e.get("normalized") if e.get("score") is not None else e.get("returns")
+    if len(directions) < 2 or not per or len(per) % len(directions):
+        return {}
+    chunks = np.split(np.asarray(per, dtype=np.float64), len(directions))
+    return {float(d): float(c.mean()) for d, c in zip(directions, chunks, strict=True)}
+
+
 def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRecords],
-          expected: Mapping[str, str]) -> Cell:  # fmt: skip
+          expected: Mapping[str, str], directions: Sequence[float] = ()) -> Cell:  # fmt: skip
     final, best, curves, walls = {}, {}, {}, {}
+    by_direction: dict[float, dict[int, float]] = {}
     raw, stale = False, False
     checksums: set[str] = set()
     hashes: set[str] = set()
@@ -187,12 +204,15 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
         fin = rec.final()
         if fin is not None:
             final[seed] = eval_score(fin)
+            for d, v in direction_scores(fin, directions).items():
+                by_direction.setdefault(d, {})[seed] = v
             best[seed] = max(eval_score(e) for e in rec.evals)
             if fin.get("train_wall_time") is not None:
                 walls[seed] = float(fin["train_wall_time"])
     prov = Provenance(tuple(sorted(curves)), tuple(sorted(checksums)), tuple(sorted(hashes)),
                       tuple(sorted(revisions)), tuple(sorted(dates)))  # fmt: skip
-    return Cell(agent, task, len(seeds), final, best, curves, raw, stale, walls, prov)
+    return Cell(agent, task, len(seeds), final, best, curves, raw, stale, walls, prov,
+                by_direction)  # fmt: skip
 
 
 def collect(
@@ -210,8 +230,11 @@ def collect(
         aid = key.split("/")[0]
         if aid not in agents:
             agents.append(aid)
-    tasks = [task_label(t.id, k) for t in suite.tasks for k in suite.reward_intervals]
-    cells = {(a, t): _cell(a, t, suite.seeds, stored, expected) for a in agents for t in tasks}
+    labels = {task_label(t.id, k): t.id for t in suite.tasks for k in suite.reward_intervals}
+    tasks = list(labels)
+    directions = {t: get_task(labels[t]).directions for t in tasks}
+    cells = {(a, t): _cell(a, t, suite.seeds, stored, expected, directions[t])
+             for a in agents for t in tasks}  # fmt: skip
     not_run: list[str] = []
     if only_stored:
         not_run = [t for t in tasks if not any(cells[(a, t)].curves for a in agents)]

@@ -18,7 +18,7 @@ from pldt_bench.catalog import get_task
 from pldt_bench.catalog.agents import load_card
 from pldt_bench.report.summary import Aggregates, SuiteResults
 from pldt_bench.runner.runs import task_label
-from pldt_bench.scoring import Interval
+from pldt_bench.scoring import Interval, summarize_seeds
 
 WHICH = {
     "final": "Final evaluation: score at the run's last step",
@@ -283,3 +283,37 @@ def variant_table(
             seeds = f"{lo} of {asked}" if lo == hi else f"{lo}–{hi} of {asked}"
             rows.append([a, *cells, seeds])
     return md_table(["agent", *(col for col, _ in columns), "seeds"], rows)
+
+
+def direction_tasks(res: SuiteResults) -> list[str]:
+    """The suite's multi-direction tasks with a complete run of some agent."""
+    return [t for t in res.tasks
+            if any((c := res.cell(a, t)) is not None and c.by_direction for a in res.agents)]  # fmt: skip
+
+
+def _direction_name(d: float) -> str:
+    return {1.0: "forward (+1)", -1.0: "backward (−1)"}.get(d, f"direction {d:+g}")
+
+
+def direction_table(res: SuiteResults, task: str) -> str:
+    """Agent × direction table of one multi-direction task (final evaluation): each direction's
+    score over its own episodes, mean ± std over seeds, then both together (the task's cell)."""
+    asked = len(res.suite.seeds)
+    directions = sorted({d for a in res.agents if (c := res.cell(a, task)) is not None
+                         for d in c.by_direction}, reverse=True)  # fmt: skip
+    rows = []
+    for a in res.agents:
+        c = res.cell(a, task)
+        if c is None or not c.by_direction:
+            continue
+        cells = []
+        for d in directions:
+            vals = np.array(list(c.by_direction.get(d, {}).values()))
+            s = summarize_seeds(vals) if len(vals) else None
+            cells.append("—" if s is None else
+                         (f"{_num(s.mean)} ± {_num(s.std)}" if len(vals) > 1 else _num(s.mean)))  # fmt: skip
+        m, sd = c.stats() or (0.0, 0.0)
+        both = f"{_num(m)} ± {_num(sd)}" if c.n > 1 else _num(m)
+        rows.append([a, *cells, both + (" †" if c.stale else ""), f"{c.n} of {asked}"])
+    headers = ["agent", *(_direction_name(d) for d in directions), "both", "seeds"]
+    return md_table(headers, rows)
