@@ -66,9 +66,29 @@ def summarize_seeds(scores: np.ndarray, ddof: int = 0) -> SeedSummary:
 
 def iqm(scores: np.ndarray) -> float:
     """Interquartile mean (25 % trimmed mean) over all runs × tasks entries."""
-    from scipy.stats import trim_mean
+    return float(_iqm(np.asarray(scores, dtype=np.float64)))
 
-    return float(trim_mean(np.asarray(scores, dtype=np.float64), proportiontocut=0.25, axis=None))
+
+def _iqm(scores: np.ndarray) -> np.floating:
+    """rliable's ``aggregate_iqm`` (``scipy.stats.trim_mean(scores, 0.25, axis=None)``),
+    computed as scipy computes it (the same partition, then the mean of the middle), without
+    scipy's per-call argument handling: the bootstrap calls it thousands of times.
+    ``tests/test_scoring.py`` checks it equals rliable's to the last bit."""
+    a = np.ravel(scores)
+    low = int(0.25 * a.size)
+    high = a.size - low
+    return np.mean(np.partition(a, (low, high - 1))[low:high])
+
+
+def _improvement(x: np.ndarray, y: np.ndarray) -> np.floating:
+    """rliable's ``probability_of_improvement``: the Mann-Whitney U of each task's runs over
+    n·m (ties count a half), averaged over tasks. Counted pairwise for all tasks at once instead
+    of one ``scipy.stats.mannwhitneyu`` per task: U is the same exact count either way, so the
+    value equals rliable's to the last bit (``tests/test_scoring.py``) at a fraction of the
+    cost, which the bootstrap pays per resample."""
+    gt = (x[:, None, :] > y[None, :, :]).sum(axis=(0, 1))
+    eq = (x[:, None, :] == y[None, :, :]).sum(axis=(0, 1))
+    return np.mean((gt + 0.5 * eq) / (x.shape[0] * y.shape[0]))
 
 
 @dataclass(frozen=True)
@@ -132,9 +152,7 @@ def aggregate_intervals(
     data = {k: _check_matrix(k, v) for k, v in scores.items()}
 
     def fn(x: np.ndarray) -> np.ndarray:
-        return np.array(
-            [metrics.aggregate_mean(x), metrics.aggregate_median(x), metrics.aggregate_iqm(x)]
-        )
+        return np.array([metrics.aggregate_mean(x), metrics.aggregate_median(x), _iqm(x)])
 
     point, ci = _bootstrap(data, fn, reps, confidence, seed)
     return {
@@ -152,14 +170,11 @@ def probability_of_improvement(
     """P(X > Y) averaged over tasks with a stratified-bootstrap CI (rliable).
 
     ``x`` and ``y`` have shape (n_runs, n_tasks) over the same tasks (runs may differ)."""
-    from rliable import metrics
 
     x, y = _check_matrix("x", x), _check_matrix("y", y)
     if x.shape[1] != y.shape[1]:
         raise BenchError(f"both agents need the same tasks: {x.shape[1]} vs {y.shape[1]} columns")
-    point, ci = _bootstrap(
-        {"pair": (x, y)}, metrics.probability_of_improvement, reps, confidence, seed
-    )
+    point, ci = _bootstrap({"pair": (x, y)}, _improvement, reps, confidence, seed)
     low, high = np.ravel(ci["pair"])
     return Interval(float(np.ravel(point["pair"])[0]), float(low), float(high))
 

@@ -158,3 +158,21 @@ def test_rank_test_refuses_bad_matrices() -> None:
         rank_test_p_value(np.ones((3, 2)), np.ones((3, 1)))
     with pytest.raises(BenchError, match="NaN"):
         rank_test_p_value(np.array([[np.nan]]), np.ones((3, 1)))
+
+
+def test_fast_statistics_equal_rliables_to_the_last_bit() -> None:
+    """The bootstrap's per-resample statistics are computed here without scipy's per-call
+    overhead; they must be rliable's own, bit for bit, ties and identical columns included."""
+    from rliable import metrics
+
+    rng = np.random.default_rng(0)
+    for i in range(500):
+        n, m, tasks = (int(v) for v in rng.integers(1, 7, 3))
+        x = rng.normal(size=(n, tasks)).round(int(rng.integers(0, 3)))
+        y = x.copy() if i % 5 == 0 and n == m else rng.normal(size=(m, tasks)).round(1)
+        assert scoring._improvement(x, y) == metrics.probability_of_improvement(x, y)
+        assert scoring._iqm(x) == metrics.aggregate_iqm(x)
+    x, y = rng.normal(1, 1, (3, 4)), rng.normal(0, 1, (3, 4))
+    fast = scoring._bootstrap({"p": (x, y)}, scoring._improvement, 300, 0.95, 0)
+    slow = scoring._bootstrap({"p": (x, y)}, metrics.probability_of_improvement, 300, 0.95, 0)
+    np.testing.assert_array_equal(fast[1]["p"], slow[1]["p"])
