@@ -62,3 +62,27 @@ def test_results_on_other_data_are_stale_and_moved_aside(tmp_path: Path) -> None
     assert store.suites() == []  # the kept copy is never read as a suite
     (state,) = plan([spec], store, runs)
     assert not state.stale and not state.complete
+
+
+def test_the_leaderboards_run_count_is_the_dry_runs(tmp_path: Path) -> None:
+    from pldt_bench.report.leaderboard import run_status
+    from pldt_bench.runner.driver import is_complete
+
+    (tmp_path / "stale.toml").write_text(SUITE.replace("seeds = [0]", "seeds = [0, 1, 2, 3]"))
+    specs = expand(load_suite(tmp_path / "stale.toml"))
+    store = ResultsStore(tmp_path / "results")
+    pinned = resolve("hopper-medium")[0].checksum
+    _store_run(store, specs[0], pinned)  # complete
+    _store_run(store, specs[1], "sha256:" + "ab" * 32)  # complete on rebuilt data: stale
+    partial = _store_run(store, specs[2], pinned)  # its final evaluation missing
+    partial.write_text("".join(partial.read_text().splitlines(keepends=True)[:2]))
+    # specs[3]: nothing stored
+    states = plan(specs, store, tmp_path / "runs")
+    assert [s.complete for s in states] == [is_complete(store, s) for s in specs]
+    assert [s.complete for s in states] == [True, False, False, False]
+    # A file of another configuration is refused by plan() and simply not complete here.
+    other = _store_run(store, specs[3], pinned)
+    other.write_text(other.read_text().replace(specs[3].config_hash, "sha256:other"))
+    assert not is_complete(store, specs[3])
+    table = "\n".join(run_status(store, [str(tmp_path / "stale.toml")]))
+    assert "| `stale` | 1 of 4 | 1 of 4 | — | `pldt-bench run stale` |" in table, table

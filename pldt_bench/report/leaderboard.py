@@ -303,6 +303,38 @@ def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
     ]
 
 
+def run_status(store: ResultsStore, suites: Sequence[str]) -> list[str]:
+    """Markdown lines: every shipped suite's complete runs (as ``pldt-bench run SUITE
+    --dry-run`` counts them), its shared runs apart."""
+    from pldt_bench.runner.driver import is_complete
+
+    rows = []
+    for suite in map(load_suite, suites):
+        name = suite.name
+        grid = expand(suite)
+        own = [s for s in grid if s.suite == name]
+        shared = [s for s in grid if s.suite != name]
+        done_own = sum(is_complete(store, s) for s in own)
+        done_shared = sum(is_complete(store, s) for s in shared)
+        homes = ", ".join(sorted({f"`{s.suite}`" for s in shared}))
+        rows.append([
+            f"`{name}`", f"{done_own + done_shared} of {len(grid)}", f"{done_own} of {len(own)}",
+            f"{done_shared} of {len(shared)} (stored in {homes})" if shared else "—",
+            "all complete" if done_own + done_shared == len(grid) else f"`pldt-bench run {name}`",
+        ])  # fmt: skip
+    return [
+        "## Runs complete",
+        "",
+        "Per shipped suite, the runs whose final evaluation is stored at the suite's "
+        "configuration, trained on the data its card pins now: what `pldt-bench run SUITE "
+        "--dry-run` counts complete. A shared run (`runs_from`) is stored once, in the suite "
+        "that defines it, and counts in both.",
+        "",
+        md_table(["suite", "complete", "own runs", "shared runs", "to finish"], rows),
+        "",
+    ]
+
+
 def render_leaderboard(
     store: ResultsStore, *, reps: int = 2000, results_label: str = "results/",
     plots_dir: Path | None = None, plots_link: str = "",
@@ -323,6 +355,7 @@ def render_leaderboard(
     ]
     lines += claims_section(store, reps=reps)
     lines += NOT_JUDGED
+    lines += run_status(store, list_suites())
     if MAIN not in suites:
         lines += [f"No results of `{MAIN}` are committed yet: `pldt-bench run {MAIN} --workers 2` "
                   f"(resumable; `--dry-run` estimates its CPU-hours), then `pldt-bench leaderboard`.",

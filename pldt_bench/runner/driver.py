@@ -93,6 +93,19 @@ def plan(runs: Sequence[RunSpec], store: ResultsStore, runs_root: str | Path) ->
     return out
 
 
+def is_complete(store: ResultsStore, spec: RunSpec) -> bool:
+    """Whether the store holds the run's final evaluation at its configuration, trained on the
+    data its card pins now: what :func:`plan` counts complete, read without refusing a file
+    of another configuration (that run is simply not complete)."""
+    path = store.run_path(spec.suite, spec.key)
+    if not path.is_file():
+        return False
+    records = store.read(spec.suite, spec.key)
+    if records.config_hash not in (None, spec.config_hash):
+        return False
+    return spec.train.steps in records.steps_done and not stale_checksum(store, spec)
+
+
 def stale_checksum(store: ResultsStore, spec: RunSpec) -> str:
     """The dataset checksum a run's stored results record, if the task's dataset card now pins
     another one; '' when they agree, when the card pins none, or for a suite's own data file."""
