@@ -10,8 +10,9 @@ What it measures, on one torch thread (issue 17 §1):
   peak; the update's matmuls replayed alone at their own shapes (``gemm_ms``: what the update
   would cost if nothing but its GEMMs took time) and their share of the update; the batch
   sampler's time as a fraction of a step;
-- the evaluation policy's time per batched step at 10 and 50 environments, its FLOPs and
-  fraction of peak (sequence models with a full K-step window), and the raw environment step
+- the evaluation policy's time per batched step at 10 and 50 environments, its FLOPs,
+  fraction of peak and GEMM share (its matmuls replayed alone, as for the update; sequence
+  models with a full K-step window), and the raw environment step
   of the same 10 environments (random actions), for comparison.
 
 Data are random, shaped like the task (``--task``): speed depends on shapes, not values.
@@ -232,7 +233,8 @@ def bench_agent(
                 policy.act(obs, reward)
             e_flops = count_flops(lambda: policy.act(obs, reward))  # noqa: B023
             e_ms, _ = _median_times(lambda: policy.act(obs, reward), max(steps, 3))  # noqa: B023
-            out[str(n)] = {"ms_per_step": e_ms, "gflop_per_step": e_flops / 1e9}
+            e_gemm = gemm_ms(lambda: policy.act(obs, reward))  # noqa: B023
+            out[str(n)] = {"ms_per_step": e_ms, "gflop_per_step": e_flops / 1e9, "gemm_ms": e_gemm}
     cfg = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
     return Row(label, settings, cfg, ms, ms_wall, flops / 1e9, gemm, sample_ms, out)
 
@@ -359,7 +361,8 @@ def render(result: dict[str, Any]) -> str:
         + ")",
         "ms = this thread's CPU time, median; on a shared machine compare rows, not runs.",
         "GEMM ms: the update's matmuls replayed alone at their own shapes; GEMM share = GEMM ms "
-        "/ ms/update (the rest is not GEMM: small ops, allocation, Python, optimizer).",
+        "/ ms/update (the rest is not GEMM: small ops, allocation, Python, optimizer); "
+        "GEMM@n: the same share of one evaluation step at n envs.",
         "",
     ]
     headers = [
@@ -367,7 +370,7 @@ def render(result: dict[str, Any]) -> str:
         "GEMM share", "sample",
     ]  # fmt: skip
     for n in envs:
-        headers += [f"eval ms@{n}", f"%peak@{n}"]
+        headers += [f"eval ms@{n}", f"%peak@{n}", f"GEMM@{n}"]
     rows = []
     for r in result["rows"]:
         cells = [
@@ -377,8 +380,11 @@ def render(result: dict[str, Any]) -> str:
         ]  # fmt: skip
         for n in envs:
             e = r["eval"].get(n)
-            cells += ["—", "—"] if e is None else [
-                f"{e['ms_per_step']:.2f}", f"{100 * e['fraction_of_peak']:.0f}"
+            share = "—"
+            if e is not None and e.get("gemm_ms") is not None and e["ms_per_step"]:
+                share = f"{100 * e['gemm_ms'] / e['ms_per_step']:.0f}%"  # older files lack it
+            cells += ["—", "—", "—"] if e is None else [
+                f"{e['ms_per_step']:.2f}", f"{100 * e['fraction_of_peak']:.0f}", share
             ]  # fmt: skip
         rows.append(cells)
     return "\n".join(head) + render_table(headers, rows)
