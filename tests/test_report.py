@@ -50,15 +50,30 @@ FINAL = {
 }
 
 
+OLD = "sha256:" + "ab" * 32
+"""Data no card pins any more (the runs' data was rebuilt since)."""
+
+
+def pinned(task: str) -> str:
+    """The checksum the task's dataset card pins now: the data a fresh run trains on."""
+    from pldt_bench.catalog import get_task
+    from pldt_bench.catalog.datasets import dataset_registry
+
+    return str(dataset_registry()[get_task(task).dataset_id].checksum)
+
+
 def fill(store: ResultsStore, suite_path: Path | str, final: dict, *, suite_name: str | None = None,
-         extra_agent: str | None = None) -> None:  # fmt: skip
+         extra_agent: str | None = None, checksum: str | None = None) -> None:  # fmt: skip
+    """Store ``final`` scores as runs of the suite, trained on ``checksum`` (default: the data
+    each task's card pins now)."""
     suite = load_suite(suite_path)
     for spec in expand(suite):
         scores = final.get((spec.agent_id, spec.task_id))
         if scores is None or spec.seed >= len(scores):
             continue
         _write(store, spec.suite, spec.key, spec.config_hash, spec.task_id, spec.train.steps,
-               scores[spec.seed], dt_walker=(spec.agent_id, spec.task_id) == ("dt", "walker2d-medium"))  # fmt: skip
+               scores[spec.seed], dt_walker=(spec.agent_id, spec.task_id) == ("dt", "walker2d-medium"),
+               checksum=checksum)  # fmt: skip
         if extra_agent and spec.agent_id == "dt":
             key = spec.key.replace("dt/", f"{extra_agent}/")
             _write(
@@ -69,13 +84,15 @@ def fill(store: ResultsStore, suite_path: Path | str, final: dict, *, suite_name
                 spec.task_id,
                 spec.train.steps,
                 scores[spec.seed] + 100,
+                checksum=checksum,
             )
 
 
 def _write(store: ResultsStore, suite: str, key: str, h: str, task: str, steps: int, score: float,
-           dt_walker: bool = False) -> None:  # fmt: skip
+           dt_walker: bool = False, checksum: str | None = None) -> None:  # fmt: skip
     rf = store.run_file(suite, key)
-    rf.write_header({"run": key, "config_hash": h, "task": task, "dataset_checksum": "sha256:" + "ab" * 32,
+    data = checksum or pinned(task)
+    rf.write_header({"run": key, "config_hash": h, "task": task, "dataset_checksum": data,
                      "versions": {"gymnasium": "1.4.0", "mujoco": "4.0.1", "torch": "2.13.0"},
                      "git_revision": "0123456789abcdef", "config": {"n_embd": 64}, "train": {"steps": steps}})  # fmt: skip
     for step, s in ((steps // 2, 90.0 if dt_walker else score - 10), (steps, score)):
@@ -121,6 +138,7 @@ def test_tables_and_statistics(store: tuple[Path, ResultsStore]) -> None:
     assert _row(md, final, "**average**")[1:] == ["62.0", "51.0", "25.8", "**151.0**"]
     assert _row(md, final, "walker2d-medium")[2] == "60.0 ± 0.0 †"
     assert "dt on walker2d-medium (†): stored with another configuration" in md
+    assert "(†): trained on data" not in md  # every run trained on the data pinned now
     best = _row(md, "Best evaluation", "walker2d-medium")
     assert best[2] == "90.0 ± 0.0 †"  # dt's best is its first evaluation
     assert "bc on hopper-medium: 2 of 3 seeds complete" in md
@@ -219,7 +237,7 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
     tasks = [t.id for t in load_suite("cpu-leaderboard").tasks]
     scores = {("pldt", t): [60.0, 61.0, 62.0] for t in tasks}
     scores |= {("dt", t): [50.0, 59.0, 65.0] for t in tasks}
-    fill(st, "cpu-leaderboard", scores)
+    fill(st, "cpu-leaderboard", scores, checksum=OLD)
     text = render_leaderboard(st, reps=200)
     assert text.startswith("# pldt-bench leaderboard") and "do not edit by hand" in text
     assert "Measured 2026-12-13; seeds 0, 1, 2; 72 evaluations" in text
@@ -422,7 +440,7 @@ def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
     path = tmp_path / "rep.toml"
     path.write_text(SUITE + CLAIMS)
     st = ResultsStore(tmp_path / "results")
-    fill(st, path, FINAL)
+    fill(st, path, FINAL, checksum=OLD)
     suite = load_suite(path)
     res = collect(suite, st, only_stored=True)
     holds, opposite, few = (claim_verdict(res, c, reps=500) for c in suite.claims)

@@ -86,3 +86,27 @@ def test_the_leaderboards_run_count_is_the_dry_runs(tmp_path: Path) -> None:
     assert not is_complete(store, specs[3])
     table = "\n".join(run_status(store, [str(tmp_path / "stale.toml")]))
     assert "| `stale` | 1 of 4 | 1 of 4 | — | `pldt-bench run stale` |" in table, table
+
+
+def test_a_cell_trained_on_rebuilt_data_is_marked_with_the_reason(tmp_path: Path) -> None:
+    from pldt_bench.report import notes
+    from pldt_bench.report.summary import collect
+    from pldt_bench.report.tables import score_table, summary_csv
+
+    (tmp_path / "stale.toml").write_text(
+        SUITE.replace('card = "bc"', 'card = "bc"\n[[agent]]\ncard = "dt"')
+    )
+    bc, dt = expand(load_suite(tmp_path / "stale.toml"))
+    store = ResultsStore(tmp_path / "results")
+    _store_run(store, bc, resolve("hopper-medium")[0].checksum)
+    _store_run(store, dt, "sha256:" + "ab" * 32)  # the card pins other data now
+    res = collect(load_suite(tmp_path / "stale.toml"), store)
+    assert not res.cell("bc", "hopper-medium").rebuilt  # type: ignore[union-attr]
+    assert res.cell("dt", "hopper-medium").rebuilt  # type: ignore[union-attr]
+    assert "| hopper-medium | **1.0** | **1.0** † |" in score_table(res)
+    assert "dt on hopper-medium (†): trained on data its card no longer pins" in " ".join(
+        notes(res)
+    )
+    assert summary_csv(res).splitlines()[2].endswith(",False,True")  # stale, rebuilt
+    # What the table marks is what the dry run redoes.
+    assert [s.complete for s in plan([bc, dt], store, tmp_path / "runs")] == [True, False]

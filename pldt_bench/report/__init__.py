@@ -113,10 +113,8 @@ def notes(res: SuiteResults) -> list[str]:
             )
         elif c.n == 0 and a in [x.id for x in res.suite.agents]:
             out.append(f"{a} on {t}: no results yet")
-        if c.stale:
-            out.append(
-                f"{a} on {t} (†): stored with another configuration than the suite now gives"
-            )
+        if c.outdated():
+            out.append(f"{a} on {t} (†): {c.outdated()}")
     if res.not_run:
         out.append(f"not run yet, left out of these tables: {', '.join(res.not_run)}")
     mine = {t.id for t in res.suite.tasks}

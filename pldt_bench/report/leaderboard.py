@@ -29,6 +29,7 @@ from pldt_bench.report.summary import (
     aggregates,
     claim_verdict,
     collect,
+    pinned_checksums,
 )
 from pldt_bench.report.tables import md_table
 from pldt_bench.results import ResultsStore
@@ -173,20 +174,9 @@ def _rev(x: str) -> str:
 
 def _current_checksums(res: SuiteResults) -> dict[str, str]:
     """Task label → the checksum its dataset card pins now (tasks with a card and a pin)."""
-
-    cards = dataset_registry()
-    out = {}
-    for t in res.suite.tasks:
-        if t.dataset_file:
-            continue
-        try:
-            card = cards[get_task(t.id).dataset_id]
-        except (BenchError, KeyError):
-            continue
-        if card.checksum:
-            for k in res.suite.reward_intervals:
-                out[task_label(t.id, k)] = card.checksum
-    return out
+    pinned = pinned_checksums(res.suite)
+    return {task_label(t.id, k): pinned[t.id] for t in res.suite.tasks
+            for k in res.suite.reward_intervals if t.id in pinned}  # fmt: skip
 
 
 def provenance_section(res: SuiteResults, h: str = "###") -> list[str]:

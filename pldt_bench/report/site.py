@@ -193,11 +193,11 @@ def score_table_html(res: SuiteResults, which: str) -> str:
             text = f"{m:.1f} ± {s:.1f}" if c.n > 1 else f"{m:.1f}"
             if c.n < asked:
                 text += f" ({c.n}/{asked} seeds)"
-            classes = [x for x, on in (("best", a in best[t]), ("stale", c.stale)) if on]
-            if c.stale:
+            why = c.outdated()
+            classes = [x for x, on in (("best", a in best[t]), ("stale", bool(why))) if on]
+            if why:
                 text += " †"
-            title = c.provenance.text() + ("; † stored with another configuration than the "
-                                           "suite now gives" if c.stale else "")  # fmt: skip
+            title = c.provenance.text() + (f"; † {why}" if why else "")
             row.append(f'<td class="{" ".join(classes)}" data-v="{m:.6g}" title="{_e(title)}" '
                        f'tabindex="0">{_e(text)}</td>')  # fmt: skip
         if len(head) > len(res.tasks) + 1:

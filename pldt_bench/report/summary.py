@@ -100,6 +100,9 @@ class Cell:
     """Seed → training wall time of the complete run (seconds)."""
     provenance: Provenance = Provenance()
     """Seeds, dates, data, configuration and code of the cell's own runs."""
+    rebuilt: bool = False
+    """True when a complete run trained on data other than what the task's dataset card pins
+    now (the data was rebuilt since): ``pldt-bench run`` counts it stale and redoes it."""
     by_direction: Mapping[float, Mapping[int, float]] = field(default_factory=dict)
     """Multi-direction Cheetah-dir: direction → seed → final score over that direction's
     episodes alone (empty for other tasks; see :func:`direction_scores`)."""
@@ -107,6 +110,15 @@ class Cell:
     @property
     def n(self) -> int:
         return len(self.final)
+
+    def outdated(self) -> str:
+        """Why the cell is marked †: not what ``pldt-bench run`` would train now ('' if it is)."""
+        why = [w for w, on in (
+            ("stored with another configuration than the suite now gives", self.stale),
+            ("trained on data its card no longer pins (rebuilt since; run reruns it)",
+             self.rebuilt),
+        ) if on]  # fmt: skip
+        return "; ".join(why)
 
     def stats(self, which: str = "final") -> tuple[float, float] | None:
         """(mean, population std) over seeds, or None without a complete run."""
@@ -178,8 +190,10 @@ def direction_scores(e: Mapping[str, Any], directions: Sequence[float]) -> dict[
 
 
 def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRecords],
-          expected: Mapping[str, str], directions: Sequence[float] = ()) -> Cell:  # fmt: skip
+          expected: Mapping[str, str], directions: Sequence[float] = (),
+          pinned: str = "") -> Cell:  # fmt: skip
     final, best, curves, walls = {}, {}, {}, {}
+    rebuilt = False
     by_direction: dict[float, dict[int, float]] = {}
     raw, stale = False, False
     checksums: set[str] = set()
@@ -204,6 +218,9 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
         fin = rec.final()
         if fin is not None:
             final[seed] = eval_score(fin)
+            trained_on = {str(x["dataset_checksum"]) for x in (rec.header or {}, *rec.evals)
+                          if x.get("dataset_checksum")}  # fmt: skip
+            rebuilt = rebuilt or bool(pinned and trained_on - {pinned})
             for d, v in direction_scores(fin, directions).items():
                 by_direction.setdefault(d, {})[seed] = v
             best[seed] = max(eval_score(e) for e in rec.evals)
@@ -212,7 +229,27 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
     prov = Provenance(tuple(sorted(curves)), tuple(sorted(checksums)), tuple(sorted(hashes)),
                       tuple(sorted(revisions)), tuple(sorted(dates)))  # fmt: skip
     return Cell(agent, task, len(seeds), final, best, curves, raw, stale, walls, prov,
-                by_direction)  # fmt: skip
+                rebuilt, by_direction)  # fmt: skip
+
+
+def pinned_checksums(suite: Suite) -> dict[str, str]:
+    """Task id → the checksum its dataset card pins now (tasks with a card and a pin; a task
+    trained on the suite's own ``dataset_file`` has none)."""
+    from pldt_bench.catalog.datasets import dataset_registry
+    from pldt_bench.errors import BenchError
+
+    cards = dataset_registry()
+    out = {}
+    for t in suite.tasks:
+        if t.dataset_file:
+            continue
+        try:
+            card = cards[get_task(t.id).dataset_id]
+        except (BenchError, KeyError):
+            continue
+        if card.checksum:
+            out[t.id] = card.checksum
+    return out
 
 
 def collect(
@@ -233,7 +270,9 @@ def collect(
     labels = {task_label(t.id, k): t.id for t in suite.tasks for k in suite.reward_intervals}
     tasks = list(labels)
     directions = {t: get_task(labels[t]).directions for t in tasks}
-    cells = {(a, t): _cell(a, t, suite.seeds, stored, expected, directions[t])
+    pinned = pinned_checksums(suite)
+    cells = {(a, t): _cell(a, t, suite.seeds, stored, expected, directions[t],
+                           pinned.get(labels[t], ""))
              for a in agents for t in tasks}  # fmt: skip
     not_run: list[str] = []
     if only_stored:

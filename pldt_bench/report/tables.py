@@ -83,7 +83,7 @@ def score_table(res: SuiteResults, which: str = "final", fmt: str = "md") -> str
                 text = rf"\textbf{{{text}}}" if a in bold else text
             if n < asked:
                 text += f" ({n}/{asked} seeds)"
-            if c is not None and c.stale:
+            if c is not None and c.outdated():
                 text += " †"
             cells.append(text)
         raw = any(c.raw for a in agents if (c := res.cell(a, t)) is not None)
@@ -209,7 +209,7 @@ def summary_csv(res: SuiteResults) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["suite", "agent", "task", "seeds_done", "seeds_asked", "final_mean", "final_std",
-                "best_mean", "best_std", "raw_returns", "stale"])  # fmt: skip
+                "best_mean", "best_std", "raw_returns", "stale", "rebuilt"])  # fmt: skip
     for t in res.tasks:
         for a in res.agents:
             c = res.cell(a, t)
@@ -217,7 +217,8 @@ def summary_csv(res: SuiteResults) -> str:
                 continue
             f = c.stats("final") or ("", "")
             b = c.stats("best") or ("", "")
-            w.writerow([res.suite.name, a, t, c.n, c.seeds_asked, *f, *b, c.raw, c.stale])
+            w.writerow([res.suite.name, a, t, c.n, c.seeds_asked, *f, *b, c.raw, c.stale,
+                        c.rebuilt])  # fmt: skip
     return buf.getvalue()
 
 
@@ -276,7 +277,7 @@ def variant_table(
                 base = m
             elif base is not None:
                 text += f" ({m - base:+.1f})"
-            cells.append(text + (" †" if c.stale else ""))
+            cells.append(text + (" †" if c.outdated() else ""))
             done.add(c.n)
         if done or any(x != "—" for x in cells):
             lo, hi = min(done, default=0), max(done, default=0)
@@ -314,6 +315,6 @@ def direction_table(res: SuiteResults, task: str) -> str:
                          (f"{_num(s.mean)} ± {_num(s.std)}" if len(vals) > 1 else _num(s.mean)))  # fmt: skip
         m, sd = c.stats() or (0.0, 0.0)
         both = f"{_num(m)} ± {_num(sd)}" if c.n > 1 else _num(m)
-        rows.append([a, *cells, both + (" †" if c.stale else ""), f"{c.n} of {asked}"])
+        rows.append([a, *cells, both + (" †" if c.outdated() else ""), f"{c.n} of {asked}"])
     headers = ["agent", *(_direction_name(d) for d in directions), "both", "seeds"]
     return md_table(headers, rows)
