@@ -214,6 +214,12 @@ def _task_splits(pooled: np.ndarray, n: int, rng: np.random.Generator | None) ->
     )
 
 
+def rank_test_is_exact(n: int, m: int) -> bool:
+    """Whether :func:`rank_test_p_value` enumerates every split of n vs m runs (else it draws
+    :data:`RANK_TEST_MAX_SPLITS` random ones)."""
+    return math.comb(n + m, n) <= RANK_TEST_MAX_SPLITS
+
+
 def rank_test_p_value(x: np.ndarray, y: np.ndarray, *, seed: int = 0) -> float:
     """Two-sided p-value of the stratified permutation test of P(X > Y), the statistic
     :func:`probability_of_improvement` estimates (the mean over tasks of the Mann-Whitney
@@ -233,11 +239,13 @@ def rank_test_p_value(x: np.ndarray, y: np.ndarray, *, seed: int = 0) -> float:
     if x.shape[1] != y.shape[1]:
         raise BenchError(f"both agents need the same tasks: {x.shape[1]} vs {y.shape[1]} columns")
     n, m, tasks = x.shape[0], y.shape[0], x.shape[1]
-    exact = math.comb(n + m, n) <= RANK_TEST_MAX_SPLITS
+    exact = rank_test_is_exact(n, m)
     rng = None if exact else np.random.default_rng(seed)
     # Each task's 2U lies in 0 … 2nm with mean nm under the null; the statistic is their sum.
     observed = 0
-    null = np.ones(1)
+    # Counts of splits, as Python ints: exact however many tasks multiply them, so that a p of
+    # exactly 0.05 (20 of 400 splits) is 0.05 and not 0.05 plus rounding.
+    null = np.ones(1, dtype=object)
     draws: list[np.ndarray] = []
     for t in range(tasks):
         pooled = np.concatenate([x[:, t], y[:, t]])
@@ -245,13 +253,15 @@ def rank_test_p_value(x: np.ndarray, y: np.ndarray, *, seed: int = 0) -> float:
         observed += int((2 * (xt > yt) + (xt == yt)).sum())
         values = _task_splits(pooled, n, rng)
         if exact:
-            null = np.convolve(null, np.bincount(values, minlength=2 * n * m + 1) / len(values))
+            counts = np.bincount(values, minlength=2 * n * m + 1).astype(object)
+            null = np.convolve(null, counts)
         else:
             draws.append(values)
     centre = tasks * n * m
     far = abs(observed - centre)
     if exact:
-        return float(min(1.0, null[np.abs(np.arange(len(null)) - centre) >= far].sum()))
+        tail = int(null[np.abs(np.arange(len(null)) - centre) >= far].sum())
+        return min(1.0, tail / math.comb(n + m, n) ** tasks)
     hits = int((np.abs(np.sum(draws, axis=0) - centre) >= far).sum())
     return (hits + 1) / (RANK_TEST_MAX_SPLITS + 1)
 

@@ -167,8 +167,10 @@ def test_verdict_needs_the_interval_and_the_rank_test() -> None:
     runs = (3, 3)
     assert verdict("a", "b", Interval(0.7, 0.55, 0.85), runs, 0.01).startswith("a beats b")
     assert verdict("a", "b", Interval(0.3, 0.1, 0.45), runs, 0.01).startswith("b beats a")
+    # The two disagree (p small, the interval across 0.5): no verdict either way.
     wide = verdict("a", "b", Interval(0.6, 0.4, 0.8), runs, 0.01)
-    assert wide.startswith("no significant difference") and "includes 0.5" in wide
+    assert wide.startswith("undecided between a and b") and "includes 0.5" in wide
+    assert verdict("a", "b", Interval(0.6, 0.4, 0.8), runs, 0.05).startswith("undecided")
     # The bootstrap is lenient at 3 seeds: an interval above 0.5 at a rank-test p of 0.2 is no
     # verdict.
     lenient = verdict("a", "b", Interval(0.89, 0.6, 1.0), runs, 0.2)
@@ -180,7 +182,7 @@ def test_verdict_needs_the_interval_and_the_rank_test() -> None:
     # Complete separation (P = 1 or 0): the p-value decides, not the degenerate interval.
     one = verdict("a", "b", Interval(1.0, 1.0, 1.0), runs, 0.1)  # 2 / C(6, 3)
     assert one.startswith("no significant difference between a and b: every run of a above")
-    assert "p = 0.1), above 0.05; more runs would decide." in one and "beats" not in one
+    assert "p = 0.1), above 0.05; more runs might decide." in one and "beats" not in one
     assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (4, 4), 2 / 70).startswith("a beats b")
     assert verdict("a", "b", Interval(0.0, 0.0, 0.0), runs, 0.005).startswith("b beats a")
     ties = verdict("a", "b", Interval(0.5, 0.5, 0.5), (3, 5), 1.0)  # ties everywhere
@@ -463,7 +465,7 @@ def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
     mixed = ResultsStore(tmp_path / "mixed")
     fill(mixed, path, {**FINAL, ("pldt", "walker2d-medium"): [58.0, 61.0, 64.0]})
     verdict = claim_verdict(collect(suite, mixed, only_stored=True), suite.claims[0], reps=500)
-    assert "**not distinguishable at this budget** (" in verdict, verdict
+    assert "**not distinguishable at this budget** (the rank test's p is above 0.05" in verdict
     assert "): P(pldt > dt) = 0.83" in verdict, verdict
 
 
@@ -515,7 +517,14 @@ def test_a_multi_direction_task_is_also_shown_per_direction(tmp_path: Path) -> N
         fwd, bwd = halves[spec.agent_id]
         normalized = [x + spec.seed for x in fwd + bwd]
         rf = st.run_file(spec.suite, spec.key)
-        rf.write_header({"run": spec.key, "config_hash": spec.config_hash, "task": spec.task_id})
+        rf.write_header(
+            {
+                "run": spec.key,
+                "config_hash": spec.config_hash,
+                "task": spec.task_id,
+                "train": {"eval_episodes": 2},
+            }
+        )  # 2 episodes per direction
         rf.write_eval({"run": spec.key, "step": 100, "steps": 100, "returns": normalized,
                        "lengths": [200] * 4, "normalized": normalized,
                        "return_mean": float(np.mean(normalized)),
@@ -532,6 +541,12 @@ def test_a_multi_direction_task_is_also_shown_per_direction(tmp_path: Path) -> N
     assert "| pldt | 61.5 ± 0.5 | 91.5 ± 0.5 | 76.5 ± 0.5 | 2 of 3 |" in table
     assert "| dt | 0.5 ± 0.5 | 2.5 ± 0.5 | 1.5 ± 0.5 | 2 of 3 |" in table
     assert "| bc |" not in table  # nothing stored
+    # A record whose episode count is not episodes × directions is not split.
+    from pldt_bench.report.summary import direction_scores
+
+    one = {"score": 1.0, "normalized": [1.0, 2.0, 3.0, 4.0]}
+    assert direction_scores(one, (1.0, -1.0), episodes=4) == {}
+    assert direction_scores(one, (1.0, -1.0), episodes=2) == {1.0: 1.5, -1.0: 3.5}
     # Other tasks have no such section.
     other = tmp_path / "rep.toml"
     other.write_text(SUITE)

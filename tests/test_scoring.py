@@ -102,23 +102,34 @@ def test_rank_test_is_the_permutation_test_of_p_by_enumeration() -> None:
     from pldt_bench.scoring import rank_test_p_value
 
     rng = np.random.default_rng(3)
-    # Two tasks, 3 vs 3 runs, scores rounded so that some tie: every joint split enumerated.
-    x, y = rng.normal(1, 1, (3, 2)).round(), rng.normal(0, 1, (3, 2)).round()
-    observed = abs(_mean_p(x, y) - 0.5)
-    splits = list(itertools.combinations(range(6), 3))
-    hits = 0
-    for a in splits:
-        for b in splits:
-            cols = []
-            for t, chosen in enumerate((a, b)):
-                pooled = np.concatenate([x[:, t], y[:, t]])
-                rest = [i for i in range(6) if i not in chosen]
-                cols.append((pooled[list(chosen)], pooled[rest]))
-            xs = np.stack([c[0] for c in cols], 1)
-            ys = np.stack([c[1] for c in cols], 1)
-            hits += abs(_mean_p(xs, ys) - 0.5) >= observed - 1e-12
-    assert rank_test_p_value(x, y) == pytest.approx(hits / len(splits) ** 2)
-    assert rank_test_p_value(x, y) == pytest.approx(rank_test_p_value(y, x))  # two-sided
+    # Two tasks, scores rounded so that some tie, 3 vs 3 and 2 vs 4 runs (a lopsided null):
+    # every joint split enumerated.
+    for n, m in ((3, 3), (2, 4)):
+        x, y = rng.normal(1, 1, (n, 2)).round(), rng.normal(0, 1, (m, 2)).round()
+        observed = abs(_mean_p(x, y) - 0.5)
+        splits = list(itertools.combinations(range(n + m), n))
+        hits = 0
+        for a in splits:
+            for b in splits:
+                cols = []
+                for t, chosen in enumerate((a, b)):
+                    pooled = np.concatenate([x[:, t], y[:, t]])
+                    rest = [i for i in range(n + m) if i not in chosen]
+                    cols.append((pooled[list(chosen)], pooled[rest]))
+                xs = np.stack([c[0] for c in cols], 1)
+                ys = np.stack([c[1] for c in cols], 1)
+                hits += abs(_mean_p(xs, ys) - 0.5) >= observed - 1e-12
+        assert rank_test_p_value(x, y) == pytest.approx(hits / len(splits) ** 2), (n, m)
+        assert rank_test_p_value(x, y) == pytest.approx(rank_test_p_value(y, x))  # two-sided
+
+
+def test_rank_test_p_is_exact_at_the_boundary() -> None:
+    """20 of 400 splits as far from 1/2 as observed: p is 0.05 itself, so it is a verdict."""
+    from pldt_bench.scoring import rank_test_p_value
+
+    x = np.array([[0.0, 3.0], [1.0, 4.0], [0.0, 4.0]])
+    y = np.array([[-1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    assert rank_test_p_value(x, y) == 0.05
 
 
 def test_rank_test_at_three_seeds_is_not_lenient() -> None:

@@ -310,14 +310,15 @@ def run_status(store: ResultsStore, suites: Sequence[str]) -> list[str]:
         rows.append([
             f"`{name}`", f"{done_own + done_shared} of {len(grid)}", f"{done_own} of {len(own)}",
             f"{done_shared} of {len(shared)} (stored in {homes})" if shared else "—",
-            "all complete" if done_own + done_shared == len(grid) else f"`pldt-bench run {name}`",
+            "all complete" if done_own + done_shared == len(grid)
+            else f"`pldt-bench run {name} --results results`",
         ])  # fmt: skip
     return [
         "## Runs complete",
         "",
         "Per shipped suite, the runs whose final evaluation is stored at the suite's "
         "configuration, trained on the data its card pins now: what `pldt-bench run SUITE "
-        "--dry-run` counts complete. A shared run (`runs_from`) is stored once, in the suite "
+        "--dry-run --results results` counts complete in this checkout. A shared run (`runs_from`) is stored once, in the suite "
         "that defines it, and counts in both.",
         "",
         md_table(["suite", "complete", "own runs", "shared runs", "to finish"], rows),

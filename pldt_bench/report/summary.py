@@ -28,9 +28,11 @@ from pldt_bench.catalog.suites import Claim, Suite
 from pldt_bench.results import ResultsStore, RunRecords
 from pldt_bench.runner.runs import RunSpec, expand, stored_runs, task_label
 from pldt_bench.scoring import (
+    RANK_TEST_MAX_SPLITS,
     Interval,
     aggregate_intervals,
     probability_of_improvement,
+    rank_test_is_exact,
     rank_test_p_value,
     summarize_seeds,
 )
@@ -177,13 +179,19 @@ class SuiteResults:
         ]
 
 
-def direction_scores(e: Mapping[str, Any], directions: Sequence[float]) -> dict[float, float]:
+def direction_scores(
+    e: Mapping[str, Any], directions: Sequence[float], episodes: int | None = None
+) -> dict[float, float]:
     """One evaluation's mean score per direction of a multi-direction task: the evaluator runs
-    the same number of episodes for each direction, in the task's ``directions`` order, and
-    stores them concatenated (:func:`pldt_bench.evaluation.evaluate`; a test pins that layout),
-    each normalised by its own direction's references. Empty when the episodes do not split."""
+    ``episodes`` episodes for each direction, in the task's ``directions`` order, and stores
+    them concatenated (:func:`pldt_bench.evaluation.evaluate`; a test pins that layout), each
+    normalised by its own direction's references (raw returns where the task has none). Empty
+    when the stored episodes are not ``episodes`` × directions (one direction evaluated alone),
+    or, with ``episodes`` unknown, do not split evenly."""
     per = e.get("normalized") if e.get("score") is not None else e.get("returns")
     if len(directions) < 2 or not per or len(per) % len(directions):
+        return {}
+    if episodes is not None and len(per) != episodes * len(directions):
         return {}
     chunks = np.split(np.asarray(per, dtype=np.float64), len(directions))
     return {float(d): float(c.mean()) for d, c in zip(directions, chunks, strict=True)}
@@ -221,7 +229,9 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
             trained_on = {str(x["dataset_checksum"]) for x in (rec.header or {}, *rec.evals)
                           if x.get("dataset_checksum")}  # fmt: skip
             rebuilt = rebuilt or bool(pinned and trained_on - {pinned})
-            for d, v in direction_scores(fin, directions).items():
+            train = (rec.header or {}).get("train") or {}
+            per_direction = train.get("eval_episodes") if isinstance(train, Mapping) else None
+            for d, v in direction_scores(fin, directions, per_direction).items():
                 by_direction.setdefault(d, {})[seed] = v
             best[seed] = max(eval_score(e) for e in rec.evals)
             if fin.get("train_wall_time") is not None:
@@ -366,14 +376,33 @@ RANK_TEST_ALPHA = 0.05
 at most this, as well as the interval off 0.5: the 95 % of the intervals."""
 
 
+def rank_text(p_value: float, n: int, m: int) -> str:
+    """How a rank-test p reads: "exact rank test p = …", or "≈ …" when it was estimated from
+    random splits (:func:`~pldt_bench.scoring.rank_test_is_exact`)."""
+    if rank_test_is_exact(n, m):
+        return f"exact rank test p = {p_value:.3g}"
+    return f"rank test p ≈ {p_value:.3g} ({RANK_TEST_MAX_SPLITS:,} random splits per task)"
+
+
+def _winner(p: Interval) -> bool | None:
+    """True when the interval says the first agent is better, False the second, None neither:
+    off 0.5 on one side, or complete separation (P = 1 or 0, a zero-width interval)."""
+    if p.estimate == 1.0 or p.low > 0.5:
+        return True
+    if p.estimate == 0.0 or p.high < 0.5:
+        return False
+    return None
+
+
 def verdict(ref: str, other: str, p: Interval, runs: tuple[int, int], p_value: float) -> str:
     """One sentence on whether ``ref`` beats ``other``: ``p`` is the bootstrap CI of
-    P(ref > other), ``runs`` the two agents' runs per task, ``p_value`` the exact stratified
-    rank test's (:func:`~pldt_bench.scoring.rank_test_p_value`). "beats" needs both the
-    interval off 0.5 and ``p_value`` at most :data:`RANK_TEST_ALPHA`: at 3 seeds the bootstrap
-    alone is lenient (8 of 9 pairs ordered can put its interval above 0.5, at a p of 0.2).
-    Complete separation (P = 1 or 0) has a zero-width interval, so the p-value alone decides
-    it. Below :data:`MIN_RUNS_TO_COMPARE` runs per task it never says "beats"."""
+    P(ref > other), ``runs`` the two agents' runs per task, ``p_value`` the stratified rank
+    test's (:func:`~pldt_bench.scoring.rank_test_p_value`). "beats" needs both the interval off
+    0.5 and ``p_value`` at most :data:`RANK_TEST_ALPHA`: at 3 seeds the bootstrap alone is
+    lenient (8 of 9 pairs ordered can put its interval above 0.5, at a p of 0.2). Complete
+    separation (P = 1 or 0) has a zero-width interval, so the p-value alone decides it. Below
+    :data:`MIN_RUNS_TO_COMPARE` runs per task it never says "beats"; where the two disagree
+    (p small, the interval across 0.5) it says "undecided"."""
     stat = f"P({ref} > {other}) = {p.estimate:.2f}, 95 % CI [{p.low:.2f}, {p.high:.2f}]"
     n = min(runs)
     if n < 2:
@@ -382,19 +411,19 @@ def verdict(ref: str, other: str, p: Interval, runs: tuple[int, int], p_value: f
     if n < MIN_RUNS_TO_COMPARE:
         return (f"too few runs to compare {ref} and {other}: {n} runs per task, a verdict needs "
                 f"{MIN_RUNS_TO_COMPARE} ({stat}).")  # fmt: skip
-    top, low = (ref, other) if p.estimate > 0.5 else (other, ref)
-    separated = p.estimate in (0.0, 1.0)
-    stat += f"; exact rank test p = {p_value:.3g}"
-    if separated:
+    stat += f"; {rank_text(p_value, *runs)}"
+    if p.estimate in (0.0, 1.0):
+        top, low = (ref, other) if p.estimate == 1.0 else (other, ref)
         stat = f"every run of {top} above every run of {low} on every task ({stat})"
     if p_value > RANK_TEST_ALPHA:
         return (f"no significant difference between {ref} and {other}: {stat}, above "
-                f"{RANK_TEST_ALPHA}; more runs would decide.")  # fmt: skip
-    if separated or p.low > 0.5 or p.high < 0.5:
-        return f"{top} beats {low}: {stat}."
-    return (
-        f"no significant difference between {ref} and {other}: {stat}; the interval includes 0.5."
-    )
+                f"{RANK_TEST_ALPHA}; more runs might decide.")  # fmt: skip
+    first = _winner(p)
+    if first is None:
+        return (f"undecided between {ref} and {other}: {stat}, at most {RANK_TEST_ALPHA}, but "
+                "the bootstrap interval includes 0.5.")  # fmt: skip
+    top, low = (ref, other) if first else (other, ref)
+    return f"{top} beats {low}: {stat}."
 
 
 def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: int = 0) -> str:
@@ -420,15 +449,16 @@ def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: in
     if n < MIN_RUNS_TO_COMPARE:
         return f"{head}: **undecided** ({n} seeds, a verdict needs {MIN_RUNS_TO_COMPARE}): {stat}."
     p_value = rank_test_p_value(x, y, seed=seed)
-    separated = p.estimate in (0.0, 1.0)
-    stat += f"; exact rank test p = {p_value:.3g}"
-    if separated:
+    stat += f"; {rank_text(p_value, len(x), len(y))}"
+    if p.estimate in (0.0, 1.0):
         stat += ", every seed of one above every seed of the other"
     if p_value > RANK_TEST_ALPHA:
-        why = f"the rank test's p is above {RANK_TEST_ALPHA}: more seeds would decide"
+        why = f"the rank test's p is above {RANK_TEST_ALPHA}; more seeds might decide"
         return f"{head}: **not distinguishable at this budget** ({why}): {stat}."
-    if separated or p.low > 0.5 or p.high < 0.5:
-        if p.estimate > 0.5:
-            return f"{head}: **holds**: {stat}."
-        return f"{head}: **does not hold** ({claim.worse} scores higher): {stat}."
-    return f"{head}: **not distinguishable at this budget** (the interval includes 0.5): {stat}."
+    first = _winner(p)
+    if first is None:
+        why = f"the rank test's p is at most {RANK_TEST_ALPHA}, but the interval includes 0.5"
+        return f"{head}: **not distinguishable at this budget** ({why}): {stat}."
+    if first:
+        return f"{head}: **holds**: {stat}."
+    return f"{head}: **does not hold** ({claim.worse} scores higher): {stat}."

@@ -16,7 +16,7 @@ import numpy as np
 
 from pldt_bench.catalog import get_task
 from pldt_bench.catalog.agents import load_card
-from pldt_bench.report.summary import Aggregates, SuiteResults
+from pldt_bench.report.summary import MIN_RUNS_TO_COMPARE, Aggregates, SuiteResults
 from pldt_bench.runner.runs import task_label
 from pldt_bench.scoring import Interval, summarize_seeds
 
@@ -160,7 +160,8 @@ def improvement_table(agg: Aggregates) -> str:
         runs = (agg.runs[ref], agg.runs[a])
         ci = f"[{p.low:.2f}, {p.high:.2f}]" if min(runs) > 1 else "no CI (1 run)"
         rows.append(
-            [f"{ref} > {a}", f"{p.estimate:.2f}", ci, f"{agg.p_values[a]:.3g}",
+            [f"{ref} > {a}", f"{p.estimate:.2f}", ci,
+             f"{agg.p_values[a]:.3g}" if min(runs) >= MIN_RUNS_TO_COMPARE else "—",
              agg.verdict(a).split(":")[0]]
         )  # fmt: skip
     headers = ["comparison", f"P({ref} > other)", "95 % CI", "rank test p", "reading"]
@@ -316,5 +317,7 @@ def direction_table(res: SuiteResults, task: str) -> str:
         m, sd = c.stats() or (0.0, 0.0)
         both = f"{_num(m)} ± {_num(sd)}" if c.n > 1 else _num(m)
         rows.append([a, *cells, both + (" †" if c.outdated() else ""), f"{c.n} of {asked}"])
-    headers = ["agent", *(_direction_name(d) for d in directions), "both", "seeds"]
+    raw = any(c.raw for a in res.agents if (c := res.cell(a, task)) is not None)
+    names = [_direction_name(d) + (" (raw return)" if raw else "") for d in directions]
+    headers = ["agent", *names, "both", "seeds"]
     return md_table(headers, rows)

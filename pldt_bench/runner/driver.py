@@ -100,7 +100,7 @@ def is_complete(store: ResultsStore, spec: RunSpec) -> bool:
     path = store.run_path(spec.suite, spec.key)
     if not path.is_file():
         return False
-    records = store.read(spec.suite, spec.key)
+    records = store.run_file(spec.suite, spec.key).read()  # as check_store reads it
     if records.config_hash not in (None, spec.config_hash):
         return False
     return spec.train.steps in records.steps_done and not stale_checksum(store, spec)
