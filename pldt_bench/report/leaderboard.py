@@ -33,6 +33,7 @@ from pldt_bench.report.summary import (
 )
 from pldt_bench.report.tables import md_table
 from pldt_bench.results import ResultsStore
+from pldt_bench.runner.driver import is_complete
 from pldt_bench.runner.runs import expand, load_suite, stored_runs, task_label
 
 if TYPE_CHECKING:
@@ -296,8 +297,6 @@ def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
 def run_status(store: ResultsStore, suites: Sequence[str]) -> list[str]:
     """Markdown lines: every shipped suite's complete runs (as ``pldt-bench run SUITE
     --dry-run`` counts them), its shared runs apart."""
-    from pldt_bench.runner.driver import is_complete
-
     rows = []
     for suite in map(load_suite, suites):
         name = suite.name

@@ -24,7 +24,9 @@ from typing import Any
 import numpy as np
 
 from pldt_bench.catalog import get_task
+from pldt_bench.catalog.datasets import dataset_registry
 from pldt_bench.catalog.suites import Claim, Suite
+from pldt_bench.errors import BenchError
 from pldt_bench.results import ResultsStore, RunRecords
 from pldt_bench.runner.runs import RunSpec, expand, stored_runs, task_label
 from pldt_bench.scoring import (
@@ -245,9 +247,6 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
 def pinned_checksums(suite: Suite) -> dict[str, str]:
     """Task id → the checksum its dataset card pins now (tasks with a card and a pin; a task
     trained on the suite's own ``dataset_file`` has none)."""
-    from pldt_bench.catalog.datasets import dataset_registry
-    from pldt_bench.errors import BenchError
-
     cards = dataset_registry()
     out = {}
     for t in suite.tasks:
