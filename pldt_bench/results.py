@@ -74,6 +74,12 @@ class RunRecords:
             return self.header.get("config_hash")
         return self.evals[-1].get("config_hash") if self.evals else None
 
+    @property
+    def dataset_checksums(self) -> set[str]:
+        """Checksums of the data the run says it trained on (its header and evaluations)."""
+        lines = (self.header or {}, *self.evals)
+        return {str(x["dataset_checksum"]) for x in lines if x.get("dataset_checksum")}
+
     def final(self) -> Mapping[str, Any] | None:
         """The evaluation at the run's last step (its budget), if the run got there."""
         for e in self.evals:

@@ -109,6 +109,14 @@ def _check_matrix(name: str, m: np.ndarray) -> np.ndarray:
     return m
 
 
+def _check_pair(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two agents' (n_runs, n_tasks) matrices over the same tasks."""
+    x, y = _check_matrix("x", x), _check_matrix("y", y)
+    if x.shape[1] != y.shape[1]:
+        raise BenchError(f"both agents need the same tasks: {x.shape[1]} vs {y.shape[1]} columns")
+    return x, y
+
+
 def _bootstrap(data: Mapping[str, object], fn, reps: int, confidence: float, seed: int):  # type: ignore[no-untyped-def]
     """rliable's stratified bootstrap (over runs, within each task), seeded explicitly."""
     import warnings
@@ -171,9 +179,7 @@ def probability_of_improvement(
 
     ``x`` and ``y`` have shape (n_runs, n_tasks) over the same tasks (runs may differ)."""
 
-    x, y = _check_matrix("x", x), _check_matrix("y", y)
-    if x.shape[1] != y.shape[1]:
-        raise BenchError(f"both agents need the same tasks: {x.shape[1]} vs {y.shape[1]} columns")
+    x, y = _check_pair(x, y)
     point, ci = _bootstrap({"pair": (x, y)}, _improvement, reps, confidence, seed)
     low, high = np.ravel(ci["pair"])
     return Interval(float(np.ravel(point["pair"])[0]), float(low), float(high))
@@ -235,9 +241,7 @@ def rank_test_p_value(x: np.ndarray, y: np.ndarray, *, seed: int = 0) -> float:
     separation (:func:`separation_p_value`).
 
     ``x`` and ``y`` have shape (n_runs, n_tasks) over the same tasks."""
-    x, y = _check_matrix("x", x), _check_matrix("y", y)
-    if x.shape[1] != y.shape[1]:
-        raise BenchError(f"both agents need the same tasks: {x.shape[1]} vs {y.shape[1]} columns")
+    x, y = _check_pair(x, y)
     n, m, tasks = x.shape[0], y.shape[0], x.shape[1]
     exact = rank_test_is_exact(n, m)
     rng = None if exact else np.random.default_rng(seed)

@@ -317,8 +317,8 @@ def run_status(store: ResultsStore, suites: Sequence[str]) -> list[str]:
         "",
         "Per shipped suite, the runs whose final evaluation is stored at the suite's "
         "configuration, trained on the data its card pins now: what `pldt-bench run SUITE "
-        "--dry-run --results results` counts complete in this checkout. A shared run (`runs_from`) is stored once, in the suite "
-        "that defines it, and counts in both.",
+        "--dry-run --results results` counts complete in this checkout. A shared run "
+        "(`runs_from`) is stored once, in the suite that defines it, and counts in both.",
         "",
         md_table(["suite", "complete", "own runs", "shared runs", "to finish"], rows),
         "",

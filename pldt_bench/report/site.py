@@ -244,11 +244,11 @@ def render_page(
                      + "</ul></div>")  # fmt: skip
     for which in ("final", "best"):
         parts.append(_section(WHICH[which], which, score_table_html(res, which)))
-    if direction_tasks(res):
+    if directed := direction_tasks(res):
         title, text = DIRECTION_HEADING
         parts.append(_section(title, "directions", f"<p>{_e(text)}</p>" + "".join(
             f"<p><b>{_e(t)}</b></p>" + md_table_html(direction_table(res, t))
-            for t in direction_tasks(res))))  # fmt: skip
+            for t in directed)))  # fmt: skip
     if agg.intervals:
         parts.append(_section(
             "Aggregate statistics (final evaluation)", "aggregates",

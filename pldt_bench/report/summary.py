@@ -228,9 +228,7 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
         fin = rec.final()
         if fin is not None:
             final[seed] = eval_score(fin)
-            trained_on = {str(x["dataset_checksum"]) for x in (rec.header or {}, *rec.evals)
-                          if x.get("dataset_checksum")}  # fmt: skip
-            rebuilt = rebuilt or bool(pinned and trained_on - {pinned})
+            rebuilt = rebuilt or bool(pinned and rec.dataset_checksums - {pinned})
             train = (rec.header or {}).get("train") or {}
             per_direction = train.get("eval_episodes") if isinstance(train, Mapping) else None
             for d, v in direction_scores(fin, directions, per_direction).items():

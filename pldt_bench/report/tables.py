@@ -30,6 +30,11 @@ def _num(x: float) -> str:
     return f"{x:.1f}"
 
 
+def _mean_std(mean: float, std: float, n: int) -> str:
+    """'mean ± std' over n seeds; the mean alone for one seed."""
+    return f"{_num(mean)} ± {_num(std)}" if n > 1 else _num(mean)
+
+
 def row_values(res: SuiteResults, task: str, which: str) -> dict[str, tuple[float, float, int]]:
     """agent → (mean, std, n seeds) on one task (agents with a complete run only)."""
     out = {}
@@ -75,7 +80,7 @@ def score_table(res: SuiteResults, which: str = "final", fmt: str = "md") -> str
                 cells.append("(incomplete)" if partial else "—")
                 continue
             m, s, n = vals[a]
-            text = f"{_num(m)} ± {_num(s)}" if n > 1 else _num(m)
+            text = _mean_std(m, s, n)
             if fmt == "md":
                 text = f"**{text}**" if a in bold else text
             else:
@@ -273,7 +278,7 @@ def variant_table(
                 cells.append("(incomplete)" if c is not None and c.curves else "—")
                 continue
             m, sd = c.stats(which) or (0.0, 0.0)
-            text = f"{_num(m)} ± {_num(sd)}" if c.n > 1 else _num(m)
+            text = _mean_std(m, sd, c.n)
             if i == 0:
                 base = m
             elif base is not None:
@@ -312,10 +317,9 @@ def direction_table(res: SuiteResults, task: str) -> str:
         for d in directions:
             vals = np.array(list(c.by_direction.get(d, {}).values()))
             s = summarize_seeds(vals) if len(vals) else None
-            cells.append("—" if s is None else
-                         (f"{_num(s.mean)} ± {_num(s.std)}" if len(vals) > 1 else _num(s.mean)))  # fmt: skip
+            cells.append("—" if s is None else _mean_std(s.mean, s.std, s.n))
         m, sd = c.stats() or (0.0, 0.0)
-        both = f"{_num(m)} ± {_num(sd)}" if c.n > 1 else _num(m)
+        both = _mean_std(m, sd, c.n)
         rows.append([a, *cells, both + (" †" if c.outdated() else ""), f"{c.n} of {asked}"])
     raw = any(c.raw for a in res.agents if (c := res.cell(a, task)) is not None)
     names = [_direction_name(d) + (" (raw return)" if raw else "") for d in directions]

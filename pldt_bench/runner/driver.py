@@ -21,7 +21,7 @@ from pldt_bench.data.cache import cache_root, is_built, load_dataset, resolve
 from pldt_bench.errors import BenchError
 from pldt_bench.io import check_writable
 from pldt_bench.paths import home
-from pldt_bench.results import ResultsStore
+from pldt_bench.results import ResultsStore, RunRecords
 from pldt_bench.runner.backends import BACKENDS, import_ray, run_local, run_ray
 from pldt_bench.runner.execute import check_store, run_dir
 from pldt_bench.runner.progress import Board
@@ -103,12 +103,13 @@ def is_complete(store: ResultsStore, spec: RunSpec) -> bool:
     records = store.run_file(spec.suite, spec.key).read()  # as check_store reads it
     if records.config_hash not in (None, spec.config_hash):
         return False
-    return spec.train.steps in records.steps_done and not stale_checksum(store, spec)
+    return spec.train.steps in records.steps_done and not stale_checksum(store, spec, records)
 
 
-def stale_checksum(store: ResultsStore, spec: RunSpec) -> str:
+def stale_checksum(store: ResultsStore, spec: RunSpec, records: RunRecords | None = None) -> str:
     """The dataset checksum a run's stored results record, if the task's dataset card now pins
-    another one; '' when they agree, when the card pins none, or for a suite's own data file."""
+    another one; '' when they agree, when the card pins none, or for a suite's own data file.
+    ``records``: the run's records when the caller has read them already."""
     if spec.dataset_file is not None:
         return ""
 
@@ -118,11 +119,8 @@ def stale_checksum(store: ResultsStore, spec: RunSpec) -> str:
         return ""  # an unknown task is reported where the run needs its data
     if not pinned:
         return ""
-    records = store.read(spec.suite, spec.key)
-    stored = {str(e.get("dataset_checksum")) for e in records.evals if e.get("dataset_checksum")}
-    if records.header is not None and records.header.get("dataset_checksum"):
-        stored.add(str(records.header["dataset_checksum"]))
-    old = sorted(c for c in stored if c != pinned)
+    records = records if records is not None else store.read(spec.suite, spec.key)
+    old = sorted(c for c in records.dataset_checksums if c != pinned)
     return old[0] if old else ""
 
 
