@@ -467,6 +467,14 @@ def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
     verdict = claim_verdict(collect(suite, mixed, only_stored=True), suite.claims[0], reps=500)
     assert "**not distinguishable at this budget** (the rank test's p is above 0.05" in verdict
     assert "): P(pldt > dt) = 0.83" in verdict, verdict
+    # A task without complete runs: the verdict names what is missing, not every task.
+    partial = ResultsStore(tmp_path / "partial")
+    fill(partial, path, {k: v for k, v in FINAL.items() if k != ("pldt", "walker2d-medium")})
+    verdict = claim_verdict(collect(suite, partial, only_stored=True), suite.claims[0], reps=500)
+    assert verdict == (
+        "PLDT beats DT (seed paper Table 2): **undecided**: no complete runs yet of pldt on "
+        "walker2d-medium; a verdict needs both agents' seeds on hopper-medium, walker2d-medium."
+    ), verdict
 
 
 def test_claims_are_checked_when_the_suite_is_read(tmp_path: Path) -> None:

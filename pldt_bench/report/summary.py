@@ -311,6 +311,19 @@ def score_matrix(
     return np.array([[p[s] for p in pick] for s in common], dtype=np.float64)
 
 
+def missing_runs(res: SuiteResults, agents: Sequence[str], tasks: Sequence[str]) -> str:
+    """Why :func:`score_matrix` has nothing for one of ``agents``: the tasks where it has no
+    complete run yet, or, where it has some on every task, that no seed is complete on all."""
+    lacking = []
+    for agent in agents:
+        tasks_without = [t for t in tasks if (c := res.cell(agent, t)) is None or c.n == 0]
+        if tasks_without:
+            lacking.append(f"{agent} on {', '.join(tasks_without)}")
+        elif score_matrix(res, agent, tasks) is None:
+            lacking.append(f"{agent}: no seed complete on every task")
+    return "no complete runs yet of " + "; ".join(lacking) if lacking else "no complete runs yet"
+
+
 @dataclass(frozen=True)
 class Aggregates:
     """rliable aggregates of one suite (final evaluation)."""
@@ -437,14 +450,16 @@ def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: in
     where = ", ".join(tasks)
     x, y = (score_matrix(res, a, tasks) for a in (claim.better, claim.worse))
     if x is None or y is None:
-        return f"{head}: **undecided**: no complete runs of both agents on {where} yet."
+        why = missing_runs(res, (claim.better, claim.worse), tasks)
+        return f"{head}: **undecided**: {why}; a verdict needs both agents' seeds on {where}."
     p = probability_of_improvement(x, y, reps=reps, seed=seed)
     n = min(len(x), len(y))
     stat = (f"P({claim.better} > {claim.worse}) = {p.estimate:.2f}, 95 % CI [{p.low:.2f}, "
             f"{p.high:.2f}]; final score {x.mean():.1f} vs {y.mean():.1f}; {len(x)} vs {len(y)} "
             f"seeds on {where}")  # fmt: skip
     if n < MIN_RUNS_TO_COMPARE:
-        return f"{head}: **undecided** ({n} seeds, a verdict needs {MIN_RUNS_TO_COMPARE}): {stat}."
+        seeds = "1 seed" if n == 1 else f"{n} seeds"
+        return f"{head}: **undecided** ({seeds}, a verdict needs {MIN_RUNS_TO_COMPARE}): {stat}."
     p_value = rank_test_p_value(x, y, seed=seed)
     stat += f"; {rank_text(p_value, len(x), len(y))}"
     if p.estimate in (0.0, 1.0):
