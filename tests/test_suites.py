@@ -47,7 +47,8 @@ def test_every_shipped_suite_loads_and_expands() -> None:
     for name in list_suites():
         suite = load_suite(name)
         runs = expand(suite)
-        n = len(suite.agents) * len(suite.tasks) * len(suite.seeds) * len(suite.reward_intervals)
+        per_agent = [len(a.tasks) or len(suite.tasks) for a in suite.agents]
+        n = sum(per_agent) * len(suite.seeds) * len(suite.reward_intervals)
         assert len(runs) == n and len({r.key for r in runs}) == n, name
 
 
@@ -198,6 +199,9 @@ def test_a_field_added_with_omit_at_default_keeps_stored_hashes() -> None:
         (MIN.replace('[budget]', '[task.hopper-medium]\ndataset_file = "nope.npz"\n[budget]'),
          "does not exist"),
         ('tasks = ["hopper-medium"]\n[[agent]]\ncard = "dt"\n[budget]\nstep = 3\n', "unknown"),
+        (MIN + 'tasks = ["walker2d-medium"]\n', "a subset of the suite's tasks"),
+        (MIN + 'tasks = []\n', "'tasks' must be a non-empty list of the suite's task ids"),
+        (MIN + 'tasks = ["hopper-medium", "hopper-medium"]\n', "lists a task twice"),
     ],
 )  # fmt: skip
 def test_mistakes_are_one_line_errors(tmp_path: Path, text: str, match: str) -> None:
@@ -242,3 +246,62 @@ def test_dry_run_prints_the_grid_and_its_cost(
     assert "estimated cost: 14.4 CPU-hours" in out
     assert main(["run", "--list"]) == 0
     assert "sparse-sweep" in capsys.readouterr().out
+
+
+TWO_TASKS = """
+tasks = ["hopper-medium", "walker2d-medium"]
+seeds = [0, 1, 2]
+[budget]
+steps = 10
+[[agent]]
+card = "bc"
+[[agent]]
+card = "dt"
+tasks = ["walker2d-medium"]
+"""
+
+
+def test_an_agent_can_run_on_some_of_the_suites_tasks(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``tasks = [...]`` in an [[agent]] entry: an arm too costly for every task runs on some."""
+    suite = load_suite(write(tmp_path, TWO_TASKS))
+    keys = [r.key for r in expand(suite)]
+    assert [k for k in keys if k.startswith("dt/")] == [
+        f"dt/walker2d-medium/seed{s}" for s in range(3)
+    ]
+    assert len(keys) == 9
+    assert (
+        main(["run", str(tmp_path / "s.toml"), "--dry-run", "--results", str(tmp_path / "r")]) == 0
+    )
+    assert "9 runs, 0 complete, 9 to do" in capsys.readouterr().out
+    # Aggregates over both tasks leave it out, saying why.
+    from pldt_bench.report.summary import aggregates, collect
+    from pldt_bench.results import ResultsStore
+
+    agg = aggregates(collect(suite, ResultsStore(tmp_path / "r")), reps=10)
+    assert (
+        agg.left_out["dt"] == "not run on hopper-medium (its entry's tasks = ['walker2d-medium'])"
+    )
+    assert agg.left_out["bc"] == "no complete run on some task"
+    # A claim must be judged on tasks both agents run.
+    claim = '[[claim]]\nclaim = "c"\nsource = "s"\nbetter = "dt"\nworse = "bc"\n'
+    with pytest.raises(
+        BenchError, match=r"better = 'dt' does not run on hopper-medium .*give the claim tasks"
+    ) as info:
+        load_suite(write(tmp_path, TWO_TASKS + claim))
+    assert "\n" not in str(info.value)
+    ok = load_suite(write(tmp_path, TWO_TASKS + claim + 'tasks = ["walker2d-medium"]\n'))
+    assert ok.claims[0].tasks == ("walker2d-medium",)
+
+
+def test_a_shared_arm_of_an_agent_with_tasks_runs_on_every_task_of_the_sharing_suite(
+    tmp_path: Path,
+) -> None:
+    write(tmp_path, TWO_TASKS.replace('"hopper-medium", ', ""), name="base")  # dt on walker2d
+    exp = write(tmp_path, TWO_TASKS.split("[[agent]]")[0] + '[[agent]]\nid = "dt"\nruns_from = "base.toml"\n', name="exp")  # fmt: skip
+    where = {r.key: r.suite for r in expand(load_suite(exp))}
+    assert where == {
+        **{f"dt/hopper-medium/seed{s}": "exp" for s in range(3)},
+        **{f"dt/walker2d-medium/seed{s}": "base" for s in range(3)},
+    }

@@ -81,7 +81,9 @@ SUITE_FIELDS = {
     "budget", "agent", "task", "claim",
 }  # fmt: skip
 CLAIM_FIELDS = {"claim", "source", "better", "worse", "tasks"}
-AGENT_FIELDS = {"id", "card", "set", "budget", "ms_per_step", "eval_s", "note", "runs_from"}
+AGENT_FIELDS = {
+    "id", "card", "set", "budget", "ms_per_step", "eval_s", "note", "runs_from", "tasks",
+}  # fmt: skip
 SHARED_AGENT_FIELDS = {"id", "runs_from", "note"}
 TASK_FIELDS = {"dataset_file", "target_return"}
 BUDGET_INT_FIELDS = {
@@ -129,6 +131,13 @@ class AgentEntry:
     that suite's tasks and seeds are that suite's stored runs (``runner.runs.expand`` stores
     them there and checks that the two suites configure them alike); the others are this
     suite's own."""
+    tasks: tuple[str, ...] = ()
+    """The suite's tasks this agent runs on (``tasks = [...]`` in its entry: an arm too costly
+    for every task); empty: all of them."""
+
+    def runs_on(self, task_id: str) -> bool:
+        """Whether the suite runs this agent on ``task_id`` (a task id, not an interval label)."""
+        return not self.tasks or task_id in self.tasks
 
 
 @dataclass(frozen=True)
@@ -361,7 +370,7 @@ def suite_from_doc(doc: Mapping[str, Any], where: str, file: Path | None = None)
     description = doc.get("description", "")
     if not isinstance(description, str):
         raise _bad(where, "description", "a string", description)
-    claims = _read_claims(doc, where, [a.id for a in agents], task_ids, intervals)
+    claims = _read_claims(doc, where, agents, task_ids, intervals)
     return Suite(
         name=name, description=description, agents=tuple(agents), tasks=tuple(tasks),
         seeds=tuple(seeds), budget=MappingProxyType(budget), reward_intervals=intervals,
@@ -407,12 +416,12 @@ def _shared_entry(
         raise _bad(aw, "note", "a string", note)
     return dataclasses.replace(
         source, budget=MappingProxyType({**other.budget, **source.budget}), note=note,
-        runs_from=other,
+        runs_from=other, tasks=(),  # (there, its tasks were that suite's: here it runs all)
     )  # fmt: skip
 
 
 def _read_claims(
-    doc: Mapping[str, Any], where: str, agent_ids: Sequence[str], task_ids: Sequence[str],
+    doc: Mapping[str, Any], where: str, agents: Sequence[AgentEntry], task_ids: Sequence[str],
     intervals: tuple[int | None, ...],
 ) -> tuple[Claim, ...]:  # fmt: skip
     """``[[claim]]`` tables: a sentence, its source, two of the suite's agents, its tasks."""
@@ -420,6 +429,7 @@ def _read_claims(
     if not isinstance(raw, list):
         raise _bad(where, "claim", "[[claim]] tables", raw)
     labels = [tid if k is None else f"{tid}@interval{k}" for tid in task_ids for k in intervals]
+    agent_ids = [a.id for a in agents]
     claims = []
     for i, c in enumerate(raw):
         cw = f"{where}: [[claim]] #{i + 1}"
@@ -444,6 +454,14 @@ def _read_claims(
         for x in tasks:
             if x not in labels:
                 raise UnknownIdError("task", x, labels, hint=f"(tasks in {cw}: the suite's own)")
+        for k in ("better", "worse"):
+            entry = agents[agent_ids.index(c[k])]
+            off = [x for x in (tasks or labels) if not entry.runs_on(x.split("@")[0])]
+            if off:
+                raise CatalogError(
+                    f"{cw}: {k} = {entry.id!r} does not run on {', '.join(off)} (its tasks = "
+                    f"{list(entry.tasks)}); give the claim tasks = [...] that both agents run"
+                )
         claims.append(Claim(c["claim"], c["source"], c["better"], c["worse"], tuple(tasks)))
     return tuple(claims)
 
@@ -565,6 +583,8 @@ def _agent_entry(
         )
     if "runs_from" in a:
         return _shared_entry(a, aw, base, task_specs)
+    own_tasks = _agent_tasks(a, aw, [t.id for t in task_specs])
+    task_specs = [t for t in task_specs if not own_tasks or t.id in own_tasks]
     card_ref = a.get("card")
     if not isinstance(card_ref, str) or not card_ref or len(card_ref) > _MAX_REF:
         shown = card_ref if not isinstance(card_ref, str) else card_ref[:60]
@@ -591,4 +611,22 @@ def _agent_entry(
         budget=MappingProxyType(_check_budget(a.get("budget", {}), aw, "budget")),
         ms_per_step=None if a.get("ms_per_step") is None else float(a["ms_per_step"]),
         eval_s=None if a.get("eval_s") is None else float(a["eval_s"]), note=note,
+        tasks=own_tasks,
     )  # fmt: skip
+
+
+def _agent_tasks(a: Mapping[str, Any], aw: str, task_ids: Sequence[str]) -> tuple[str, ...]:
+    """An entry's ``tasks``: a non-empty list of the suite's task ids, each once."""
+    if "tasks" not in a:
+        return ()
+    raw = a["tasks"]
+    if not isinstance(raw, list) or not raw or not all(isinstance(t, str) for t in raw):
+        raise _bad(aw, "tasks", "a non-empty list of the suite's task ids", raw)
+    if len(set(raw)) != len(raw):
+        raise CatalogError(f"{aw}: field 'tasks' lists a task twice; list each once")
+    for t in raw:
+        if t not in task_ids:
+            raise UnknownIdError(
+                "task", t, list(task_ids), hint=f"(tasks in {aw}: a subset of the suite's tasks)"
+            )
+    return tuple(t for t in task_ids if t in raw)  # the suite's order

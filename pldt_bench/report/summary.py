@@ -357,9 +357,13 @@ def aggregates(
     tasks = res.normalised_tasks
     mats: dict[str, np.ndarray] = {}
     left: dict[str, str] = {}
+    entries = {e.id: e for e in res.suite.agents}
     for a in res.agents:
         m = score_matrix(res, a, tasks, which)
-        if m is None:
+        off = [t for t in tasks if a in entries and not entries[a].runs_on(t.split("@")[0])]
+        if off:
+            left[a] = f"not run on {', '.join(off)} (its entry's tasks = {list(entries[a].tasks)})"
+        elif m is None:
             left[a] = "no complete run on some task"
         else:
             mats[a] = m

@@ -187,6 +187,8 @@ def expand(suite: Suite) -> list[RunSpec]:
         card = load_card(agent.card)
         cls_path = card.class_path
         for entry in suite.tasks:
+            if not agent.runs_on(entry.id):
+                continue
             base_task = get_task(entry.id)
             cfg_obj = config_for(card, base_task, agent.overrides)
             config = dataclasses.asdict(cfg_obj)
