@@ -560,3 +560,33 @@ def test_a_multi_direction_task_is_also_shown_per_direction(tmp_path: Path) -> N
     other.write_text(SUITE)
     fill(plain := ResultsStore(tmp_path / "results"), other, FINAL)
     assert "Per direction" not in render_markdown(collect(load_suite(other), plain), None)
+
+
+def test_an_agent_on_some_tasks_reads_na_elsewhere_and_a_run_left_there_is_not_counted(
+    tmp_path: Path,
+) -> None:
+    """dt's entry lists walker2d-medium only: its hopper cell is "n/a", not pending; a dt run
+    stored on hopper-medium (before the entry was restricted) shows nowhere: not in the
+    tables, the average, the notes or the CSV."""
+    from pldt_bench.report.tables import summary_csv
+
+    full = tmp_path / "full" / "rep.toml"
+    full.parent.mkdir()
+    full.write_text(SUITE)
+    st = ResultsStore(tmp_path / "results")
+    fill(st, full, FINAL)  # every agent on both tasks, dt's hopper runs included
+    path = tmp_path / "rep.toml"
+    path.write_text(SUITE.replace('card = "dt"\n', 'card = "dt"\ntasks = ["walker2d-medium"]\n'))
+    res = collect(load_suite(path), st)
+    md = render_markdown(res, aggregates(res, reps=50))
+    assert _row(md, "Final", "hopper-medium")[1:4] == [
+        "**52.0 ± 1.6**",
+        "n/a",
+        "30.5 ± 0.5 (2/3 seeds)",
+    ]
+    assert _row(md, "Final", "walker2d-medium")[2] == "60.0 ± 0.0"
+    assert ("dt", "hopper-medium") not in res.cells
+    assert "dt runs on walker2d-medium only (its entry's tasks; n/a elsewhere)" in md
+    assert "dt on hopper-medium" not in md
+    assert ",dt,hopper-medium," not in summary_csv(res)
+    assert _row(md, "Final", "**average**")[2] == "—"  # not over every task

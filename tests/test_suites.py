@@ -305,3 +305,28 @@ def test_a_shared_arm_of_an_agent_with_tasks_runs_on_every_task_of_the_sharing_s
         **{f"dt/hopper-medium/seed{s}": "exp" for s in range(3)},
         **{f"dt/walker2d-medium/seed{s}": "base" for s in range(3)},
     }
+
+
+def test_what_an_agent_with_tasks_cannot_be(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    restricted_pldt = TWO_TASKS + '[[agent]]\ncard = "pldt"\ntasks = ["hopper-medium"]\n'
+    # The reference agent must run on every task: refused when named, not chosen by default.
+    with pytest.raises(BenchError, match="reference_agent = 'dt' runs on some of the tasks only"):
+        load_suite(write(tmp_path, 'reference_agent = "dt"\n' + TWO_TASKS))
+    assert load_suite(write(tmp_path, restricted_pldt)).reference_agent is None
+    # --only-agent dt --only-task hopper-medium leaves dt nothing: said, not a silent 0 runs.
+    suite = load_suite(write(tmp_path, TWO_TASKS))
+    with pytest.raises(BenchError, match="agent 'dt' of suite 's' runs on walker2d-medium only"):
+        suite.filtered(["dt"], ["hopper-medium"])
+    assert [a.id for a in suite.filtered([], ["hopper-medium"]).agents] == ["bc", "dt"]
+    # A shared arm may itself run on some of the sharing suite's tasks.
+    write(tmp_path, TWO_TASKS, name="base")
+    exp = write(tmp_path, TWO_TASKS.split("[[agent]]")[0] + '[[agent]]\nid = "bc"\nruns_from = "base.toml"\ntasks = ["hopper-medium"]\n', name="exp")  # fmt: skip
+    assert [r.key for r in expand(load_suite(exp))] == [
+        f"bc/hopper-medium/seed{s}" for s in range(3)
+    ]
+    # run --list counts the grid, not agents × tasks.
+    assert main(["run", "--list"]) == 0
+    row = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("budget-study"))
+    assert row.split()[1] == str(len(expand(load_suite("budget-study")))) == "36"

@@ -84,7 +84,7 @@ CLAIM_FIELDS = {"claim", "source", "better", "worse", "tasks"}
 AGENT_FIELDS = {
     "id", "card", "set", "budget", "ms_per_step", "eval_s", "note", "runs_from", "tasks",
 }  # fmt: skip
-SHARED_AGENT_FIELDS = {"id", "runs_from", "note"}
+SHARED_AGENT_FIELDS = {"id", "runs_from", "note", "tasks"}
 TASK_FIELDS = {"dataset_file", "target_return"}
 BUDGET_INT_FIELDS = {
     # name: minimum
@@ -235,6 +235,12 @@ class Suite:
                         "task", t, ids, hint=f"(suite {self.name!r} has {', '.join(ids)})"
                     )
             keep_t = tuple(t for t in self.tasks if t.id in tasks)
+            for a in keep_a:
+                if agents and not any(a.runs_on(t.id) for t in keep_t):
+                    raise BenchError(
+                        f"agent {a.id!r} of suite {self.name!r} runs on {', '.join(a.tasks)} only "
+                        "(its entry's tasks); --only-task leaves it nothing to run: name one of those"
+                    )
         keep_s = self.seeds
         if seeds:
             bad = [x for x in seeds if x not in self.seeds]
@@ -362,7 +368,14 @@ def suite_from_doc(doc: Mapping[str, Any], where: str, file: Path | None = None)
         raise UnknownIdError(
             "agent", str(ref_agent), [a.id for a in agents], hint=f"(reference_agent in {where})"
         )
-    if ref_agent is None and any(a.id == "pldt" for a in agents):
+    everywhere = [a.id for a in agents if not a.tasks]
+    if ref_agent is not None and ref_agent not in everywhere:
+        raise CatalogError(
+            f"{where}: reference_agent = {ref_agent!r} runs on some of the tasks only (its "
+            "entry's tasks), and the aggregates compare agents over all of them; name an agent "
+            "that runs on every task"
+        )
+    if ref_agent is None and "pldt" in everywhere:
         ref_agent = "pldt"
     notes = doc.get("notes", [])
     if not isinstance(notes, list) or not all(isinstance(n, str) for n in notes):
@@ -408,15 +421,17 @@ def _shared_entry(
             f"{aw}: agent {aid!r} of suite {other.name!r} is itself shared from suite "
             f"{source.runs_from.name!r}; point runs_from at {source.runs_from.name!r}"
         )
+    own_tasks = _agent_tasks(a, aw, [t.id for t in task_specs])
     card = load_card(source.card)
     for spec in task_specs:
-        card.check_family(spec)
+        if not own_tasks or spec.id in own_tasks:
+            card.check_family(spec)
     note = a.get("note", source.note)
     if not isinstance(note, str):
         raise _bad(aw, "note", "a string", note)
     return dataclasses.replace(
         source, budget=MappingProxyType({**other.budget, **source.budget}), note=note,
-        runs_from=other, tasks=(),  # (there, its tasks were that suite's: here it runs all)
+        runs_from=other, tasks=own_tasks,  # (this suite's tasks, not the entry's there)
     )  # fmt: skip
 
 

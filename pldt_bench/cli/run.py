@@ -195,7 +195,7 @@ def _sigterm_interrupts() -> Iterator[None]:
 def _run(args: argparse.Namespace) -> int:
     from pldt_bench.catalog.suites import list_suites
     from pldt_bench.runner.driver import default_results_root, default_runs_root, run_suite
-    from pldt_bench.runner.runs import load_suite
+    from pldt_bench.runner.runs import expand, load_suite
 
     if args.list or not args.suite:
         from pldt_bench.cli.common import render_table
@@ -203,7 +203,7 @@ def _run(args: argparse.Namespace) -> int:
         rows = []
         for name in list_suites():
             s = load_suite(name)
-            n = len(s.agents) * len(s.tasks) * len(s.seeds) * len(s.reward_intervals)
+            n = len(expand(s))
             rows.append([name, str(n), s.description])
         print(render_table(["suite", "runs", "description"], rows))
         if not args.list:

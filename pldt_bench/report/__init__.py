@@ -119,8 +119,13 @@ def notes(res: SuiteResults) -> list[str]:
         out.append(f"not run yet, left out of these tables: {', '.join(res.not_run)}")
     mine = {t.id for t in res.suite.tasks}
     for entry in res.suite.agents:
+        if entry.tasks:
+            out.append(f"{entry.id} runs on {', '.join(entry.tasks)} only (its entry's tasks; "
+                       "n/a elsewhere)")  # fmt: skip
         if entry.runs_from is not None:
-            there = [t.id for t in entry.runs_from.tasks if t.id in mine]
+            source = entry.runs_from.agent(entry.id)
+            there = [t.id for t in entry.runs_from.tasks
+                     if t.id in mine and entry.runs_on(t.id) and source.runs_on(t.id)]  # fmt: skip
             if there:
                 out.append(
                     f"{entry.id} on {', '.join(there)}: the runs of suite {entry.runs_from.name} "

@@ -185,7 +185,8 @@ def score_table_html(res: SuiteResults, which: str) -> str:
             c = res.cell(a, t)
             st = c.stats(which) if c is not None else None
             if c is None or st is None:
-                label = "(incomplete)" if c is not None and c.curves else "—"
+                label = ("(incomplete)" if c is not None and c.curves
+                         else "—" if res.in_grid(a, t) else "n/a")  # fmt: skip
                 title = f' title="{_e(c.provenance.text())}"' if c is not None and c.curves else ""
                 row.append(f'<td class="missing" data-v=""{title}>{label}</td>')
                 continue

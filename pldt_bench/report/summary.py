@@ -171,6 +171,12 @@ class SuiteResults:
     def cell(self, agent: str, task: str) -> Cell | None:
         return self.cells.get((agent, task))
 
+    def in_grid(self, agent: str, task: str) -> bool:
+        """Whether the suite runs ``agent`` on the task labelled ``task`` (False for an entry
+        whose ``tasks`` leave it out; agents added from the store run on every task)."""
+        entry = next((e for e in self.suite.agents if e.id == agent), None)
+        return entry is None or entry.runs_on(task.split("@")[0])
+
     @property
     def normalised_tasks(self) -> list[str]:
         """Tasks whose scores are normalised (the ones aggregates use)."""
@@ -278,12 +284,15 @@ def collect(
     tasks = list(labels)
     directions = {t: get_task(labels[t]).directions for t in tasks}
     pinned = pinned_checksums(suite)
+    entries = {e.id: e for e in suite.agents}
     cells = {(a, t): _cell(a, t, suite.seeds, stored, expected, directions[t],
                            pinned.get(labels[t], ""))
-             for a in agents for t in tasks}  # fmt: skip
+             for a in agents for t in tasks
+             if a not in entries or entries[a].runs_on(labels[t])}  # fmt: skip
+    # (a run stored on a task its entry no longer lists is not part of the suite's results)
     not_run: list[str] = []
     if only_stored:
-        not_run = [t for t in tasks if not any(cells[(a, t)].curves for a in agents)]
+        not_run = [t for t in tasks if not any(c.curves for (_, tt), c in cells.items() if tt == t)]
         tasks = [t for t in tasks if t not in not_run]
         cells = {k: c for k, c in cells.items() if k[1] in tasks}
     headers = {k: r.header for k, r in stored.items() if r.header is not None}

@@ -77,7 +77,7 @@ def score_table(res: SuiteResults, which: str = "final", fmt: str = "md") -> str
             c = res.cell(a, t)
             if a not in vals:
                 partial = c is not None and c.curves
-                cells.append("(incomplete)" if partial else "—")
+                cells.append("(incomplete)" if partial else "—" if res.in_grid(a, t) else "n/a")
                 continue
             m, s, n = vals[a]
             text = _mean_std(m, s, n)
@@ -194,6 +194,8 @@ def reported_table(
     for entry in res.suite.agents:
         card = load_card(entry.card)
         for t in tasks:
+            if not entry.runs_on(t.id):
+                continue
             for score, source in card.paper_scores(get_task(t.id)):
                 if seed_paper is not None and source.startswith(SEED_PAPER_SOURCE) != seed_paper:
                     continue
