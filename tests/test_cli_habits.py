@@ -51,3 +51,25 @@ def test_dataset_build_is_announced_under_no_progress(
     err = capsys.readouterr().err
     assert seen == [False]
     assert "building dataset hopper-medium-v0 for hopper-medium" in err and "built " in err
+
+
+def test_no_progress_silences_the_commands_that_draw_bars(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`datasets build` / `import` draw progress bars: --no-progress is their --quiet (it was
+    accepted and ignored)."""
+    from pldt_bench.data import cache
+
+    seen: list[bool] = []
+
+    def fake_build(
+        dataset_id: str, force: bool = False, progress: bool = True, **kw: object
+    ) -> None:
+        seen.append(progress)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(cache, "build_dataset", fake_build)
+    for flag in ("--no-progress", "--quiet"):
+        with pytest.raises(SystemExit):
+            main(["datasets", "build", "hopper-medium", flag])
+    assert seen == [False, False]
+    imp = next(p for p in _leaves(build_parser()) if p.prog == "pldt-bench datasets import")
+    assert imp._option_string_actions["--no-progress"].dest == "quiet"

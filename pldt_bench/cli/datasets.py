@@ -51,7 +51,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="keep data whose checksum is not the card's (another machine's floating point); "
         "recorded in its provenance and reported by verify",
     )  # fmt: skip
-    q.add_argument("--quiet", action="store_true", help="no progress bars")
+    q.add_argument(
+        "--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bars"
+    )
     q.set_defaults(func=_build)
 
     q = sub.add_parser(
@@ -112,7 +114,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--n-steps", type=int, help="DQN-replay: transitions to sample (DT's 500k)")
     q.add_argument("--seed", type=int, help="DQN-replay: sampling seed (card's)")
     q.add_argument("--force", action="store_true", help="replace a dataset already in the cache")
-    q.add_argument("--quiet", action="store_true", help="no progress bars")
+    q.add_argument(
+        "--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bars"
+    )
     q.set_defaults(func=_import)
 
 
