@@ -24,11 +24,6 @@ import numpy as np
 import torch
 
 from pldt_bench import bench
-from pldt_bench.algos.base import TaskInfo
-from pldt_bench.algos.registry import agent_class, config_for
-from pldt_bench.catalog import get_task
-from pldt_bench.catalog.agents import load_card
-from pldt_bench.runner import load_suite
 
 SEQUENCE_AGENTS = ("dt", "gdt", "pldt")
 
@@ -44,22 +39,15 @@ def main() -> None:
     if args.rounds < 1:
         ap.error("--rounds must be at least 1")
     torch.set_num_threads(1)
-    entry = next(a for a in load_suite("cpu-leaderboard").agents if a.id == args.agent)
-    spec = get_task("hopper-medium")
-    episodes = bench._episodes(TaskInfo.from_task(spec, None), 20, np.random.default_rng(0))
-    info = TaskInfo.from_task(spec, episodes)
-    card = load_card(entry.card)
-    config = config_for(card, spec, dict(entry.overrides))
+    build, batches = bench.suite_agent("cpu-leaderboard", args.agent)
 
     def make(compiled: bool):  # type: ignore[no-untyped-def]
-        agent = agent_class(card)(info, config, 0)
+        agent = build()
         if compiled:
             agent.net = torch.compile(agent.net, dynamic=False)
         return agent
 
     eager = make(False)
-    sampler = eager.make_sampler(episodes, np.random.default_rng(0), bench.load_datasets(eager))
-    batches = [sampler.sample(eager.batch_size) for _ in range(30)]
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 

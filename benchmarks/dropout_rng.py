@@ -22,11 +22,6 @@ import torch
 import torch.nn.functional as F
 
 from pldt_bench import bench
-from pldt_bench.algos.base import TaskInfo
-from pldt_bench.algos.registry import agent_class, config_for
-from pldt_bench.catalog import get_task
-from pldt_bench.catalog.agents import load_card
-from pldt_bench.runner import load_suite
 
 SEQUENCE_AGENTS = ("dt", "gdt", "pldt")
 
@@ -41,14 +36,8 @@ def main() -> None:
     if args.rounds < 1:
         ap.error("--rounds must be at least 1")
     torch.set_num_threads(1)
-    entry = next(a for a in load_suite("cpu-leaderboard").agents if a.id == args.agent)
-    spec = get_task("hopper-medium")
-    episodes = bench._episodes(TaskInfo.from_task(spec, None), 20, np.random.default_rng(0))
-    info = TaskInfo.from_task(spec, episodes)
-    card = load_card(entry.card)
-    agent = agent_class(card)(info, config_for(card, spec, dict(entry.overrides)), 0)
-    sampler = agent.make_sampler(episodes, np.random.default_rng(0), bench.load_datasets(agent))
-    batches = [sampler.sample(agent.batch_size) for _ in range(30)]
+    make, batches = bench.suite_agent("cpu-leaderboard", args.agent)
+    agent = make()
     rng = np.random.Generator(np.random.PCG64(0))
 
     def numpy_mask(x: torch.Tensor, p: float = 0.5, training: bool = True,

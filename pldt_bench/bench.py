@@ -188,6 +188,29 @@ def _episodes(task: Any, n: int, rng: np.random.Generator) -> Any:
     return EpisodeSet.from_episodes(eps)
 
 
+def suite_agent(
+    suite: str, agent_id: str, task_id: str = "hopper-medium", n_batches: int = 30
+) -> tuple[Callable[[], Any], list[Any]]:
+    """A suite's agent entry (its card and ``set``) on random data shaped like ``task_id``:
+    ``make()`` builds a fresh agent (seed 0) each call, and ``n_batches`` batches are sampled
+    for it. For the side-by-side scripts in benchmarks/ that time two variants of one update."""
+    entry = next((a for a in load_suite(suite).agents if a.id == agent_id), None)
+    if entry is None:
+        raise BenchError(f"suite {suite!r} has no agent {agent_id!r}")
+    spec = get_task(task_id)
+    episodes = _episodes(TaskInfo.from_task(spec, None), 20, np.random.default_rng(0))
+    info = TaskInfo.from_task(spec, episodes)
+    card = load_card(entry.card)
+    config = config_for(card, spec, dict(entry.overrides))
+
+    def make() -> Any:
+        return agent_class(card)(info, config, 0)
+
+    agent = make()
+    sampler = agent.make_sampler(episodes, np.random.default_rng(0), load_datasets(agent))
+    return make, [sampler.sample(agent.batch_size) for _ in range(n_batches)]
+
+
 def _median_times(fn: Callable[[], Any], n: int) -> tuple[float, float]:
     """Median (CPU ms, wall ms) of ``n`` calls."""
     cpu, wall = [], []

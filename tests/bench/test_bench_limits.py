@@ -98,3 +98,16 @@ def test_bench_cli_refuses_bad_input(capsys: pytest.CaptureFixture[str]) -> None
     with pytest.raises(SystemExit) as exit_:
         main(["bench", "--help"])
     assert exit_.value.code == 0
+
+
+def test_suite_agent_builds_fresh_seeded_agents_of_a_suites_entry() -> None:
+    """benchmarks/compile_vs_eager.py and dropout_rng.py time two variants of one update on it."""
+    from pldt_bench.bench import suite_agent
+    from pldt_bench.errors import BenchError
+
+    make, batches = suite_agent("cpu-leaderboard", "bc", n_batches=2)
+    a, b = make(), make()
+    assert a is not b and len(batches) == 2 and a.batch_size == 256
+    assert a.update(batches[0], 0) == b.update(batches[0], 0)  # same seed, same numbers
+    with pytest.raises(BenchError, match="suite 'cpu-leaderboard' has no agent 'bc2'"):
+        suite_agent("cpu-leaderboard", "bc2")
