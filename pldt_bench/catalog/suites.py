@@ -64,9 +64,15 @@ from types import MappingProxyType
 from typing import Any
 
 from pldt_bench.catalog.agents import load_card
+from pldt_bench.catalog.suite_fields import (
+    TaskEntry,
+    check_budget,
+    read_intervals,
+    read_seeds,
+    read_tasks,
+)
+from pldt_bench.catalog.suite_fields import bad_field as _bad
 from pldt_bench.catalog.tasks import (
-    MAX_COUNT,
-    TaskRegistry,
     TaskSpec,
     display_path,
     is_finite_number,
@@ -85,13 +91,6 @@ AGENT_FIELDS = {
     "id", "card", "set", "budget", "ms_per_step", "eval_s", "note", "runs_from", "tasks",
 }  # fmt: skip
 SHARED_AGENT_FIELDS = {"id", "runs_from", "note", "tasks"}
-TASK_FIELDS = {"dataset_file", "target_return"}
-BUDGET_INT_FIELDS = {
-    # name: minimum
-    "steps": 1, "eval_every": 0, "eval_episodes": 1, "eval_max_episode_steps": 1,
-    "eval_n_envs": 1, "checkpoint_every": 0, "log_every": 1,
-}  # fmt: skip
-BUDGET_FIELDS = {*BUDGET_INT_FIELDS, "checkpoint_every_s"}
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,99}$")
 
 
@@ -138,18 +137,6 @@ class AgentEntry:
     def runs_on(self, task_id: str) -> bool:
         """Whether the suite runs this agent on ``task_id`` (a task id, not an interval label)."""
         return not self.tasks or task_id in self.tasks
-
-
-@dataclass(frozen=True)
-class TaskEntry:
-    """One task of a suite with its run-time settings."""
-
-    id: str
-    """Task id of the registry."""
-    dataset_file: str | None = None
-    """Absolute path of an EpisodeSet .npz to train on instead of the task's dataset."""
-    target_return: float | None = None
-    """Conditioning return at evaluation (None: the task's first rtg target)."""
 
 
 @dataclass(frozen=True)
@@ -235,11 +222,12 @@ class Suite:
                         "task", t, ids, hint=f"(suite {self.name!r} has {', '.join(ids)})"
                     )
             keep_t = tuple(t for t in self.tasks if t.id in tasks)
-            for a in keep_a:
-                if agents and not any(a.runs_on(t.id) for t in keep_t):
+            for entry in keep_a:
+                if agents and not any(entry.runs_on(t.id) for t in keep_t):
                     raise BenchError(
-                        f"agent {a.id!r} of suite {self.name!r} runs on {', '.join(a.tasks)} only "
-                        "(its entry's tasks); --only-task leaves it nothing to run: name one of those"
+                        f"agent {entry.id!r} of suite {self.name!r} runs on "
+                        f"{', '.join(entry.tasks)} only (its entry's tasks); --only-task leaves "
+                        "it nothing to run: name one of those"
                     )
         keep_s = self.seeds
         if seeds:
@@ -257,31 +245,6 @@ class Suite:
 
 
 # ---------------------------------------------------------------------------- loading
-def _bad(where: str, name: str, want: str, got: Any) -> CatalogError:
-    return CatalogError(f"{where}: field {name!r} must be {want}, got {got!r}")
-
-
-def _check_budget(table: Any, where: str, name: str) -> dict[str, Any]:
-    if not isinstance(table, dict):
-        raise _bad(where, name, "a table", table)
-    for k, v in table.items():
-        if k not in BUDGET_FIELDS:
-            raise CatalogError(
-                f"{where}: [{name}] field {k!r} unknown; allowed: {', '.join(sorted(BUDGET_FIELDS))}"
-            )
-        if k == "checkpoint_every_s":
-            if not is_finite_number(v) or v < 0:
-                raise _bad(where, f"{name}.{k}", "a number of seconds >= 0", v)
-            continue
-        low = BUDGET_INT_FIELDS[k]
-        if isinstance(v, bool) or not isinstance(v, int) or v < low or v > MAX_COUNT:
-            raise CatalogError(
-                f"{where}: [{name}] {k} = {v!r} is impossible; it must be an integer >= {low} "
-                f"and <= {MAX_COUNT}"
-            )
-    return dict(table)
-
-
 def _suite_path(name_or_path: str | Path) -> Path:
     text = str(name_or_path)
     if text.endswith(".toml") or "/" in text or "\\" in text:
@@ -356,11 +319,11 @@ def suite_from_doc(doc: Mapping[str, Any], where: str, file: Path | None = None)
         raise CatalogError(f"{where}: name = {name!r} must match the file name {file.stem!r}")
     base = file.parent if file is not None else None
     reg = registry()
-    tasks = _read_tasks(doc, where, base, reg)
+    tasks = read_tasks(doc, where, base, reg)
     task_ids = [t.id for t in tasks]
-    seeds = _read_seeds(doc, where)
-    intervals = _read_intervals(doc, where, task_ids, reg)
-    budget = _check_budget(doc.get("budget", {}), where, "budget")
+    seeds = read_seeds(doc, where)
+    intervals = read_intervals(doc, where, task_ids, reg)
+    budget = check_budget(doc.get("budget", {}), where, "budget")
     agents = _read_agents(doc, where, base, [reg[tid] for tid in task_ids])
 
     ref_agent = doc.get("reference_agent")
@@ -481,92 +444,6 @@ def _read_claims(
     return tuple(claims)
 
 
-def _read_tasks(doc: Mapping[str, Any], where: str, base: Path | None, reg: Any) -> list[TaskEntry]:
-    """``tasks`` (registry ids, each once) and their optional ``[task.<id>]`` tables."""
-    tasks_raw = doc.get("tasks")
-    if (
-        not isinstance(tasks_raw, list)
-        or not tasks_raw
-        or not all(isinstance(t, str) for t in tasks_raw)
-    ):
-        raise _bad(where, "tasks", "a non-empty list of task ids", tasks_raw)
-    if len(set(tasks_raw)) != len(tasks_raw):
-        raise CatalogError(f"{where}: field 'tasks' lists a task twice; list each once")
-    for t in tasks_raw:
-        if t not in reg:
-            raise UnknownIdError(
-                "task", t, reg.tasks, hint=f"(in {where}; `pldt-bench tasks` lists them)"
-            )
-    per_task = doc.get("task", {})
-    if not isinstance(per_task, dict):
-        raise _bad(where, "task", "tables [task.<id>]", per_task)
-    for tid in per_task:
-        if tid not in tasks_raw:
-            raise CatalogError(
-                f"{where}: [task.{tid}] names a task not in `tasks`; add it there or remove the table"
-            )
-    return [_task_entry(tid, per_task.get(tid, {}), where, base) for tid in tasks_raw]
-
-
-def _task_entry(tid: str, t: Any, where: str, base: Path | None) -> TaskEntry:
-    if not isinstance(t, dict):
-        raise _bad(where, f"task.{tid}", "a table", t)
-    bad = sorted(set(t) - TASK_FIELDS)
-    if bad:
-        raise CatalogError(
-            f"{where}: [task.{tid}] field {bad[0]!r} unknown; allowed: {', '.join(sorted(TASK_FIELDS))}"
-        )
-    dataset_file = t.get("dataset_file")
-    if dataset_file is not None:
-        if not isinstance(dataset_file, str):
-            raise _bad(where, f"task.{tid}.dataset_file", "a path", dataset_file)
-        p = Path(dataset_file).expanduser()
-        p = p if p.is_absolute() or base is None else base / p
-        if not p.is_file():
-            raise CatalogError(
-                f"{where}: [task.{tid}] dataset_file {dataset_file!r} does not exist (paths are relative to the suite file)"
-            )
-        dataset_file = str(p.resolve())
-    target = t.get("target_return")
-    if target is not None and not is_finite_number(target):
-        raise _bad(where, f"task.{tid}.target_return", "a finite number", target)
-    return TaskEntry(tid, dataset_file, None if target is None else float(target))
-
-
-def _read_seeds(doc: Mapping[str, Any], where: str) -> list[int]:
-    seeds = doc.get("seeds", [0])
-    if (
-        not isinstance(seeds, list) or not seeds
-        or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 1000 for s in seeds)
-    ):  # fmt: skip
-        raise _bad(where, "seeds", "a non-empty list of integers in [0, 1000)", seeds)
-    if len(set(seeds)) != len(seeds):
-        raise CatalogError(f"{where}: field 'seeds' lists a seed twice")
-    return seeds
-
-
-def _read_intervals(
-    doc: Mapping[str, Any], where: str, task_ids: Sequence[str], reg: TaskRegistry
-) -> tuple[int | None, ...]:
-    """``reward_intervals`` (None: the tasks as registered); only dense tasks take them."""
-    intervals_raw = doc.get("reward_intervals")
-    if intervals_raw is None:
-        return (None,)
-    if (
-        not isinstance(intervals_raw, list) or not intervals_raw
-        or not all(isinstance(k, int) and not isinstance(k, bool) and k >= 1 for k in intervals_raw)
-    ):  # fmt: skip
-        raise _bad(
-            where, "reward_intervals", "a non-empty list of integers >= 1 (steps)", intervals_raw
-        )
-    for tid in task_ids:
-        if reg[tid].reward_transform is not None:
-            raise CatalogError(
-                f"{where}: task {tid!r} already transforms its rewards; reward_intervals needs dense tasks (use {reg[tid].parent!r})"
-            )
-    return tuple(intervals_raw)
-
-
 def _read_agents(
     doc: Mapping[str, Any], where: str, base: Path | None, task_specs: Sequence[TaskSpec]
 ) -> list[AgentEntry]:
@@ -623,7 +500,7 @@ def _agent_entry(
         raise _bad(aw, "note", "a string", note)
     return AgentEntry(
         id=aid, card=ref, overrides=MappingProxyType(dict(overrides)),
-        budget=MappingProxyType(_check_budget(a.get("budget", {}), aw, "budget")),
+        budget=MappingProxyType(check_budget(a.get("budget", {}), aw, "budget")),
         ms_per_step=None if a.get("ms_per_step") is None else float(a["ms_per_step"]),
         eval_s=None if a.get("eval_s") is None else float(a["eval_s"]), note=note,
         tasks=own_tasks,
