@@ -167,6 +167,24 @@ def test_mixture_loads_its_components_through_the_cache(calls: list[str]) -> Non
     ]
 
 
+def test_a_mixture_builds_its_components_with_the_callers_progress_display(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # `run --no-progress` built hopper-medium-expert with its components' bars showing.
+    seen: list[tuple[str, bool]] = []
+
+    def load_dataset(ident: str, progress: bool = True) -> EpisodeSet:
+        seen.append((ident, progress))
+        return fake_set(100, 1)
+
+    monkeypatch.setattr(cache, "load_dataset", load_dataset)
+    monkeypatch.setattr(cache, "generate", lambda spec, task, progress, load: load("part-v0"))
+    spec = get_dataset("hopper-medium-expert-v0")
+    for progress in (False, True):
+        cache._generate(spec, cache.get_task("hopper-medium-expert"), progress)
+    assert seen == [("part-v0", False), ("part-v0", True)]
+
+
 def test_real_task_spaces() -> None:
     obs, act = cache.task_spaces(cache.resolve("hopper-medium")[1])
     assert obs.shape == (11,) and act.shape == (3,)

@@ -372,8 +372,12 @@ def _reward_transform(name: str) -> Callable[[EpisodeSet], EpisodeSet]:
 # ---------------------------------------------------------------------------- sources
 def _generate(spec: DatasetSpec, task: TaskSpec, progress: bool) -> EpisodeSet:
     """Run the card's recipe; a mixture reads its components through this cache (built first
-    when missing)."""
-    return generate(spec, task, progress=progress, load=load_dataset)
+    when missing, with the same progress display: none when the caller asked for none)."""
+
+    def load(ident: str) -> EpisodeSet:
+        return load_dataset(ident, progress=progress)
+
+    return generate(spec, task, progress=progress, load=load)
 
 
 def _d4rl_path(spec: DatasetSpec) -> Path:
