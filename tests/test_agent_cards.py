@@ -106,6 +106,19 @@ def test_paper_scores_point_into_the_registry_and_add_other_sources() -> None:
     assert load_card("pldt").paper_scores(get_task("maze2d-umaze")) == []
 
 
+def test_a_variant_of_an_agent_carries_none_of_its_reported_scores() -> None:
+    # The seed paper's PLDT number is PLDT's at any size or budget, not its ablations'.
+    pldt, task = load_card("pldt"), get_task("hopper-medium-expert")
+    paper = pldt.paper_scores(task)
+    assert paper and paper[0][0] == 110.8
+    assert pldt.paper_scores(task, {"n_layer": 1, "lr": 6e-4, "warmup_steps": 1000}) == paper
+    assert pldt.paper_scores(task, {"prompt_selection": "top_return"}) == paper  # the card's own
+    for variant in ({"use_prompt": False}, {"prompt_dataset": "hopper-random-v0"},
+                    {"extractor_scope": "local"}, {"prompt_window": "first"}):  # fmt: skip
+        assert pldt.variant_settings(task, {"n_layer": 1, **variant}) == list(variant)
+        assert pldt.paper_scores(task, {"n_layer": 1, **variant}) == []
+
+
 # ---------------------------------------------------------------------------- merging
 def test_tables_merge_default_family_task(tmp_path: Path) -> None:
     card = read_card(
@@ -212,6 +225,11 @@ def test_overrides_are_typed_by_the_config() -> None:
             r"unknown table \[hyperparameters.robots\]",
         ),
         (BASE + "[training.default]\nepochs = 3\n", "field 'epochs' unknown; allowed: steps"),
+        (
+            BASE.replace("families", 'variant_fields = ["contxt"]\nfamilies'),
+            "variant_fields names 'contxt', not a hyperparameter of DT; known: ",
+        ),
+        (BASE.replace("families", 'variant_fields = "context"\nfamilies'), "a list of strings"),
     ],
 )
 def test_card_mistakes_are_one_line(tmp_path: Path, text: str, match: str) -> None:

@@ -163,6 +163,29 @@ def test_tables_and_statistics(store: tuple[Path, ResultsStore]) -> None:
     assert "69.4" not in others and "Seed paper" not in others and "CORL" in others
 
 
+def test_an_ablation_arm_gets_none_of_the_papers_numbers_for_its_agent(tmp_path: Path) -> None:
+    # pldt-no-prompt is another method than PLDT: the paper's PLDT column is not its own.
+    path = tmp_path / "abl.toml"
+    path.write_text(
+        SUITE.replace('name = "rep"', 'name = "abl"')
+        + """
+[[agent]]
+id = "pldt-no-prompt"
+card = "pldt"
+set = { n_layer = 1, use_prompt = false }
+"""
+    )
+    st = ResultsStore(tmp_path / "results")
+    final = {**FINAL, ("pldt-no-prompt", "hopper-medium"): [1.0, 2.0, 3.0]}
+    fill(st, path, final)
+    res = collect(load_suite(path), st)
+    md = render_markdown(res, aggregates(res, reps=100))
+    paper = md.split("The seed paper's own numbers", 1)[1].split("Reported by others", 1)[0]
+    header = next(x for x in paper.splitlines() if x.startswith("| task"))
+    assert "| pldt |" in header and "pldt-no-prompt" not in header
+    assert _row(md, "Final evaluation", "hopper-medium")[4] == "2.0 ± 0.8"  # measured: shown
+
+
 def test_verdict_needs_the_interval_and_the_rank_test() -> None:
     runs = (3, 3)
     assert verdict("a", "b", Interval(0.7, 0.55, 0.85), runs, 0.01).startswith("a beats b")

@@ -33,6 +33,12 @@ def config_for(card: AgentCard, task: TaskSpec, overrides: Mapping[str, Any] | N
     """The agent's frozen Config for ``task``: card tables merged, then ``overrides``."""
     cls = agent_class(card)
     known = {f.name for f in dataclasses.fields(cls.Config)}
+    typo = sorted(set(card.variant_fields) - known)
+    if typo:
+        raise BenchError(
+            f"{card.where}: variant_fields names {typo[0]!r}, not a hyperparameter of "
+            f"{cls.__name__}; known: {', '.join(sorted(known))}"
+        )
     layers = card.hyperparameter_layers(task)
     if overrides:
         layers.append(("--set", overrides))

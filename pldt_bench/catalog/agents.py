@@ -15,6 +15,7 @@ is edited. Fields (``docs/agents.md`` walks through them)::
     description = "one line"
     families = ["mujoco", "atari"]      # task families the card has settings for
     paper_scores_key = "DT"             # column of the task registry's paper scores, if any
+    variant_fields = ["use_prompt"]     # settings that make another method (an ablation)
     notes = ["how this differs from the authors' code", ...]
 
     [hyperparameters.default]           # Config field names
@@ -34,7 +35,9 @@ is edited. Fields (``docs/agents.md`` walks through them)::
 The seed paper's per-task scores for every agent already live in the task registry
 (``TaskSpec.paper_scores``, from ``envs/*.toml``); a card points into them with
 ``paper_scores_key`` instead of copying them, and lists only other sources under
-``[[paper_scores]]``.
+``[[paper_scores]]``. Those numbers are the agent's as its authors ran it, at any size or
+budget; a suite entry that sets one of ``variant_fields`` to another value than the card's
+(PLDT without its prompt, with random prompts) is another method, and none of them is its own.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ from pldt_bench.paths import catalog_dir
 
 _FIELDS = {
     "name", "class", "path", "citation", "description", "families", "paper_scores_key",
-    "paper_scores", "hyperparameters", "training", "notes",
+    "paper_scores", "hyperparameters", "training", "notes", "variant_fields",
 }  # fmt: skip
 TRAINING_FIELDS = ("steps", "eval_every", "eval_episodes")
 """Keys a card's ``[training.*]`` tables may set (defaults of ``pldt-bench train``)."""
@@ -95,6 +98,10 @@ class AgentCard:
     """Further reported scores, each with its source."""
     notes: tuple[str, ...] = ()
     """Deviations from the authors' code and other things a user should know."""
+    variant_fields: tuple[str, ...] = ()
+    """Config fields that change the method rather than its size or budget (PLDT's prompt and
+    extractor settings): a suite entry that sets one to another value than the card's is a
+    variant of the agent (an ablation), and the agent's reported scores are not its own."""
     import_dir: Path | None = None
     """Folder put on sys.path before importing the class (a user card's ``path``)."""
     file: Path | None = None
@@ -135,9 +142,26 @@ class AgentCard:
         return {**self.training.get("default", {}), **self.training.get(task.family, {})}
 
     # ------------------------------------------------------------------ reported scores
-    def paper_scores(self, task: TaskSpec) -> list[tuple[float, str]]:
+    def variant_settings(self, task: TaskSpec, overrides: Mapping[str, Any]) -> list[str]:
+        """The ``overrides`` (a suite entry's ``set``) that make it a variant of this agent on
+        ``task``: fields of ``variant_fields`` set to another value than the card states (or to
+        any value, where the card states none)."""
+        stated: dict[str, Any] = {}
+        for _, table in self.hyperparameter_layers(task):
+            stated.update(table)
+        return [
+            k for k in self.variant_fields
+            if k in overrides and (k not in stated or stated[k] != overrides[k])
+        ]  # fmt: skip
+
+    def paper_scores(
+        self, task: TaskSpec, overrides: Mapping[str, Any] | None = None
+    ) -> list[tuple[float, str]]:
         """Every reported score of this agent on ``task``: (score, source), the task
-        registry's seed-paper column first."""
+        registry's seed-paper column first; none for a variant of it (``overrides`` that set a
+        field of ``variant_fields``: :meth:`variant_settings`)."""
+        if overrides and self.variant_settings(task, overrides):
+            return []
         out = []
         if self.paper_scores_key and self.paper_scores_key in task.paper_scores:
             out.append((float(task.paper_scores[self.paper_scores_key]), task.paper_source))
@@ -287,6 +311,7 @@ def parse_card(doc: Mapping[str, Any], where: str, file: Path | None = None) -> 
     scores_key = doc.get("paper_scores_key")
     if scores_key is not None and not isinstance(scores_key, str):
         raise _bad(where, "paper_scores_key", "a string", scores_key)
+    variant_fields = _strings(doc, "variant_fields", where)
     return AgentCard(
         name=name,
         class_path=class_path,
@@ -299,6 +324,7 @@ def parse_card(doc: Mapping[str, Any], where: str, file: Path | None = None) -> 
         paper_scores_key=scores_key,
         reported=tuple(reported),
         notes=_strings(doc, "notes", where),
+        variant_fields=variant_fields,
         import_dir=import_dir,
         file=file,
     )

@@ -196,7 +196,7 @@ def reported_table(
         for t in tasks:
             if not entry.runs_on(t.id):
                 continue
-            for score, source in card.paper_scores(get_task(t.id)):
+            for score, source in card.paper_scores(get_task(t.id), entry.overrides):
                 if seed_paper is not None and source.startswith(SEED_PAPER_SOURCE) != seed_paper:
                     continue
                 if source not in sources:
