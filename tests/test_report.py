@@ -187,29 +187,32 @@ set = { n_layer = 1, use_prompt = false }
 
 
 def test_verdict_needs_the_interval_and_the_rank_test() -> None:
-    runs = (3, 3)
-    assert verdict("a", "b", Interval(0.7, 0.55, 0.85), runs, 0.01).startswith("a beats b")
-    assert verdict("a", "b", Interval(0.3, 0.1, 0.45), runs, 0.01).startswith("b beats a")
+    runs, tasks = (3, 3), 2  # 3 vs 3 runs on 2 tasks can reach p = 0.005
+    assert verdict("a", "b", Interval(0.7, 0.55, 0.85), runs, 0.01, tasks).startswith("a beats b")
+    assert verdict("a", "b", Interval(0.3, 0.1, 0.45), runs, 0.01, tasks).startswith("b beats a")
     # The two disagree (p small, the interval across 0.5): no verdict either way.
-    wide = verdict("a", "b", Interval(0.6, 0.4, 0.8), runs, 0.01)
+    wide = verdict("a", "b", Interval(0.6, 0.4, 0.8), runs, 0.01, tasks)
     assert wide.startswith("undecided between a and b") and "includes 0.5" in wide
-    assert verdict("a", "b", Interval(0.6, 0.4, 0.8), runs, 0.05).startswith("undecided")
+    assert verdict("a", "b", Interval(0.6, 0.4, 0.8), runs, 0.05, tasks).startswith("undecided")
     # The bootstrap is lenient at 3 seeds: an interval above 0.5 at a rank-test p of 0.2 is no
     # verdict.
-    lenient = verdict("a", "b", Interval(0.89, 0.6, 1.0), runs, 0.2)
-    assert lenient.startswith("no significant difference") and "p = 0.2, above 0.05" in lenient
+    lenient = verdict("a", "b", Interval(0.89, 0.6, 1.0), runs, 0.2, tasks)
+    assert lenient.startswith("a and b not distinguishable") and "p = 0.2, above 0.05" in lenient
     assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (1, 1), 1.0).startswith("too few runs")
     # Never "beats" below 3 runs per task, however clear the interval looks (issue 16).
-    two = verdict("a", "b", Interval(0.9, 0.8, 0.95), (2, 3), 0.01)
+    two = verdict("a", "b", Interval(0.9, 0.8, 0.95), (2, 3), 0.01, tasks)
     assert two.startswith("too few runs to compare a and b: 2 runs per task") and "beats" not in two
-    # Complete separation (P = 1 or 0): the p-value decides, not the degenerate interval.
-    one = verdict("a", "b", Interval(1.0, 1.0, 1.0), runs, 0.1)  # 2 / C(6, 3)
-    assert one.startswith("no significant difference between a and b: every run of a above")
-    assert "p = 0.1), above 0.05; more runs might decide." in one and "beats" not in one
+    # Complete separation (P = 1 or 0): the p-value decides, not the degenerate interval. On one
+    # task 3 vs 3 runs cannot decide whatever they score (2 / C(6, 3) = 0.1): said as such.
+    one = verdict("a", "b", Interval(1.0, 1.0, 1.0), runs, 0.1)
+    assert one.startswith("too few runs to tell a and b apart: every run of a above every run")
+    assert one.endswith("3 vs 3 runs per task on 1 task allow no p below 0.1, even with every "
+                        "run of one above every run of the other: a verdict needs 4 vs 4.")  # fmt: skip
+    assert "beats" not in one
     assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (4, 4), 2 / 70).startswith("a beats b")
-    assert verdict("a", "b", Interval(0.0, 0.0, 0.0), runs, 0.005).startswith("b beats a")
+    assert verdict("a", "b", Interval(0.0, 0.0, 0.0), runs, 0.005, tasks).startswith("b beats a")
     ties = verdict("a", "b", Interval(0.5, 0.5, 0.5), (3, 5), 1.0)  # ties everywhere
-    assert ties.startswith("no significant difference")
+    assert ties.startswith("a and b not distinguishable")  # 3 vs 5 on one task can reach 0.036
 
 
 def test_separation_p_value_is_the_exact_chance_of_complete_separation() -> None:
@@ -266,7 +269,7 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
     text = render_leaderboard(st, reps=200)
     assert text.startswith("# pldt-bench leaderboard") and "do not edit by hand" in text
     assert "Measured 2026-12-13; seeds 0, 1, 2; 72 evaluations" in text
-    assert "between PLDT and DT" in text and "IQM: PLDT" in text  # the headline statement
+    assert "PLDT and DT not distinguishable" in text and "IQM: PLDT" in text  # the headline
     for part in ("### Budget", "### Data", "hopper-medium-expert-v0", "400,000 steps",
                  "Hopper-v5", "gymnasium 1.4.0", "8000"):  # fmt: skip
         assert part in text, part
@@ -474,8 +477,10 @@ def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
     assert "3 seeds on hopper-medium, walker2d-medium" in holds
     assert "exact rank test p = 0.005, every seed of one" in holds  # separated on two tasks
     # DT above PLDT is the opposite, on one task only: every PLDT seed above every DT seed, but
-    # 3 vs 3 seeds complete separation has p = 0.1: not enough for a verdict.
-    assert "**not distinguishable at this budget** (the rank test's p is above 0.05" in opposite
+    # 3 vs 3 seeds complete separation has p = 0.1: no 3 seeds could give a verdict, and it says so.
+    assert ("**not distinguishable with these seeds** (3 vs 3 runs per task on 1 task allow no p "
+            "below 0.1, even with every run of one above every run of the other: a verdict needs "
+            "4 vs 4)") in opposite  # fmt: skip
     assert opposite.endswith("p = 0.1, every seed of one above every seed of the other."), opposite
     assert "**undecided** (2 seeds, a verdict needs 3)" in few, few  # bc lacks seed 2
     # These runs say they trained on sha256:abab…, which no card pins: the verdict says so.
@@ -528,7 +533,7 @@ def test_leaderboard_lists_the_shipped_suites_claims(tmp_path: Path) -> None:
 
     lines = claims_section(ResultsStore(tmp_path / "empty"), reps=200)
     text = "\n".join(lines)
-    assert lines and lines[0] == "## The seed paper's claims, judged"
+    assert lines and lines[0] == "## Claims, judged"
     assert "`cpu-leaderboard`: PLDT beats DT" in text and "**undecided**" in text
 
 

@@ -81,7 +81,7 @@ def test_site_is_self_contained_with_every_part(site: Path) -> None:
     assert 'title="seeds 0, 1, 2; measured 2026-12-14; data cdcdcdcdcdcd; config ' in final
     # pldt loses every hopper run to dt and wins every walker2d run: P = 0.5 exactly, and the
     # rank test finds nothing (p = 1).
-    assert ("no significant difference between pldt and dt: P(pldt &gt; dt) = 0.50, 95 % CI "
+    assert ("pldt and dt not distinguishable: P(pldt &gt; dt) = 0.50, 95 % CI "
             "[0.50, 0.50]; exact rank test p = 1, above 0.05") in page  # fmt: skip
 
 

@@ -185,10 +185,11 @@ def variant_section(res: SuiteResults, h: str = "#") -> list[str]:
 REPORTED = {
     True: (
         "The seed paper's own numbers — reported, not measured here",
-        "PLDT's paper's table for these tasks, all five agents as it reports them: D4RL's v2 "
-        "MuJoCo environments and datasets, its authors' budgets (on a GPU, 7-125× the updates "
-        "above). The claims judged above are read off this table; its numbers are the scale of "
-        "what the paper saw, not a column to compare the tables above with.",
+        "The seed paper's tables (Table 2 on D4RL's v2 MuJoCo environments and datasets, Table 5 "
+        "on Atari) for these tasks and agents, at its authors' budgets on a GPU: far more updates "
+        "than any run above. They are the scale of what the paper saw, not a column to compare "
+        "the measured tables with. An ablation or prompt variant of an agent has no column here: "
+        "the paper's numbers are the method's as published.",
     ),
     False: (
         "Reported by others — not measured here",

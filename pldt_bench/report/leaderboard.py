@@ -278,15 +278,19 @@ def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
     if not lines:
         return []
     return [
-        "## The seed paper's claims, judged",
+        "## Claims, judged",
         "",
-        "Each suite that tests a claim of the seed paper states it (`[[claim]]` in its TOML); the "
-        "verdict reads the probability P that one agent's final score beats the other's: "
-        "**holds** when its 95 % stratified-bootstrap CI is above 0.5 and an exact stratified "
-        "rank test of P gives p ≤ 0.05, **does not hold** when the CI is below 0.5 and p ≤ 0.05, "
-        "**not distinguishable at this budget** otherwise, **undecided** with fewer than "
+        "Each suite that tests a claim states it (`[[claim]]` in its TOML) with its source: the "
+        "seed paper's, unless the source names the reference code or this project. The verdict "
+        "reads the probability P that one agent's final score beats the other's: **holds** when "
+        "its 95 % stratified-bootstrap CI is above 0.5 and an exact stratified rank test of P "
+        "gives p ≤ 0.05, **does not hold** when the CI is below 0.5 and p ≤ 0.05, **not "
+        "distinguishable at this budget** otherwise, **undecided** with fewer than "
         f"{MIN_RUNS_TO_COMPARE} complete seeds. Where every seed of one agent is above every "
-        "seed of the other (P = 1 or 0, a degenerate interval), the p-value alone decides "
+        "seed of the other (P = 1 or 0, a degenerate interval), the p-value alone decides; its "
+        "smallest value is set by the seeds, so 3 vs 3 seeds on one task (p ≥ 0.1) can never "
+        "decide, whatever they score: such a claim reads **not distinguishable with these "
+        "seeds**, which says the seeds are too few, not that the agents are alike "
         '(docs/runner.md, "Claims").',
         "",
         *lines,

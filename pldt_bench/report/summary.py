@@ -36,6 +36,7 @@ from pldt_bench.scoring import (
     probability_of_improvement,
     rank_test_is_exact,
     rank_test_p_value,
+    separation_p_value,
     summarize_seeds,
 )
 
@@ -357,7 +358,7 @@ class Aggregates:
         ref = str(self.reference)
         a, b = names or (ref, other)
         runs = (self.runs[ref], self.runs[other])
-        return verdict(a, b, self.improvement[other], runs, self.p_values[other])
+        return verdict(a, b, self.improvement[other], runs, self.p_values[other], len(self.tasks))
 
 
 def aggregates(
@@ -399,6 +400,24 @@ RANK_TEST_ALPHA = 0.05
 at most this, as well as the interval off 0.5: the 95 % of the intervals."""
 
 
+def seed_floor(n: int, m: int, tasks: int) -> str | None:
+    """Why n vs m runs per task on ``tasks`` tasks can never give a verdict, or None when they
+    can: the smallest p they allow (complete separation, :func:`~pldt_bench.scoring.
+    separation_p_value`) is above :data:`RANK_TEST_ALPHA`, whatever the scores. The sentence
+    names the fewest equal seeds that would allow one."""
+    floor = separation_p_value(n, m, tasks)
+    if floor <= RANK_TEST_ALPHA:
+        return None
+    need = next(
+        k for k in range(max(n, m), 1000) if separation_p_value(k, k, tasks) <= RANK_TEST_ALPHA
+    )
+    where = "1 task" if tasks == 1 else f"{tasks} tasks"
+    return (
+        f"{n} vs {m} runs per task on {where} allow no p below {floor:.2g}, even with every "
+        f"run of one above every run of the other: a verdict needs {need} vs {need}"
+    )
+
+
 def rank_text(p_value: float, n: int, m: int) -> str:
     """How a rank-test p reads: "exact rank test p = …", or "≈ …" when it was estimated from
     random splits (:func:`~pldt_bench.scoring.rank_test_is_exact`)."""
@@ -417,10 +436,13 @@ def _winner(p: Interval) -> bool | None:
     return None
 
 
-def verdict(ref: str, other: str, p: Interval, runs: tuple[int, int], p_value: float) -> str:
+def verdict(
+    ref: str, other: str, p: Interval, runs: tuple[int, int], p_value: float, tasks: int = 1
+) -> str:
     """One sentence on whether ``ref`` beats ``other``: ``p`` is the bootstrap CI of
-    P(ref > other), ``runs`` the two agents' runs per task, ``p_value`` the stratified rank
-    test's (:func:`~pldt_bench.scoring.rank_test_p_value`). "beats" needs both the interval off
+    P(ref > other), ``runs`` the two agents' runs per task on ``tasks`` tasks, ``p_value`` the
+    stratified rank test's (:func:`~pldt_bench.scoring.rank_test_p_value`). Where the runs are
+    too few for any p to reach :data:`RANK_TEST_ALPHA` (:func:`seed_floor`), it says so. "beats" needs both the interval off
     0.5 and ``p_value`` at most :data:`RANK_TEST_ALPHA`: at 3 seeds the bootstrap alone is
     lenient (8 of 9 pairs ordered can put its interval above 0.5, at a p of 0.2). Complete
     separation (P = 1 or 0) has a zero-width interval, so the p-value alone decides it. Below
@@ -439,8 +461,10 @@ def verdict(ref: str, other: str, p: Interval, runs: tuple[int, int], p_value: f
         top, low = (ref, other) if p.estimate == 1.0 else (other, ref)
         stat = f"every run of {top} above every run of {low} on every task ({stat})"
     if p_value > RANK_TEST_ALPHA:
-        return (f"no significant difference between {ref} and {other}: {stat}, above "
-                f"{RANK_TEST_ALPHA}; more runs might decide.")  # fmt: skip
+        if (floor := seed_floor(*runs, tasks)) is not None:
+            return f"too few runs to tell {ref} and {other} apart: {stat}; {floor}."
+        return (f"{ref} and {other} not distinguishable: {stat}, above {RANK_TEST_ALPHA}; more "
+                "runs might decide.")  # fmt: skip
     first = _winner(p)
     if first is None:
         return (f"undecided between {ref} and {other}: {stat}, at most {RANK_TEST_ALPHA}, but "
@@ -453,11 +477,12 @@ def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: in
     """One line judging a seed-paper claim from the stored final evaluations over the claim's
     tasks and seeds: "holds" or "does not hold" when the 95 % CI of P(better > worse) is off 0.5
     *and* the exact stratified rank test (:func:`~pldt_bench.scoring.rank_test_p_value`) gives
-    at most :data:`RANK_TEST_ALPHA`; "not distinguishable at this budget" otherwise; and
-    "undecided" while either agent lacks :data:`MIN_RUNS_TO_COMPARE` complete runs on every
-    task. Complete separation (P = 1 or 0, a zero-width interval) is decided by the p-value
-    alone: 3 vs 3 seeds on one task give 0.10, not enough; 5 vs 5, 0.008; 3 vs 3 on two tasks,
-    0.005."""
+    at most :data:`RANK_TEST_ALPHA`; "not distinguishable with these seeds" when the seeds are
+    too few for any p to get there (:func:`seed_floor`: 3 vs 3 seeds on one task allow no p
+    below 0.10), "not distinguishable at this budget" otherwise; and "undecided" while either
+    agent lacks :data:`MIN_RUNS_TO_COMPARE` complete runs on every task. Complete separation
+    (P = 1 or 0, a zero-width interval) is decided by the p-value alone: 5 vs 5 seeds on one
+    task give 0.008, 3 vs 3 on two tasks 0.005."""
     tasks = list(claim.tasks) or res.normalised_tasks
     head = f"{claim.claim} ({claim.source})"
     where = ", ".join(tasks)
@@ -478,6 +503,8 @@ def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: in
     if p.estimate in (0.0, 1.0):
         stat += ", every seed of one above every seed of the other"
     if p_value > RANK_TEST_ALPHA:
+        if (floor := seed_floor(len(x), len(y), len(tasks))) is not None:
+            return f"{head}: **not distinguishable with these seeds** ({floor}): {stat}."
         why = f"the rank test's p is above {RANK_TEST_ALPHA}; more seeds might decide"
         return f"{head}: **not distinguishable at this budget** ({why}): {stat}."
     first = _winner(p)
