@@ -186,6 +186,16 @@ set = { n_layer = 1, use_prompt = false }
     assert _row(md, "Final evaluation", "hopper-medium")[4] == "2.0 ± 0.8"  # measured: shown
 
 
+def test_bold_marks_the_best_cell_with_every_seed(tmp_path: Path) -> None:
+    path = tmp_path / "rep.toml"
+    path.write_text(SUITE)
+    st = ResultsStore(tmp_path / "results")
+    fill(st, path, {**FINAL, ("bc", "hopper-medium"): [300.0]})  # highest, but 1 seed of 3
+    res = collect(load_suite(path), st)
+    row = _row(render_markdown(res, aggregates(res, reps=100)), "Final evaluation", "hopper-medium")
+    assert row[3] == "300.0 (1/3 seeds)" and row[1] == "**52.0 ± 1.6**"
+
+
 def test_verdict_needs_the_interval_and_the_rank_test() -> None:
     runs, tasks = (3, 3), 2  # 3 vs 3 runs on 2 tasks can reach p = 0.005
     assert verdict("a", "b", Interval(0.7, 0.55, 0.85), runs, 0.01, tasks).startswith("a beats b")

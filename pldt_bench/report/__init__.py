@@ -213,8 +213,9 @@ def render_markdown(
     lines += [
         f"Seeds {seeds}; {res.n_evals} evaluations stored"
         + (f", the latest {res.latest}" if res.latest else "") + ".",
-        "Scores are normalised (100 × (R − random) / (expert − random), D4RL's references) "
-        "unless marked raw; mean ± std over seeds (population std).",
+        "Scores are normalised (100 × (R − random) / (expert − random), each task's references: "
+        "D4RL's where it has them, else measured here, `envs/*.toml`) unless marked raw; mean ± "
+        "std over seeds (population std).",
         "",
         f"{h}# Budget",
         "",

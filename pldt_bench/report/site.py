@@ -47,7 +47,7 @@ from pldt_bench.report.tables import (
     direction_tasks,
     improvement_table,
     reported_table,
-    row_values,
+    row_best,
 )
 from pldt_bench.results import ResultsStore
 from pldt_bench.runner.runs import load_suite
@@ -173,7 +173,7 @@ def score_table_html(res: SuiteResults, which: str) -> str:
     title is its provenance; the best mean of each task column is bold."""
 
     asked = len(res.suite.seeds)
-    best = {t: _best({a: v[0] for a, v in row_values(res, t, which).items()}) for t in res.tasks}
+    best = {t: row_best(res, t, which) for t in res.tasks}
     avg = average_row(res, which)
     avg_best = _best(avg)
     head = ["agent", *res.tasks] + (["average"] if len(res.normalised_tasks) > 1 else [])

@@ -65,13 +65,20 @@ def _best(values: dict[str, float]) -> set[str]:
     return {a for a, v in values.items() if round(v, 1) == top}
 
 
+def row_best(res: SuiteResults, task: str, which: str = "final") -> set[str]:
+    """The agents bold in ``task``'s row: the best of the cells with every seed the suite asks
+    for (a one-seed number is not the row's best)."""
+    asked = len(res.suite.seeds)
+    return _best({a: v[0] for a, v in row_values(res, task, which).items() if v[2] >= asked})
+
+
 def score_table(res: SuiteResults, which: str = "final", fmt: str = "md") -> str:
     """The task × agent table of mean ± std (Markdown or LaTeX)."""
     agents, asked = res.agents, len(res.suite.seeds)
     rows: list[list[str]] = []
     for t in res.tasks:
         vals = row_values(res, t, which)
-        bold = _best({a: v[0] for a, v in vals.items()})
+        bold = row_best(res, t, which)
         cells = []
         for a in agents:
             c = res.cell(a, t)
