@@ -278,7 +278,10 @@ def test_leaderboard_from_committed_results(tmp_path: Path) -> None:
     fill(st, "cpu-leaderboard", scores, checksum=OLD)
     text = render_leaderboard(st, reps=200)
     assert text.startswith("# pldt-bench leaderboard") and "do not edit by hand" in text
-    assert "Measured 2026-12-13; seeds 0, 1, 2; 72 evaluations" in text
+    assert (
+        "Measured 2026-12-13; seeds 0, 1, 2 (hopper-medium-expert: 0, 1, 2, 3, 4); 72 evaluations"
+        in text
+    )
     assert "PLDT and DT not distinguishable" in text and "IQM: PLDT" in text  # the headline
     for part in ("### Budget", "### Data", "hopper-medium-expert-v0", "400,000 steps",
                  "Hopper-v5", "gymnasium 1.4.0", "8000"):  # fmt: skip

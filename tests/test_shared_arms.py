@@ -103,6 +103,22 @@ def test_runs_on_tasks_the_defining_suite_lacks_are_the_suites_own(tmp_path: Pat
     }
 
 
+def test_a_task_with_more_seeds_shares_them_all(tmp_path: Path) -> None:
+    # The defining suite runs hopper-medium on seeds 0-2 ([task] seeds): an experiment with those
+    # seeds finds all three there, and its seed 3 is its own.
+    folder = tmp_path / "suites"
+    tiny = tiny_suite(folder)
+    tiny.write_text(
+        tiny.read_text().replace(
+            'dataset_file = "tiny.npz"', 'dataset_file = "tiny.npz"\nseeds = [0, 1, 2]', 1
+        )
+    )
+    exp = sharing_suite(folder)
+    exp.write_text(exp.read_text().replace("seeds = [0]", "seeds = [0, 1, 2, 3]"))
+    where = {s.key: s.suite for s in expand(load_suite(exp)) if s.agent_id == "dt"}
+    assert where == {f"dt/hopper-medium/seed{k}": "tiny" if k < 3 else "exp" for k in range(4)}
+
+
 def test_a_shared_arm_configured_differently_is_refused_before_anything_runs(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

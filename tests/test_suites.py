@@ -19,6 +19,7 @@ from pldt_bench.runner.runs import (
     load_suite,
     with_reward_interval,
 )
+from pldt_bench.scoring import separation_p_value
 
 REPO = Path(__file__).resolve().parents[1]
 TABLE2 = {
@@ -47,8 +48,9 @@ def test_every_shipped_suite_loads_and_expands() -> None:
     for name in list_suites():
         suite = load_suite(name)
         runs = expand(suite)
-        per_agent = [len(a.tasks) or len(suite.tasks) for a in suite.agents]
-        n = sum(per_agent) * len(suite.seeds) * len(suite.reward_intervals)
+        n = len(suite.reward_intervals) * sum(
+            len(suite.seeds_for(t.id)) for a in suite.agents for t in suite.tasks if a.runs_on(t.id)
+        )
         assert len(runs) == n and len({r.key for r in runs}) == n, name
 
 
@@ -58,9 +60,10 @@ SEED_PAPER_EXPERIMENTS = (
 )  # fmt: skip
 
 
-def test_the_seed_papers_experiments_run_at_the_boards_budget_in_about_ten_cpu_hours() -> None:
+def test_the_seed_papers_experiments_run_at_the_boards_budget_on_enough_seeds() -> None:
     """Issue 13 §3: every experiment at the board's budget and model size, its reference arms
-    the board's own runs, and its own runs ~10 CPU-hours in all."""
+    the board's own runs, on seeds enough that its one-task claims can be decided (5: 3 vs 3
+    seeds on one task allow no p below 0.1), its own runs ~16.5 CPU-hours in all (10.3 at 3)."""
     board = {r.key: r for r in expand(load_suite("cpu-leaderboard"))}
     pldt = board["pldt/hopper-medium-expert/seed0"]
     total = 0.0
@@ -68,6 +71,10 @@ def test_the_seed_papers_experiments_run_at_the_boards_budget_in_about_ten_cpu_h
         suite = load_suite(name)
         runs = expand(suite)
         assert suite.claims and len(suite.seeds) >= 3, name
+        for c in suite.claims:  # every claim can be decided by the seeds it is judged on
+            tasks = c.tasks or tuple(t.id for t in suite.tasks)
+            n = min(len(suite.seeds_for(t)) for t in tasks)
+            assert separation_p_value(n, n, len(tasks)) <= 0.05, (name, c.claim)
         shared = [r for r in runs if r.suite != name]
         for r in shared:
             assert r.suite == "cpu-leaderboard" and board[r.key].config_hash == r.config_hash
@@ -78,7 +85,7 @@ def test_the_seed_papers_experiments_run_at_the_boards_budget_in_about_ten_cpu_h
                 for k in ("n_layer", "n_embd", "batch_size", "lr", "warmup_steps", "context"):
                     assert r.config[k] == pldt.config[k], (name, r.key, k)
         total += estimate_seconds(suite, [r for r in runs if r.suite == name]) or 0.0
-    assert 9.0 <= total / 3600 <= 12.0, total / 3600
+    assert 15.0 <= total / 3600 <= 18.0, total / 3600
     # The reference arms are shared wherever the board has the task.
     assert {r.suite for r in expand(load_suite("ablations")) if r.agent_id in ("pldt", "dt")} == {
         "cpu-leaderboard"
@@ -94,10 +101,14 @@ def test_quick_is_every_agent_once() -> None:
 def test_cpu_leaderboard_is_table2_at_about_fifteen_cpu_hours() -> None:
     suite = load_suite("cpu-leaderboard")
     runs = expand(suite)
-    assert {r.task_id for r in runs} == TABLE2 and {r.seed for r in runs} == {0, 1, 2}
-    assert [a.id for a in suite.agents] == FIVE and len(runs) == 90
+    assert {r.task_id for r in runs} == TABLE2 and {r.seed for r in runs} == {0, 1, 2, 3, 4}
+    assert [a.id for a in suite.agents] == FIVE and len(runs) == 100
+    # 3 seeds per task, 5 on hopper-medium-expert, whose runs the one-task experiments share.
+    assert {t: len(suite.seeds_for(t)) for t in TABLE2} == {
+        t: 5 if t == "hopper-medium-expert" else 3 for t in TABLE2
+    }
     hours = estimate_seconds(suite, runs) / 3600  # type: ignore[operator]
-    assert 13.0 <= hours <= 15.5, hours  # the issue's ~15 CPU-hours
+    assert 13.0 <= hours <= 16.5, hours  # the issue's ~15 CPU-hours, + 1.6 for the 2 seeds
     by = {r.agent_id: r for r in runs}
     # PLDT and DT share the transformer and the budget (a like-for-like comparison).
     for k in ("n_layer", "n_embd", "context", "batch_size", "lr"):
@@ -202,6 +213,10 @@ def test_a_field_added_with_omit_at_default_keeps_stored_hashes() -> None:
         (MIN + 'tasks = ["walker2d-medium"]\n', "a subset of the suite's tasks"),
         (MIN + 'tasks = []\n', "'tasks' must be a non-empty list of the suite's task ids"),
         (MIN + 'tasks = ["hopper-medium", "hopper-medium"]\n', "lists a task twice"),
+        (MIN.replace("[budget]", "[task.hopper-medium]\nseeds = []\n[budget]"),
+         r"\[task.hopper-medium\]: field 'seeds' must be a non-empty list"),
+        (MIN.replace("[budget]", "[task.hopper-medium]\nseeds = [3, 3]\n[budget]"),
+         r"\[task.hopper-medium\]: field 'seeds' lists a seed twice"),
     ],
 )  # fmt: skip
 def test_mistakes_are_one_line_errors(tmp_path: Path, text: str, match: str) -> None:
@@ -224,7 +239,7 @@ def test_user_card_joins_with_the_suite_budget() -> None:
     card = str(REPO / "examples/my_agent/my_agent.toml")
     bigger = suite.with_agents([agent_entry(card)])
     mine = [r for r in expand(bigger) if r.agent_id == "my_agent"]
-    assert len(mine) == 18 and all(r.train.steps == 8000 for r in mine)
+    assert len(mine) == 20 and all(r.train.steps == 8000 for r in mine)  # 5 seeds on hopper-ME
     assert mine[0].agent_class == "my_agent:MyAgent"
     with pytest.raises(BenchError, match="already in suite"):
         suite.with_agents([agent_entry("dt")])
@@ -242,8 +257,8 @@ def test_dry_run_prints_the_grid_and_its_cost(
         == 0
     )
     out = capsys.readouterr().out
-    assert "pldt/hopper-medium/seed2" in out and "90 runs, 0 complete, 90 to do" in out
-    assert "estimated cost: 14.4 CPU-hours" in out
+    assert "pldt/hopper-medium/seed2" in out and "100 runs, 0 complete, 100 to do" in out
+    assert "estimated cost: 16.0 CPU-hours" in out
     assert main(["run", "--list"]) == 0
     assert "sparse-sweep" in capsys.readouterr().out
 
@@ -293,6 +308,41 @@ def test_an_agent_can_run_on_some_of_the_suites_tasks(
     assert "\n" not in str(info.value)
     ok = load_suite(write(tmp_path, TWO_TASKS + claim + 'tasks = ["walker2d-medium"]\n'))
     assert ok.claims[0].tasks == ("walker2d-medium",)
+
+
+def test_a_task_can_have_more_seeds_than_the_suite(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``seeds`` in a ``[task.<id>]`` table: a one-task experiment that shares this task's runs
+    needs 5 seeds for a verdict, where the board's other tasks keep 3."""
+    text = TWO_TASKS.replace(
+        "[budget]", "[task.walker2d-medium]\nseeds = [0, 1, 2, 3, 4]\n[budget]"
+    )
+    suite = load_suite(write(tmp_path, text))
+    keys = [r.key for r in expand(suite)]
+    assert [k for k in keys if k.startswith("bc/")] == [
+        *(f"bc/hopper-medium/seed{s}" for s in range(3)),
+        *(f"bc/walker2d-medium/seed{s}" for s in range(5)),
+    ]
+    assert suite.seeds_for("walker2d-medium") == (0, 1, 2, 3, 4)
+    assert suite.seeds_for("hopper-medium@5") == (0, 1, 2) and suite.all_seeds == (0, 1, 2, 3, 4)
+    assert suite.seeds_text() == "0, 1, 2 (walker2d-medium: 0, 1, 2, 3, 4)"
+    # --only-seed 3 runs walker2d-medium's seed 3 only; an unknown seed names every seed.
+    only = suite.filtered(seeds=[3])
+    assert [r.key for r in expand(only)] == ["bc/walker2d-medium/seed3", "dt/walker2d-medium/seed3"]
+    with pytest.raises(BenchError, match=r"seed 7 is not in suite 's' \(seeds \[0, 1, 2, 3, 4\]\)"):
+        suite.filtered(seeds=[7])
+    assert (
+        main(["run", str(tmp_path / "s.toml"), "--dry-run", "--results", str(tmp_path / "r")]) == 0
+    )
+    assert "13 runs, 0 complete, 13 to do" in capsys.readouterr().out
+    # Each cell asks for its own task's seeds.
+    from pldt_bench.report.summary import collect
+    from pldt_bench.results import ResultsStore
+
+    res = collect(suite, ResultsStore(tmp_path / "r"))
+    assert res.cell("dt", "walker2d-medium").seeds_asked == 5
+    assert res.cell("bc", "hopper-medium").seeds_asked == 3
 
 
 def test_a_shared_arm_of_an_agent_with_tasks_runs_on_every_task_of_the_sharing_suite(

@@ -12,7 +12,7 @@ from typing import Any
 from pldt_bench.catalog.tasks import MAX_COUNT, TaskRegistry, is_finite_number
 from pldt_bench.errors import CatalogError, UnknownIdError
 
-TASK_FIELDS = {"dataset_file", "target_return"}
+TASK_FIELDS = {"dataset_file", "target_return", "seeds"}
 BUDGET_INT_FIELDS = {
     # name: minimum
     "steps": 1, "eval_every": 0, "eval_episodes": 1, "eval_max_episode_steps": 1,
@@ -31,6 +31,9 @@ class TaskEntry:
     """Absolute path of an EpisodeSet .npz to train on instead of the task's dataset."""
     target_return: float | None = None
     """Conditioning return at evaluation (None: the task's first rtg target)."""
+    seeds: tuple[int, ...] | None = None
+    """This task's training seeds, instead of the suite's (None: the suite's ``seeds``): more
+    seeds where a one-task experiment shares this task's runs and needs them for a verdict."""
 
 
 # ---------------------------------------------------------------------------- readers
@@ -108,7 +111,8 @@ def _task_entry(tid: str, t: Any, where: str, base: Path | None) -> TaskEntry:
     target = t.get("target_return")
     if target is not None and not is_finite_number(target):
         raise bad_field(where, f"task.{tid}.target_return", "a finite number", target)
-    return TaskEntry(tid, dataset_file, None if target is None else float(target))
+    seeds = tuple(read_seeds(t, f"{where} [task.{tid}]")) if "seeds" in t else None
+    return TaskEntry(tid, dataset_file, None if target is None else float(target), seeds)
 
 
 def read_seeds(doc: Mapping[str, Any], where: str) -> list[int]:

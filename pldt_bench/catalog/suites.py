@@ -35,6 +35,7 @@ hyperparameters against its agent's Config. Fields (``docs/runner.md`` walks thr
     dataset_file = "tiny.npz"            # an EpisodeSet .npz (relative to the suite) instead of
                                          # the task's cached dataset
     target_return = 3600.0               # conditioning return (default: the task's first)
+    seeds = [0, 1, 2, 3, 4]              # this task's seeds instead of the suite's
 
     [[claim]]                            # optional: a claim of the seed paper this suite tests
     claim = "PLDT beats DT"              # one sentence; leaderboard.md gives its verdict
@@ -182,6 +183,28 @@ class Suite:
     file: Path | None = None
     """The TOML file the suite was read from."""
 
+    def seeds_for(self, task: str) -> tuple[int, ...]:
+        """The seeds the suite runs on ``task`` (a task id or an interval label
+        ``task@k``): its ``[task.<id>]`` table's ``seeds``, else the suite's."""
+        tid = task.split("@")[0]
+        for t in self.tasks:
+            if t.id == tid and t.seeds is not None:
+                return t.seeds
+        return self.seeds
+
+    @property
+    def all_seeds(self) -> tuple[int, ...]:
+        """Every seed some task runs, in order."""
+        extra = sorted({s for t in self.tasks for s in (t.seeds or ())} - set(self.seeds))
+        return (*self.seeds, *extra)
+
+    def seeds_text(self) -> str:
+        """The seeds as reports name them: '0, 1, 2', and each task with its own in brackets."""
+        own = [f"{t.id}: {', '.join(map(str, t.seeds))}" for t in self.tasks
+               if t.seeds is not None and t.seeds != self.seeds]  # fmt: skip
+        text = ", ".join(map(str, self.seeds))
+        return f"{text} ({'; '.join(own)})" if own else text
+
     def agent(self, agent_id: str) -> AgentEntry:
         for a in self.agents:
             if a.id == agent_id:
@@ -231,12 +254,16 @@ class Suite:
                     )
         keep_s = self.seeds
         if seeds:
-            bad = [x for x in seeds if x not in self.seeds]
+            bad = [x for x in seeds if x not in self.all_seeds]
             if bad:
                 raise BenchError(
-                    f"seed {bad[0]} is not in suite {self.name!r} (seeds {list(self.seeds)})"
+                    f"seed {bad[0]} is not in suite {self.name!r} (seeds {list(self.all_seeds)})"
                 )
             keep_s = tuple(x for x in self.seeds if x in seeds)
+            keep_t = tuple(
+                t if t.seeds is None else dataclasses.replace(t, seeds=tuple(x for x in t.seeds if x in seeds))
+                for t in keep_t
+            )  # fmt: skip
         return dataclasses.replace(self, agents=keep_a, tasks=keep_t, seeds=keep_s)
 
     @property

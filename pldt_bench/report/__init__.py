@@ -104,11 +104,10 @@ def budget_table(res: SuiteResults) -> str:
 def notes(res: SuiteResults) -> list[str]:
     """Plain statements about what is missing or odd in the results."""
     out = []
-    asked = len(res.suite.seeds)
     for (a, t), c in res.cells.items():
-        if c.n < asked and (c.n or c.curves):
+        if c.n < c.seeds_asked and (c.n or c.curves):
             out.append(
-                f"{a} on {t}: {c.n} of {asked} seeds complete"
+                f"{a} on {t}: {c.n} of {c.seeds_asked} seeds complete"
                 + (" (others still running or interrupted)" if c.curves else "")
             )
         elif c.n == 0 and a in [x.id for x in res.suite.agents]:
@@ -209,7 +208,7 @@ def render_markdown(
     lines = [f"{h} Suite `{s.name}`", ""]
     if s.description:
         lines += [s.description, ""]
-    seeds = ", ".join(map(str, s.seeds))
+    seeds = s.seeds_text()
     lines += [
         f"Seeds {seeds}; {res.n_evals} evaluations stored"
         + (f", the latest {res.latest}" if res.latest else "") + ".",

@@ -202,7 +202,7 @@ def suite_board(
     agg = aggregates(res, reps=reps)
     lines = [f"{h} {suite.description or suite.name}", ""]
     lines += [f"Suite `{suite.name}`. Measured {res.measured()}; seeds "
-              f"{', '.join(map(str, suite.seeds))}; {res.n_evals} evaluations in "
+              f"{suite.seeds_text()}; {res.n_evals} evaluations in "
               f"`{results_label}{suite.name}/`.", ""]  # fmt: skip
     statement = _pldt_vs_dt(res, agg)
     if statement:

@@ -172,7 +172,6 @@ def score_table_html(res: SuiteResults, which: str) -> str:
     """Agents as rows, tasks as columns plus the average: mean ± std over seeds; each cell's
     title is its provenance; the best mean of each task column is bold."""
 
-    asked = len(res.suite.seeds)
     best = {t: row_best(res, t, which) for t in res.tasks}
     avg = average_row(res, which)
     avg_best = _best(avg)
@@ -192,8 +191,8 @@ def score_table_html(res: SuiteResults, which: str) -> str:
                 continue
             m, s = st
             text = f"{m:.1f} ± {s:.1f}" if c.n > 1 else f"{m:.1f}"
-            if c.n < asked:
-                text += f" ({c.n}/{asked} seeds)"
+            if c.n < c.seeds_asked:
+                text += f" ({c.n}/{c.seeds_asked} seeds)"
             why = c.outdated()
             classes = [x for x, on in (("best", a in best[t]), ("stale", bool(why))) if on]
             if why:
@@ -233,7 +232,7 @@ def render_page(
         parts.append(f'<nav><a href="{_e(index_link)}">all suites</a></nav>')
     parts.append(
         f'<p class="meta">Suite <code>{_e(s.name)}</code>. Measured {_e(res.measured())}; '
-        f"seeds {_e(', '.join(map(str, s.seeds)))}; {res.n_evals} evaluations in "
+        f"seeds {_e(s.seeds_text())}; {res.n_evals} evaluations in "
         f"<code>{_e(results_label + s.name)}/</code>. Scores are normalised (100 × (R − random) "
         "/ (expert − random)) unless marked raw; mean ± std over seeds. Hover a score for its "
         "provenance; click a column header to sort.</p>"

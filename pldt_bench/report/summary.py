@@ -286,7 +286,7 @@ def collect(
     directions = {t: get_task(labels[t]).directions for t in tasks}
     pinned = pinned_checksums(suite)
     entries = {e.id: e for e in suite.agents}
-    cells = {(a, t): _cell(a, t, suite.seeds, stored, expected, directions[t],
+    cells = {(a, t): _cell(a, t, suite.seeds_for(t), stored, expected, directions[t],
                            pinned.get(labels[t], ""))
              for a in agents for t in tasks
              if a not in entries or entries[a].runs_on(labels[t])}  # fmt: skip

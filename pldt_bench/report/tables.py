@@ -68,15 +68,16 @@ def _best(values: dict[str, float]) -> set[str]:
 def row_best(res: SuiteResults, task: str, which: str = "final") -> set[str]:
     """The agents bold in ``task``'s row: the best of the cells with every seed the suite asks
     for (a one-seed number is not the row's best)."""
-    asked = len(res.suite.seeds)
+    asked = len(res.suite.seeds_for(task))
     return _best({a: v[0] for a, v in row_values(res, task, which).items() if v[2] >= asked})
 
 
 def score_table(res: SuiteResults, which: str = "final", fmt: str = "md") -> str:
     """The task × agent table of mean ± std (Markdown or LaTeX)."""
-    agents, asked = res.agents, len(res.suite.seeds)
+    agents = res.agents
     rows: list[list[str]] = []
     for t in res.tasks:
+        asked = len(res.suite.seeds_for(t))
         vals = row_values(res, t, which)
         bold = row_best(res, t, which)
         cells = []
@@ -275,7 +276,7 @@ def variant_table(
 ) -> str:
     """Agent × variant table of one task: mean ± std over seeds, each variant's change from the
     first column in brackets (normalised points), and the complete seeds per agent."""
-    asked = len(res.suite.seeds)
+    asked = max(len(res.suite.seeds_for(lab)) for _, lab in columns)
     rows = []
     for a in res.agents:
         cells: list[str] = []
@@ -314,7 +315,7 @@ def _direction_name(d: float) -> str:
 def direction_table(res: SuiteResults, task: str) -> str:
     """Agent × direction table of one multi-direction task (final evaluation): each direction's
     score over its own episodes, mean ± std over seeds, then both together (the task's cell)."""
-    asked = len(res.suite.seeds)
+    asked = len(res.suite.seeds_for(task))
     directions = sorted({d for a in res.agents if (c := res.cell(a, task)) is not None
                          for d in c.by_direction}, reverse=True)  # fmt: skip
     rows = []

@@ -195,7 +195,7 @@ def expand(suite: Suite) -> list[RunSpec]:
             for interval in suite.reward_intervals:
                 task = with_reward_interval(base_task, interval)
                 dataset = entry.dataset_file or task.dataset_id
-                for seed in suite.seeds:
+                for seed in suite.seeds_for(entry.id):
                     train = _train_config(suite, agent, card, task, entry, seed)
                     spec = RunSpec(
                         suite=suite.name, agent_id=agent.id, card=agent.card,
