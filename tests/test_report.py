@@ -196,6 +196,26 @@ def test_bold_marks_the_best_cell_with_every_seed(tmp_path: Path) -> None:
     assert row[3] == "300.0 (1/3 seeds)" and row[1] == "**52.0 ± 1.6**"
 
 
+def test_notes_say_when_agents_have_unequal_chances_at_their_best_evaluation(
+    tmp_path: Path,
+) -> None:
+    from pldt_bench.report import notes
+
+    path = tmp_path / "rep.toml"
+    path.write_text(SUITE)
+    assert not [
+        n for n in notes(collect(load_suite(path), ResultsStore(tmp_path / "r"))) if "chances" in n
+    ]
+    path.write_text(
+        SUITE.replace('card = "bc"', 'card = "bc"\nbudget = { steps = 100, eval_every = 25 }')
+    )
+    said = [
+        n for n in notes(collect(load_suite(path), ResultsStore(tmp_path / "r"))) if "chances" in n
+    ]
+    assert said == ["Best evaluation is each run's highest over its evaluations, so an agent evaluated "
+                    "more often has more chances to score high: evaluations per run pldt 2, dt 2, bc 4."]  # fmt: skip
+
+
 def test_verdict_needs_the_interval_and_the_rank_test() -> None:
     runs, tasks = (3, 3), 2  # 3 vs 3 runs on 2 tasks can reach p = 0.005
     assert verdict("a", "b", Interval(0.7, 0.55, 0.85), runs, 0.01, tasks).startswith("a beats b")

@@ -116,6 +116,15 @@ def notes(res: SuiteResults) -> list[str]:
             out.append(f"{a} on {t} (†): {c.outdated()}")
     if res.not_run:
         out.append(f"not run yet, left out of these tables: {', '.join(res.not_run)}")
+    evals = {}
+    for spec in expand(res.suite):
+        every = spec.train.eval_every or spec.train.steps
+        evals.setdefault(spec.agent_id, -(-spec.train.steps // every))
+    if len(set(evals.values())) > 1:
+        counts = ", ".join(f"{a} {n}" for a, n in evals.items())
+        out.append("Best evaluation is each run's highest over its evaluations, so an agent "
+                   f"evaluated more often has more chances to score high: evaluations per run "
+                   f"{counts}.")  # fmt: skip
     mine = {t.id for t in res.suite.tasks}
     for entry in res.suite.agents:
         if entry.tasks:
