@@ -116,7 +116,7 @@ def notes(res: SuiteResults) -> list[str]:
             out.append(f"{a} on {t} (†): {c.outdated()}")
     if res.not_run:
         out.append(f"not run yet, left out of these tables: {', '.join(res.not_run)}")
-    evals = {}
+    evals: dict[str, int] = {}
     for spec in expand(res.suite):
         every = spec.train.eval_every or spec.train.steps
         evals.setdefault(spec.agent_id, -(-spec.train.steps // every))
