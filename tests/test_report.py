@@ -610,6 +610,7 @@ def test_a_multi_direction_task_is_also_shown_per_direction(tmp_path: Path) -> N
     assert "| pldt | 61.5 ± 0.5 | 91.5 ± 0.5 | 76.5 ± 0.5 | 2 of 3 |" in table
     assert "| dt | 0.5 ± 0.5 | 2.5 ± 0.5 | 1.5 ± 0.5 | 2 of 3 |" in table
     assert "| bc |" not in table  # nothing stored
+    assert "10 episodes per direction on cheetah-dir-expert" in md.split("## Budget", 1)[1]
     # A record whose episode count is not episodes × directions is not split.
     from pldt_bench.report.summary import direction_scores
 

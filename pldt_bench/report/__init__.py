@@ -11,6 +11,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from pldt_bench.catalog import get_task
 from pldt_bench.catalog.suites import Suite
 from pldt_bench.errors import BenchError
 from pldt_bench.io import atomic_write_text
@@ -86,8 +87,11 @@ def budget_table(res: SuiteResults) -> str:
         measured = (f"{fmt_seconds(sum(secs) / len(secs))} per run ({len(secs)} run{'s' * (len(secs) > 1)})"
                     if secs else "—")  # fmt: skip
         every = train.get("eval_every") or train.get("steps")
-        rows.append([a, f"{train.get('steps')}", f"every {every}, {train.get('eval_episodes')} episodes",
-                     model_summary(cfg), stated, measured])  # fmt: skip
+        episodes = f"every {every}, {train.get('eval_episodes')} episodes"
+        multi = [t.id for t in res.suite.tasks if len(get_task(t.id).directions) > 1]
+        if multi:  # each evaluation runs every direction (Cheetah-dir: forward and backward)
+            episodes += f" per direction on {', '.join(multi)}"
+        rows.append([a, f"{train.get('steps')}", episodes, model_summary(cfg), stated, measured])
     return md_table(
         [
             "agent",
