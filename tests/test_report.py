@@ -216,6 +216,18 @@ def test_notes_say_when_agents_have_unequal_chances_at_their_best_evaluation(
                     "more often has more chances to score high: evaluations per run pldt 2, dt 2, bc 4."]  # fmt: skip
 
 
+def test_notes_do_not_call_runs_on_rebuilt_data_complete(tmp_path: Path) -> None:
+    from pldt_bench.report import notes
+
+    path = tmp_path / "rep.toml"
+    path.write_text(SUITE)
+    st = ResultsStore(tmp_path / "results")
+    fill(st, path, FINAL, checksum=OLD)  # bc has 2 of 3 seeds on hopper-medium, on old data
+    said = notes(collect(load_suite(path), st))
+    assert "bc on hopper-medium: 2 of 3 seeds finished (†, see below)" in said
+    assert not [n for n in said if "seeds complete" in n]
+
+
 def test_verdict_needs_the_interval_and_the_rank_test() -> None:
     runs, tasks = (3, 3), 2  # 3 vs 3 runs on 2 tasks can reach p = 0.005
     assert verdict("a", "b", Interval(0.7, 0.55, 0.85), runs, 0.01, tasks).startswith("a beats b")

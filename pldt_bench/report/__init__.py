@@ -110,10 +110,13 @@ def notes(res: SuiteResults) -> list[str]:
     out = []
     for (a, t), c in res.cells.items():
         if c.n < c.seeds_asked and (c.n or c.curves):
-            out.append(
-                f"{a} on {t}: {c.n} of {c.seeds_asked} seeds complete"
-                + (" (others still running or interrupted)" if c.curves else "")
-            )
+            if c.outdated():  # not complete by what the suite trains now: `run` redoes them
+                out.append(f"{a} on {t}: {c.n} of {c.seeds_asked} seeds finished (†, see below)")
+            else:
+                out.append(
+                    f"{a} on {t}: {c.n} of {c.seeds_asked} seeds complete"
+                    + (" (others still running or interrupted)" if c.curves else "")
+                )
         elif c.n == 0 and a in [x.id for x in res.suite.agents]:
             out.append(f"{a} on {t}: no results yet")
         if c.outdated():
