@@ -507,6 +507,22 @@ worse = "dt"
 """
 
 
+def test_a_claim_is_judged_once_every_seed_it_asks_for_is_in(tmp_path: Path) -> None:
+    from pldt_bench.report.summary import claim_verdict
+
+    # hopper-medium asks for 5 seeds ([task] seeds) and has 3: no verdict yet, however clear.
+    path = tmp_path / "rep.toml"
+    text = SUITE.replace("[budget]", "[task.hopper-medium]\nseeds = [0, 1, 2, 3, 4]\n[budget]")
+    path.write_text(text + CLAIMS)
+    st = ResultsStore(tmp_path / "results")
+    fill(st, path, FINAL)
+    suite = load_suite(path)
+    on_hopper = claim_verdict(collect(suite, st), suite.claims[1], reps=100)
+    assert "**undecided** (3 and 3 of 5 seeds complete; judged when all are)" in on_hopper
+    # On both tasks the seeds every task has (3) decide: PLDT is above DT on every seed.
+    assert "**holds**" in claim_verdict(collect(suite, st), suite.claims[0], reps=100)
+
+
 def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
     from pldt_bench.report.summary import claim_verdict, collect
 

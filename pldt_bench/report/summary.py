@@ -480,7 +480,8 @@ def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: in
     at most :data:`RANK_TEST_ALPHA`; "not distinguishable with these seeds" when the seeds are
     too few for any p to get there (:func:`seed_floor`: 3 vs 3 seeds on one task allow no p
     below 0.10), "not distinguishable at this budget" otherwise; and "undecided" while either
-    agent lacks :data:`MIN_RUNS_TO_COMPARE` complete runs on every task. Complete separation
+    agent lacks :data:`MIN_RUNS_TO_COMPARE` complete runs on every task, or any of the seeds the
+    suite asks for there (a claim is judged once, on all of them, not as seeds arrive). Complete separation
     (P = 1 or 0, a zero-width interval) is decided by the p-value alone: 5 vs 5 seeds on one
     task give 0.008, 3 vs 3 on two tasks 0.005."""
     tasks = list(claim.tasks) or res.normalised_tasks
@@ -498,6 +499,10 @@ def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: in
     if n < MIN_RUNS_TO_COMPARE:
         seeds = "1 seed" if n == 1 else f"{n} seeds"
         return f"{head}: **undecided** ({seeds}, a verdict needs {MIN_RUNS_TO_COMPARE}): {stat}."
+    asked = min(len(res.suite.seeds_for(t)) for t in tasks)
+    if min(len(x), len(y)) < asked:  # judged once, on every seed asked: no stopping early
+        so_far = f"{len(x)} and {len(y)} of {asked} seeds complete; judged when all are"
+        return f"{head}: **undecided** ({so_far}): {stat}."
     p_value = rank_test_p_value(x, y, seed=seed)
     stat += f"; {rank_text(p_value, len(x), len(y))}"
     if p.estimate in (0.0, 1.0):
