@@ -173,16 +173,23 @@ def test_an_ablation_arm_gets_none_of_the_papers_numbers_for_its_agent(tmp_path:
 id = "pldt-no-prompt"
 card = "pldt"
 set = { n_layer = 1, use_prompt = false }
+
+[[agent]]
+id = "pldt-as-is"
+card = "pldt"
+set = { n_layer = 1, use_prompt = true, prompt_window = "last" }
 """
     )
     st = ResultsStore(tmp_path / "results")
-    final = {**FINAL, ("pldt-no-prompt", "hopper-medium"): [1.0, 2.0, 3.0]}
+    final = {**FINAL, ("pldt-no-prompt", "hopper-medium"): [1.0, 2.0, 3.0],
+             ("pldt-as-is", "hopper-medium"): [1.0, 2.0, 3.0]}  # fmt: skip
     fill(st, path, final)
     res = collect(load_suite(path), st)
     md = render_markdown(res, aggregates(res, reps=100))
     paper = md.split("The seed paper's own numbers", 1)[1].split("Reported by others", 1)[0]
     header = next(x for x in paper.splitlines() if x.startswith("| task"))
     assert "| pldt |" in header and "pldt-no-prompt" not in header
+    assert "pldt-as-is" in header  # spelling out the Config's defaults is PLDT itself
     assert _row(md, "Final evaluation", "hopper-medium")[4] == "2.0 ± 0.8"  # measured: shown
 
 
@@ -194,6 +201,12 @@ def test_bold_marks_the_best_cell_with_every_seed(tmp_path: Path) -> None:
     res = collect(load_suite(path), st)
     row = _row(render_markdown(res, aggregates(res, reps=100)), "Final evaluation", "hopper-medium")
     assert row[3] == "300.0 (1/3 seeds)" and row[1] == "**52.0 ± 1.6**"
+    # Nor is an average over a one-seed cell the average row's best.
+    fill(st2 := ResultsStore(tmp_path / "r2"), path, {**FINAL, ("bc", "walker2d-medium"): [300.0],
+                                                     ("bc", "hopper-medium"): [300.0]})  # fmt: skip
+    res2 = collect(load_suite(path), st2)
+    avg = _row(render_markdown(res2, aggregates(res2, reps=100)), "Final evaluation", "**average**")
+    assert avg[1:] == ["**62.0**", "51.0", "300.0"]
 
 
 def test_notes_say_when_agents_have_unequal_chances_at_their_best_evaluation(
@@ -249,7 +262,7 @@ def test_verdict_needs_the_interval_and_the_rank_test() -> None:
     one = verdict("a", "b", Interval(1.0, 1.0, 1.0), runs, 0.1)
     assert one.startswith("too few runs to tell a and b apart: every run of a above every run")
     assert one.endswith("3 vs 3 runs per task on 1 task allow no p below 0.1, even with every "
-                        "run of one above every run of the other: a verdict needs 4 vs 4.")  # fmt: skip
+                        "run of one above every run of the other; 4 vs 4 could allow one (p 0.029).")  # fmt: skip
     assert "beats" not in one
     assert verdict("a", "b", Interval(1.0, 1.0, 1.0), (4, 4), 2 / 70).startswith("a beats b")
     assert verdict("a", "b", Interval(0.0, 0.0, 0.0), runs, 0.005, tasks).startswith("b beats a")
@@ -540,8 +553,8 @@ def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
     # DT above PLDT is the opposite, on one task only: every PLDT seed above every DT seed, but
     # 3 vs 3 seeds complete separation has p = 0.1: no 3 seeds could give a verdict, and it says so.
     assert ("**not distinguishable with these seeds** (3 vs 3 runs per task on 1 task allow no p "
-            "below 0.1, even with every run of one above every run of the other: a verdict needs "
-            "4 vs 4)") in opposite  # fmt: skip
+            "below 0.1, even with every run of one above every run of the other; 4 vs 4 could "
+            "allow one (p 0.029))") in opposite  # fmt: skip
     assert opposite.endswith("p = 0.1, every seed of one above every seed of the other."), opposite
     assert "**undecided** (2 seeds, a verdict needs 3)" in few, few  # bc lacks seed 2
     # These runs say they trained on sha256:abab…, which no card pins: the verdict says so.

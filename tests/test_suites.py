@@ -217,6 +217,11 @@ def test_a_field_added_with_omit_at_default_keeps_stored_hashes() -> None:
          r"\[task.hopper-medium\]: field 'seeds' must be a non-empty list"),
         (MIN.replace("[budget]", "[task.hopper-medium]\nseeds = [3, 3]\n[budget]"),
          r"\[task.hopper-medium\]: field 'seeds' lists a seed twice"),
+        ('tasks = ["hopper-medium", "walker2d-medium"]\nseeds = [0, 1, 2]\n'
+         '[task.walker2d-medium]\nseeds = [2, 3, 4]\n[budget]\nsteps = 10\n'
+         '[[agent]]\ncard = "bc"\n[[agent]]\ncard = "dt"\n'
+         '[[claim]]\nclaim = "c"\nsource = "s"\nbetter = "bc"\nworse = "dt"\n',
+         r"\[\[claim\]\] #1 is judged on the seeds its tasks share, \[2\]; give its tasks 3 or more"),
     ],
 )  # fmt: skip
 def test_mistakes_are_one_line_errors(tmp_path: Path, text: str, match: str) -> None:
@@ -332,6 +337,10 @@ def test_a_task_can_have_more_seeds_than_the_suite(
     assert [r.key for r in expand(only)] == ["bc/walker2d-medium/seed3", "dt/walker2d-medium/seed3"]
     with pytest.raises(BenchError, match=r"seed 7 is not in suite 's' \(seeds \[0, 1, 2, 3, 4\]\)"):
         suite.filtered(seeds=[7])
+    # A seed the kept tasks do not run leaves nothing: said, not a silent "0/0 runs complete".
+    with pytest.raises(BenchError, match=r"--only-seed 4 leaves suite 's' nothing to run on "
+                       r"hopper-medium \(their seeds: hopper-medium \[0, 1, 2\]\)"):  # fmt: skip
+        suite.filtered(tasks=["hopper-medium"], seeds=[4])
     assert (
         main(["run", str(tmp_path / "s.toml"), "--dry-run", "--results", str(tmp_path / "r")]) == 0
     )

@@ -192,6 +192,11 @@ class Suite:
                 return t.seeds
         return self.seeds
 
+    def shared_seeds(self, tasks: Sequence[str]) -> tuple[int, ...]:
+        """The seeds every one of ``tasks`` runs (what a comparison over them is judged on)."""
+        common = set.intersection(*(set(self.seeds_for(t)) for t in tasks)) if tasks else set()
+        return tuple(x for x in self.all_seeds if x in common)
+
     @property
     def all_seeds(self) -> tuple[int, ...]:
         """Every seed some task runs, in order."""
@@ -264,7 +269,14 @@ class Suite:
                 t if t.seeds is None else dataclasses.replace(t, seeds=tuple(x for x in t.seeds if x in seeds))
                 for t in keep_t
             )  # fmt: skip
-        return dataclasses.replace(self, agents=keep_a, tasks=keep_t, seeds=keep_s)
+        out = dataclasses.replace(self, agents=keep_a, tasks=keep_t, seeds=keep_s)
+        if seeds and not any(out.seeds_for(t.id) for t in keep_t):
+            raise BenchError(
+                f"--only-seed {', '.join(map(str, seeds))} leaves suite {self.name!r} nothing to "
+                f"run on {', '.join(t.id for t in keep_t)} (their seeds: "
+                f"{'; '.join(f'{t.id} {list(self.seeds_for(t.id))}' for t in keep_t)})"
+            )
+        return out
 
     @property
     def where(self) -> str:
@@ -374,11 +386,19 @@ def suite_from_doc(doc: Mapping[str, Any], where: str, file: Path | None = None)
     if not isinstance(description, str):
         raise _bad(where, "description", "a string", description)
     claims = _read_claims(doc, where, agents, task_ids, intervals)
-    return Suite(
+    suite = Suite(
         name=name, description=description, agents=tuple(agents), tasks=tuple(tasks),
         seeds=tuple(seeds), budget=MappingProxyType(budget), reward_intervals=intervals,
         reference_agent=ref_agent, notes=tuple(notes), claims=claims, file=file,
     )  # fmt: skip
+    for i, c in enumerate(claims):  # judged on the seeds its tasks share: 3 at least
+        shared = suite.shared_seeds(c.tasks or task_ids)
+        if len(shared) < MIN_CLAIM_SEEDS:
+            raise CatalogError(
+                f"{where}: [[claim]] #{i + 1} is judged on the seeds its tasks share, "
+                f"{list(shared)}; give its tasks {MIN_CLAIM_SEEDS} or more seeds in common"
+            )
+    return suite
 
 
 def _shared_entry(
@@ -423,6 +443,10 @@ def _shared_entry(
         source, budget=MappingProxyType({**other.budget, **source.budget}), note=note,
         runs_from=other, tasks=own_tasks,  # (this suite's tasks, not the entry's there)
     )  # fmt: skip
+
+
+MIN_CLAIM_SEEDS = 3
+"""Seeds a claim's tasks must share: fewer can never be judged (the reports' minimum)."""
 
 
 def _read_claims(

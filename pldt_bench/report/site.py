@@ -40,8 +40,8 @@ from pldt_bench.report.plots import draw_figures
 from pldt_bench.report.summary import Aggregates, SuiteResults, aggregates, collect
 from pldt_bench.report.tables import (
     WHICH,
-    _best,
     aggregates_table,
+    average_best,
     average_row,
     direction_table,
     direction_tasks,
@@ -170,11 +170,11 @@ def md_table_html(md: str, cls: str = "sortable") -> str:
 
 def score_table_html(res: SuiteResults, which: str) -> str:
     """Agents as rows, tasks as columns plus the average: mean ± std over seeds; each cell's
-    title is its provenance; the best mean of each task column is bold."""
+    title is its provenance; bold: each column's best among cells with every seed."""
 
     best = {t: row_best(res, t, which) for t in res.tasks}
     avg = average_row(res, which)
-    avg_best = _best(avg)
+    avg_best = average_best(res, which)
     head = ["agent", *res.tasks] + (["average"] if len(res.normalised_tasks) > 1 else [])
     out = ['<div class="wide"><table class="sortable scores"><thead><tr>'
            + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr></thead><tbody>"]  # fmt: skip

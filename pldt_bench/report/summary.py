@@ -414,7 +414,8 @@ def seed_floor(n: int, m: int, tasks: int) -> str | None:
     where = "1 task" if tasks == 1 else f"{tasks} tasks"
     return (
         f"{n} vs {m} runs per task on {where} allow no p below {floor:.2g}, even with every "
-        f"run of one above every run of the other: a verdict needs {need} vs {need}"
+        f"run of one above every run of the other; {need} vs {need} could allow one (p "
+        f"{separation_p_value(need, need, tasks):.2g})"
     )
 
 
@@ -499,7 +500,7 @@ def claim_verdict(res: SuiteResults, claim: Claim, *, reps: int = 2000, seed: in
     if n < MIN_RUNS_TO_COMPARE:
         seeds = "1 seed" if n == 1 else f"{n} seeds"
         return f"{head}: **undecided** ({seeds}, a verdict needs {MIN_RUNS_TO_COMPARE}): {stat}."
-    asked = min(len(res.suite.seeds_for(t)) for t in tasks)
+    asked = len(res.suite.shared_seeds(tasks))
     if min(len(x), len(y)) < asked:  # judged once, on every seed asked: no stopping early
         so_far = f"{len(x)} and {len(y)} of {asked} seeds complete; judged when all are"
         return f"{head}: **undecided** ({so_far}): {stat}."

@@ -9,13 +9,18 @@ registry's seed-paper columns) get their own tables, one per source, labelled as
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
+from pldt_bench.algos.registry import config_for
 from pldt_bench.catalog import get_task
 from pldt_bench.catalog.agents import load_card
+from pldt_bench.catalog.suites import AgentEntry
+from pldt_bench.errors import BenchError
 from pldt_bench.report.summary import MIN_RUNS_TO_COMPARE, Aggregates, SuiteResults
 from pldt_bench.runner.runs import task_label
 from pldt_bench.scoring import Interval, summarize_seeds
@@ -72,6 +77,14 @@ def row_best(res: SuiteResults, task: str, which: str = "final") -> set[str]:
     return _best({a: v[0] for a, v in row_values(res, task, which).items() if v[2] >= asked})
 
 
+def average_best(res: SuiteResults, which: str = "final") -> set[str]:
+    """The agents bold in the average row: the best of those with every seed on every task."""
+    full = {a: v for a, v in average_row(res, which).items()
+            if all((c := res.cell(a, t)) is not None and c.n >= c.seeds_asked
+                   for t in res.normalised_tasks)}  # fmt: skip
+    return _best(full)
+
+
 def score_table(res: SuiteResults, which: str = "final", fmt: str = "md") -> str:
     """The task × agent table of mean ± std (Markdown or LaTeX)."""
     agents = res.agents
@@ -104,7 +117,7 @@ def score_table(res: SuiteResults, which: str = "final", fmt: str = "md") -> str
         rows.append([label, *cells])
     avg = average_row(res, which)
     if len(res.normalised_tasks) > 1:
-        bold = _best(avg)
+        bold = average_best(res, which)
         cells = []
         for a in agents:
             if a not in avg:
@@ -185,6 +198,20 @@ SEED_PAPER_SOURCE = "Seed paper"
 """How a reported score's source names the seed paper (the task registry's paper scores)."""
 
 
+def _changed(entry: AgentEntry, task: str) -> Mapping[str, Any]:
+    """The entry's overrides that change its Config on ``task`` (one that spells out the
+    default changes nothing); its raw overrides where the agent's class cannot be imported."""
+    if not entry.overrides:
+        return {}
+    card = load_card(entry.card)
+    try:
+        base = dataclasses.asdict(config_for(card, get_task(task)))
+        mine = dataclasses.asdict(config_for(card, get_task(task), entry.overrides))
+    except BenchError:
+        return entry.overrides
+    return {k: v for k, v in entry.overrides.items() if base.get(k) != mine.get(k)}
+
+
 def reported_table(
     res: SuiteResults, seed_paper: bool | None = None
 ) -> tuple[str, list[str]] | None:
@@ -204,7 +231,7 @@ def reported_table(
         for t in tasks:
             if not entry.runs_on(t.id):
                 continue
-            for score, source in card.paper_scores(get_task(t.id), entry.overrides):
+            for score, source in card.paper_scores(get_task(t.id), _changed(entry, t.id)):
                 if seed_paper is not None and source.startswith(SEED_PAPER_SOURCE) != seed_paper:
                     continue
                 if source not in sources:
