@@ -400,9 +400,11 @@ def test_score_vs_interval_and_dense_vs_delayed(tmp_path: Path) -> None:
     ]
     # Means over seeds and the change from k = 1 in brackets; the seeds each cell is over.
     assert _row(part, "**hopper-medium**", "pldt") == [
-        "pldt", "52.0 ± 2.0", "41.0 ± 1.0 (-11.0)", "30.0 (-22.0)", "1–2 of 2"
+        "pldt", "52.0 ± 2.0", "41.0 ± 1.0 (-11.0)", "30.0 (-22.0)", "2 of 2 / 2 of 2 / 1 of 2"
     ]  # fmt: skip
-    assert _row(part, "**hopper-medium**", "dt") == ["dt", "45.0 ± 0.0", "—", "—", "2 of 2"]
+    assert _row(part, "**hopper-medium**", "dt") == [
+        "dt", "45.0 ± 0.0", "—", "—", "2 of 2 / 0 of 2 / 0 of 2"  # empty columns count too
+    ]  # fmt: skip
     assert "| bc |" not in part  # an agent with nothing stored on the task has no row
 
     delayed = tmp_path / "dl.toml"

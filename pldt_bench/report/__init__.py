@@ -88,7 +88,8 @@ def budget_table(res: SuiteResults) -> str:
                     if secs else "—")  # fmt: skip
         every = train.get("eval_every") or train.get("steps")
         episodes = f"every {every}, {train.get('eval_episodes')} episodes"
-        multi = [t.id for t in res.suite.tasks if len(get_task(t.id).directions) > 1]
+        multi = [t.id for t in res.suite.tasks if len(get_task(t.id).directions) > 1
+                 and (r is None or res.suite.agent(a).runs_on(t.id))]  # fmt: skip
         if multi:  # each evaluation runs every direction (Cheetah-dir: forward and backward)
             episodes += f" per direction on {', '.join(multi)}"
         rows.append([a, f"{train.get('steps')}", episodes, model_summary(cfg), stated, measured])

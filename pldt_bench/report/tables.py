@@ -303,12 +303,13 @@ def variant_table(
 ) -> str:
     """Agent × variant table of one task: mean ± std over seeds, each variant's change from the
     first column in brackets (normalised points), and the complete seeds per agent."""
-    asked = max(len(res.suite.seeds_for(lab)) for _, lab in columns)
+    asks = [len(res.suite.seeds_for(lab)) for _, lab in columns]
     rows = []
     for a in res.agents:
         cells: list[str] = []
         base: float | None = None
         done: set[int] = set()
+        per_column = [0 if (c := res.cell(a, lab)) is None else c.n for _, lab in columns]
         for i, (_, lab) in enumerate(columns):
             c = res.cell(a, lab)
             if c is None or not c.n:
@@ -323,8 +324,10 @@ def variant_table(
             cells.append(text + (" †" if c.outdated() else ""))
             done.add(c.n)
         if done or any(x != "—" for x in cells):
-            lo, hi = min(done, default=0), max(done, default=0)
-            seeds = f"{lo} of {asked}" if lo == hi else f"{lo}–{hi} of {asked}"
+            if len(set(per_column)) == 1 and len(set(asks)) == 1:
+                seeds = f"{per_column[0]} of {asks[0]}"
+            else:  # each column's own count (an empty column is 0 of its seeds, not left out)
+                seeds = " / ".join(f"{n} of {k}" for n, k in zip(per_column, asks, strict=True))
             rows.append([a, *cells, seeds])
     return md_table(["agent", *(col for col, _ in columns), "seeds"], rows)
 
