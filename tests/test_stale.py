@@ -110,3 +110,18 @@ def test_a_cell_trained_on_rebuilt_data_is_marked_with_the_reason(tmp_path: Path
     assert summary_csv(res).splitlines()[2].endswith(",False,True")  # stale, rebuilt
     # What the table marks is what the dry run redoes.
     assert [s.complete for s in plan([bc, dt], store, tmp_path / "runs")] == [True, False]
+
+
+def test_a_delayed_variant_is_not_stale_for_training_on_its_parents_data_transformed(
+    tmp_path: Path,
+) -> None:
+    # Its rewards are moved, so its data's checksum is never the parent's pin: it was counted
+    # stale, and every delayed run would have been moved aside and retrained forever.
+    (tmp_path / "stale.toml").write_text(
+        SUITE.replace('"hopper-medium"', '"hopper-medium-delayed"')
+    )
+    (spec,) = expand(load_suite(tmp_path / "stale.toml"))
+    store = ResultsStore(tmp_path / "results")
+    _store_run(store, spec, "sha256:" + "cd" * 32)  # the delayed data's own checksum
+    (state,) = plan([spec], store, tmp_path / "runs")
+    assert state.complete and not state.stale

@@ -258,6 +258,8 @@ def pinned_checksums(suite: Suite) -> dict[str, str]:
         if t.dataset_file:
             continue
         try:
+            if get_task(t.id).parent is not None:
+                continue  # a delayed variant's data is its parent's, transformed: no pin of its own
             card = cards[get_task(t.id).dataset_id]
         except (BenchError, KeyError):
             continue

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from pldt_bench.algos.registry import agent_class
+from pldt_bench.catalog import get_task
 from pldt_bench.catalog.agents import load_card
 from pldt_bench.catalog.suites import Suite
 from pldt_bench.data.cache import cache_root, is_built, load_dataset, resolve
@@ -114,6 +115,10 @@ def stale_checksum(store: ResultsStore, spec: RunSpec, records: RunRecords | Non
         return ""
 
     try:
+        if get_task(spec.task_id).parent is not None:
+            # A delayed variant trains on its dense parent's data with the rewards moved: its
+            # checksum is not the parent's pin, so it cannot be compared with it.
+            return ""
         pinned = resolve(spec.task_id)[0].checksum
     except BenchError:
         return ""  # an unknown task is reported where the run needs its data
