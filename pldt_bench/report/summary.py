@@ -24,10 +24,9 @@ from typing import Any
 import numpy as np
 
 from pldt_bench.catalog import get_task
-from pldt_bench.catalog.datasets import dataset_registry
 from pldt_bench.catalog.suites import Claim, Suite
-from pldt_bench.errors import BenchError
 from pldt_bench.results import ResultsStore, RunRecords
+from pldt_bench.runner.driver import pinned_checksum
 from pldt_bench.runner.runs import RunSpec, expand, stored_runs, task_label
 from pldt_bench.scoring import (
     RANK_TEST_MAX_SPLITS,
@@ -250,21 +249,12 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
 
 
 def pinned_checksums(suite: Suite) -> dict[str, str]:
-    """Task id → the checksum its dataset card pins now (tasks with a card and a pin; a task
-    trained on the suite's own ``dataset_file`` has none)."""
-    cards = dataset_registry()
+    """Task id → the checksum its dataset card pins now (:func:`~pldt_bench.runner.driver.
+    pinned_checksum`; none for a task trained on the suite's own ``dataset_file``)."""
     out = {}
     for t in suite.tasks:
-        if t.dataset_file:
-            continue
-        try:
-            if get_task(t.id).parent is not None:
-                continue  # a delayed variant's data is its parent's, transformed: no pin of its own
-            card = cards[get_task(t.id).dataset_id]
-        except (BenchError, KeyError):
-            continue
-        if card.checksum:
-            out[t.id] = card.checksum
+        if not t.dataset_file and (pin := pinned_checksum(t.id)):
+            out[t.id] = pin
     return out
 
 

@@ -107,6 +107,18 @@ def is_complete(store: ResultsStore, spec: RunSpec) -> bool:
     return spec.train.steps in records.steps_done and not stale_checksum(store, spec, records)
 
 
+def pinned_checksum(task_id: str) -> str:
+    """The checksum the task's dataset card pins now, '' where there is none to compare a run
+    with: no pin, an unknown task (reported where the run needs its data), or a delayed variant,
+    which trains on its dense parent's data with the rewards moved (so another checksum)."""
+    try:
+        if get_task(task_id).parent is not None:
+            return ""
+        return resolve(task_id)[0].checksum or ""
+    except BenchError:
+        return ""
+
+
 def stale_checksum(store: ResultsStore, spec: RunSpec, records: RunRecords | None = None) -> str:
     """The dataset checksum a run's stored results record, if the task's dataset card now pins
     another one; '' when they agree, when the card pins none, or for a suite's own data file.
@@ -114,14 +126,7 @@ def stale_checksum(store: ResultsStore, spec: RunSpec, records: RunRecords | Non
     if spec.dataset_file is not None:
         return ""
 
-    try:
-        if get_task(spec.task_id).parent is not None:
-            # A delayed variant trains on its dense parent's data with the rewards moved: its
-            # checksum is not the parent's pin, so it cannot be compared with it.
-            return ""
-        pinned = resolve(spec.task_id)[0].checksum
-    except BenchError:
-        return ""  # an unknown task is reported where the run needs its data
+    pinned = pinned_checksum(spec.task_id)
     if not pinned:
         return ""
     records = records if records is not None else store.read(spec.suite, spec.key)
