@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from pldt_bench.data.cache import resolve
 from pldt_bench.results import ResultsStore
 from pldt_bench.runner import expand, load_suite
@@ -125,3 +127,73 @@ def test_a_delayed_variant_is_not_stale_for_training_on_its_parents_data_transfo
     _store_run(store, spec, "sha256:" + "cd" * 32)  # the delayed data's own checksum
     (state,) = plan([spec], store, tmp_path / "runs")
     assert state.complete and not state.stale
+
+
+def _interval_spec(tmp_path: Path, interval: int = 10):  # type: ignore[no-untyped-def]
+    text = SUITE.replace("seeds = [0]", f"seeds = [0]\nreward_intervals = [{interval}]")
+    (tmp_path / "stale.toml").write_text(text)
+    (spec,) = expand(load_suite(tmp_path / "stale.toml"))
+    return spec
+
+
+def test_a_run_on_moved_rewards_is_judged_by_the_data_it_transformed(tmp_path: Path) -> None:
+    # An interval variant trains on its task's data with the rewards released every k steps,
+    # so its training set's checksum is never the pin: its records state the source's, which
+    # is what is compared with the pin (the interval runs had been counted stale forever).
+    spec = _interval_spec(tmp_path)
+    assert spec.key == "bc/hopper-medium@interval10/seed0"
+    pinned = resolve("hopper-medium")[0].checksum
+    store = ResultsStore(tmp_path / "results")
+    transformed = "sha256:" + "cd" * 32
+    path = _store_run(store, spec, transformed)
+    _add_source(path, pinned)
+    (state,) = plan([spec], store, tmp_path / "runs")
+    assert state.complete and not state.stale
+    old = "sha256:" + "ab" * 32  # made from data the card no longer pins
+    _add_source(path, old)
+    (state,) = plan([spec], store, tmp_path / "runs")
+    assert state.stale == old and not state.complete
+
+
+def test_old_records_on_moved_rewards_are_checked_against_the_pinned_data_transformed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Records written before runs stated their source: the stored checksum is compared with
+    # what the pinned data gives transformed now.
+    from pldt_bench.runner import driver
+
+    spec = _interval_spec(tmp_path)
+    store = ResultsStore(tmp_path / "results")
+    now = "sha256:" + "cd" * 32
+    monkeypatch.setattr(driver, "transformed_checksum", lambda task, k: now)
+    _store_run(store, spec, now)
+    (state,) = plan([spec], store, tmp_path / "runs")
+    assert state.complete and not state.stale
+    old = "sha256:" + "ef" * 32  # the transform of data rebuilt since
+    _store_run(store, spec, old)
+    (state,) = plan([spec], store, tmp_path / "runs")
+    assert state.stale == old and not state.complete
+    # Without the data built there is nothing to compare with: kept, never moved aside.
+    monkeypatch.setattr(driver, "transformed_checksum", lambda task, k: None)
+    (state,) = plan([spec], store, tmp_path / "runs")
+    assert state.complete and not state.stale
+
+
+def test_a_stale_interval_cell_is_marked_in_the_report(tmp_path: Path) -> None:
+    from pldt_bench.report.leaderboard import provenance_table
+    from pldt_bench.report.summary import collect
+
+    spec = _interval_spec(tmp_path)
+    store = ResultsStore(tmp_path / "results")
+    transformed = "sha256:" + "cd" * 32
+    _add_source(_store_run(store, spec, transformed), "sha256:" + "ab" * 32)
+    res = collect(load_suite(tmp_path / "stale.toml"), store)
+    cell = res.cell("bc", "hopper-medium@interval10")
+    assert cell is not None and cell.rebuilt
+    assert cell.provenance.stale_checksums == (transformed,)
+    assert "cdcdcdcdcdcd †" in provenance_table(res)
+
+
+def _add_source(path: Path, source: str) -> None:
+    lines = [json.loads(x) for x in path.read_text().splitlines()]
+    path.write_text("".join(json.dumps({**x, "source_checksum": source}) + "\n" for x in lines))

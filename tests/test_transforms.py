@@ -220,3 +220,14 @@ def test_interval_rewards_equal_the_environment_wrapper() -> None:
                 done = terminated or truncated
         ours = delayed_rewards(data) if interval is None else interval_rewards(data, interval)
         np.testing.assert_array_equal(ours.rewards, emitted)
+
+
+def test_a_reward_transform_keeps_the_checksum_of_the_data_it_started_from(
+    two_episodes: EpisodeSet,
+) -> None:
+    dense = two_episodes
+    delayed = delayed_rewards(dense)
+    assert delayed.checksum() != dense.checksum()
+    assert delayed.metadata["source_checksum"] == dense.checksum()
+    twice = interval_rewards(delayed, 3)  # the first source is kept
+    assert twice.metadata["source_checksum"] == dense.checksum()

@@ -29,12 +29,11 @@ from pldt_bench.report.summary import (
     aggregates,
     claim_verdict,
     collect,
-    pinned_checksums,
 )
 from pldt_bench.report.tables import md_table
 from pldt_bench.results import ResultsStore
-from pldt_bench.runner.driver import is_complete
-from pldt_bench.runner.runs import expand, load_suite, stored_runs, task_label
+from pldt_bench.runner.driver import is_complete, source_checksums
+from pldt_bench.runner.runs import expand, load_suite, stored_runs
 
 if TYPE_CHECKING:
     from pldt_bench.catalog.datasets import DatasetRegistry
@@ -52,8 +51,8 @@ def datasets_table(res: SuiteResults) -> str:
     rebuilt: list[str] = []
     for t in res.suite.tasks:
         task = get_task(t.id)
-        checksums = sorted({str(h.get("dataset_checksum")) for k, h in res.headers.items()
-                            if h.get("task") == t.id})  # fmt: skip
+        checksums = sorted({c for h in res.headers.values() if h.get("task") == t.id
+                            for c in source_checksums(t.id, h.get("reward_interval"), [h])})  # fmt: skip
         if t.dataset_file:
             rows.append(
                 [
@@ -150,7 +149,6 @@ def provenance_table(res: SuiteResults) -> str:
     code revision, read off that cell's own runs (a data checksum the card no longer pins is
     marked †). Adding an agent adds rows and changes none."""
 
-    current = _current_checksums(res)
     rows = []
     for a in res.agents:
         for t in res.tasks:
@@ -158,10 +156,9 @@ def provenance_table(res: SuiteResults) -> str:
             if c is None or not c.curves:
                 continue
             p = c.provenance
-            pin = current.get(t)
-            data = ", ".join(x.split(":")[-1][:12] + (" †" if pin and x != pin else "")
+            data = ", ".join(x.split(":")[-1][:12] + (" †" if x in p.stale_checksums else "")
                              for x in p.dataset_checksums) or "—"  # fmt: skip
-            dates = p.dates[0] if len(p.dates) == 1 else " to ".join((p.dates[0], p.dates[-1]))
+            dates = " to ".join(dict.fromkeys((p.dates[0], p.dates[-1]))) if p.dates else "—"
             rows.append([a, t, ", ".join(map(str, p.seeds)), dates, data,
                          ", ".join(x.split(":")[-1] for x in p.config_hashes) or "—",
                          ", ".join(_rev(x) for x in p.revisions) or "—"])  # fmt: skip
@@ -171,13 +168,6 @@ def provenance_table(res: SuiteResults) -> str:
 
 def _rev(x: str) -> str:
     return x[:12] + ("-dirty" if x.endswith("-dirty") else "")
-
-
-def _current_checksums(res: SuiteResults) -> dict[str, str]:
-    """Task label → the checksum its dataset card pins now (tasks with a card and a pin)."""
-    pinned = pinned_checksums(res.suite)
-    return {task_label(t.id, k): pinned[t.id] for t in res.suite.tasks
-            for k in res.suite.reward_intervals if t.id in pinned}  # fmt: skip
 
 
 def provenance_section(res: SuiteResults, h: str = "###") -> list[str]:
@@ -224,11 +214,9 @@ def suite_board(
 
 def _rebuilt_note(res: SuiteResults, tasks: Sequence[str]) -> str:
     """' †: …' when some stored runs on these tasks trained on data their card no longer pins."""
-    pins = _current_checksums(res)
     labels = set(tasks) or set(res.normalised_tasks)
-    old = sorted({str(h.get("task")) for h in res.headers.values()
-                  if h.get("task") in pins and task_label(str(h.get("task")), None) in labels
-                  and h.get("dataset_checksum") != pins[str(h.get("task"))]})  # fmt: skip
+    old = sorted({t for (_, t), c in res.cells.items()
+                  if t in labels and c.provenance.stale_checksums})  # fmt: skip
     if not old:
         return ""
     return (

@@ -17,7 +17,8 @@ enters them over the seeds it completed on every task.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import functools
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,7 +27,7 @@ import numpy as np
 from pldt_bench.catalog import get_task
 from pldt_bench.catalog.suites import Claim, Suite
 from pldt_bench.results import ResultsStore, RunRecords
-from pldt_bench.runner.driver import pinned_checksum
+from pldt_bench.runner.driver import stale_data
 from pldt_bench.runner.runs import RunSpec, expand, stored_runs, task_label
 from pldt_bench.scoring import (
     RANK_TEST_MAX_SPLITS,
@@ -60,6 +61,9 @@ class Provenance:
     """Code revisions (git, ``-dirty`` when uncommitted changes) the runs ran."""
     dates: tuple[str, ...] = ()
     """Distinct UTC dates (YYYY-MM-DD) of the runs' evaluations."""
+    stale_checksums: tuple[str, ...] = ()
+    """Of ``dataset_checksums``, those of runs trained on data the task's card no longer pins
+    (:func:`~pldt_bench.runner.driver.stale_data`): marked † where shown."""
 
     def text(self) -> str:
         """One line: seeds, dates, data checksum, config hash, code revision."""
@@ -207,9 +211,12 @@ def direction_scores(
 
 def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRecords],
           expected: Mapping[str, str], directions: Sequence[float] = (),
-          pinned: str = "") -> Cell:  # fmt: skip
+          stale_of: Callable[[RunRecords], str] | None = None) -> Cell:  # fmt: skip
+    """``stale_of``: a run's records → the checksum of data its card no longer pins, or ''
+    (:func:`~pldt_bench.runner.driver.stale_data`; None: the suite's own data file)."""
     final, best, curves, walls = {}, {}, {}, {}
     rebuilt = False
+    stale_data_seen: set[str] = set()
     by_direction: dict[float, dict[int, float]] = {}
     raw, stale = False, False
     checksums: set[str] = set()
@@ -229,12 +236,15 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
         dates.update(str(e["time"])[:10] for e in rec.evals if e.get("time"))
         if key in expected and rec.config_hash not in (None, expected[key]):
             stale = True
+        old = stale_of(rec) if stale_of is not None else ""
+        if old:
+            stale_data_seen.update(rec.dataset_checksums)
         raw = raw or any(e.get("score") is None for e in rec.evals)
         curves[seed] = tuple((int(e["step"]), eval_score(e)) for e in rec.evals)
         fin = rec.final()
         if fin is not None:
             final[seed] = eval_score(fin)
-            rebuilt = rebuilt or bool(pinned and rec.dataset_checksums - {pinned})
+            rebuilt = rebuilt or bool(old)
             train = (rec.header or {}).get("train") or {}
             per_direction = train.get("eval_episodes") if isinstance(train, Mapping) else None
             for d, v in direction_scores(fin, directions, per_direction).items():
@@ -243,19 +253,10 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
             if fin.get("train_wall_time") is not None:
                 walls[seed] = float(fin["train_wall_time"])
     prov = Provenance(tuple(sorted(curves)), tuple(sorted(checksums)), tuple(sorted(hashes)),
-                      tuple(sorted(revisions)), tuple(sorted(dates)))  # fmt: skip
+                      tuple(sorted(revisions)), tuple(sorted(dates)),
+                      tuple(sorted(stale_data_seen)))  # fmt: skip
     return Cell(agent, task, len(seeds), final, best, curves, raw, stale, walls, prov,
                 rebuilt, by_direction)  # fmt: skip
-
-
-def pinned_checksums(suite: Suite) -> dict[str, str]:
-    """Task id → the checksum its dataset card pins now (:func:`~pldt_bench.runner.driver.
-    pinned_checksum`; none for a task trained on the suite's own ``dataset_file``)."""
-    out = {}
-    for t in suite.tasks:
-        if not t.dataset_file and (pin := pinned_checksum(t.id)):
-            out[t.id] = pin
-    return out
 
 
 def collect(
@@ -273,13 +274,15 @@ def collect(
         aid = key.split("/")[0]
         if aid not in agents:
             agents.append(aid)
-    labels = {task_label(t.id, k): t.id for t in suite.tasks for k in suite.reward_intervals}
+    variants = {task_label(t.id, k): (t, k) for t in suite.tasks for k in suite.reward_intervals}
+    labels = {label: t.id for label, (t, _) in variants.items()}
     tasks = list(labels)
     directions = {t: get_task(labels[t]).directions for t in tasks}
-    pinned = pinned_checksums(suite)
+    stale_of = {label: None if t.dataset_file else functools.partial(stale_data, t.id, k)
+                for label, (t, k) in variants.items()}  # fmt: skip
     entries = {e.id: e for e in suite.agents}
     cells = {(a, t): _cell(a, t, suite.seeds_for(t), stored, expected, directions[t],
-                           pinned.get(labels[t], ""))
+                           stale_of[t])
              for a in agents for t in tasks
              if a not in entries or entries[a].runs_on(labels[t])}  # fmt: skip
     # (a run stored on a task its entry no longer lists is not part of the suite's results)

@@ -104,14 +104,19 @@ def load_episodes(spec: RunSpec, progress: bool = False) -> Any:
     return episodes
 
 
-def header(spec: RunSpec, card_name: str, dataset_id: str, checksum: str) -> dict[str, Any]:
+def header(
+    spec: RunSpec, card_name: str, dataset_id: str, checksum: str, source_checksum: str = ""
+) -> dict[str, Any]:
+    """The results file's first line. ``checksum``: the training set's; ``source_checksum``:
+    the data it was made from where the rewards were moved (else the same)."""
     return {
         "suite": spec.suite, "run": spec.key, "agent": spec.agent_id, "card": card_name,
         "card_ref": spec.card, "agent_class": spec.agent_class, "config": spec.config,
         "overrides": spec.overrides, "task": spec.task_id, "reward_interval": spec.reward_interval,
         "seed": spec.seed, "train": dataclasses.asdict(spec.train), "dataset": dataset_id,
         "dataset_file": None if spec.dataset_file is None else Path(spec.dataset_file).name,
-        "dataset_checksum": checksum, "config_hash": spec.config_hash, "versions": versions(),
+        "dataset_checksum": checksum, "source_checksum": source_checksum or checksum,
+        "config_hash": spec.config_hash, "versions": versions(),
         "git_revision": git_revision(), "time": now(),
     }  # fmt: skip
 
@@ -223,14 +228,15 @@ def _run_one(
                 f"run {key}: the card {spec.card!r} changed since the suite was expanded; run again"
             )
         checksum = str(episodes.checksum())
+        source = str(episodes.metadata.get("source_checksum") or checksum)
         dataset_id = Path(spec.dataset_file).name if spec.dataset_file else task.dataset_id
-        head = header(spec, card.name, dataset_id, checksum)
+        head = header(spec, card.name, dataset_id, checksum, source)
         run_file.write_header(head)
         base: dict[str, Any] = dict(
             suite=spec.suite, key=key, agent=spec.agent_id, task=spec.task_id,
             reward_interval=spec.reward_interval, seed=spec.seed, steps=spec.train.steps,
-            dataset_checksum=checksum, config_hash=spec.config_hash, versions=versions(),
-            git_revision=git_revision(),
+            dataset_checksum=checksum, source_checksum=source, config_hash=spec.config_hash,
+            versions=versions(), git_revision=git_revision(),
         )  # fmt: skip
         have = check_store(run_file, spec)
         last_put = [0.0]
