@@ -695,3 +695,17 @@ def test_an_agent_on_some_tasks_reads_na_elsewhere_and_a_run_left_there_is_not_c
     assert "dt on hopper-medium" not in md
     assert ",dt,hopper-medium," not in summary_csv(res)
     assert _row(md, "Final", "**average**")[2] == "—"  # not over every task
+
+
+def test_the_budget_table_names_what_makes_each_arm_a_variant(tmp_path: Path) -> None:
+    # The ablation arms' rows read like PLDT's own unless the setting that makes each one
+    # another method is shown.
+    from pldt_bench.report import budget_table
+    from pldt_bench.report.summary import collect
+
+    res = collect(load_suite("ablations"), ResultsStore(tmp_path / "results"))
+    rows = {line.split("|")[1].strip(): line for line in budget_table(res).splitlines()[2:]}
+    assert "; use_prompt = false" in rows["pldt-no-prompt"]
+    assert "; extractor = none" in rows["pldt-no-extractor"]
+    assert "; extractor_scope = local" in rows["pldt-local"]
+    assert ";" not in rows["pldt"] and ";" not in rows["dt"]

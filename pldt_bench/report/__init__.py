@@ -58,6 +58,22 @@ def model_summary(config: Mapping[str, Any]) -> str:
     return ", ".join(parts)
 
 
+def variant_text(spec: RunSpec) -> str:
+    """'extractor = none, prompt_window = first': the settings that make a suite entry a variant
+    of its card's method (the card's ``variant_fields`` set to another value), beyond the
+    prompt length the model summary shows as K′."""
+    from pldt_bench.catalog.agents import load_card
+
+    try:
+        names = load_card(spec.card).variant_settings(spec.task(), spec.overrides)
+    except BenchError:
+        return ""
+    value = {True: "true", False: "false"}
+    return ", ".join(f"{k} = {value.get(v, v) if isinstance(v, bool) else v}"
+                     for k in names if k != "prompt_length"
+                     for v in [spec.config.get(k, spec.overrides[k])])  # fmt: skip
+
+
 def budget_table(res: SuiteResults) -> str:
     """Per agent: updates, evaluations, model, stated and measured cost."""
 
@@ -92,7 +108,10 @@ def budget_table(res: SuiteResults) -> str:
                  and (r is None or res.suite.agent(a).runs_on(t.id))]  # fmt: skip
         if multi:  # each evaluation runs every direction (Cheetah-dir: forward and backward)
             episodes += f" per direction on {', '.join(multi)}"
-        rows.append([a, f"{train.get('steps')}", episodes, model_summary(cfg), stated, measured])
+        model = model_summary(cfg)
+        if r is not None and (variant := variant_text(r)):
+            model += f"; {variant}"
+        rows.append([a, f"{train.get('steps')}", episodes, model, stated, measured])
     return md_table(
         [
             "agent",
