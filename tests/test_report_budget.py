@@ -87,3 +87,35 @@ def test_plot_draws_every_task_panel(tmp_path: Path) -> None:
     }
     out = budget_plot(cs, ["dt", "bc"], tmp_path / "curves.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_curve_reads_only_the_suites_current_runs(tmp_path: Path) -> None:
+    # A run of another configuration (or one no longer in the grid) in the store must not be
+    # averaged into the seeds of the current configuration.
+    import json
+
+    from pldt_bench.report.budget import suite_runs
+    from pldt_bench.results import ResultsStore
+    from pldt_bench.runner import expand, load_suite
+
+    (tmp_path / "b.toml").write_text(
+        'name = "b"\ntasks = ["hopper-medium"]\nseeds = [0, 1]\n'
+        "[budget]\nsteps = 20\neval_every = 10\neval_episodes = 2\n"
+        '[[agent]]\ncard = "bc"\n'
+    )
+    store = ResultsStore(tmp_path / "results")
+    s0, s1 = expand(load_suite(tmp_path / "b.toml"))
+    for spec, cfg in ((s0, s0.config_hash), (s1, "sha256:old")):
+        path = store.run_path("b", spec.key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        line = {"format": "pldt-bench-result", "format_version": 1, "kind": "eval", "step": 10,
+                "steps": 20, "score": 1.0, "returns": [1.0], "config_hash": cfg}  # fmt: skip
+        path.write_text(json.dumps(line) + "\n")
+    orphan = store.run_path("b", "dt/hopper-medium/seed0")
+    orphan.parent.mkdir(parents=True)
+    orphan.write_text(store.run_path("b", s0.key).read_text())
+    runs, left_out = suite_runs(store, tmp_path / "b.toml")
+    assert list(runs) == [s0.key]
+    assert left_out == (
+        "bc/hopper-medium/seed1 (another configuration); dt/hopper-medium/seed0 (not in the suite)"
+    )
