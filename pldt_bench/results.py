@@ -346,8 +346,10 @@ def eval_record(
     *, suite: str, key: str, agent: str, task: str, reward_interval: int | None, seed: int,
     step: int, steps: int, result: Any, train_wall_time: float | None, dataset_checksum: str,
     config_hash: str, versions: Mapping[str, str], git_revision: str | None, time: str,
+    source_checksum: str = "",
 ) -> dict[str, Any]:  # fmt: skip
-    """The evaluation line for one ``EvalResult`` (fixed key order)."""
+    """The evaluation line for one ``EvalResult`` (fixed key order). ``source_checksum``: the
+    data the training set was made from, where the run moved its rewards (else the same)."""
     r = result.to_json()
     return {
         "suite": suite, "run": key, "agent": agent, "task": task,
@@ -357,7 +359,7 @@ def eval_record(
         "score_std": r["score_std"], "eval_seed": r["seed"], "target_return": r["target_return"],
         "env_steps": r["env_steps"], "eval_wall_time": round(r["wall_time"], 3),
         "train_wall_time": train_wall_time, "dataset_checksum": dataset_checksum,
-        "config_hash": config_hash, "versions": dict(versions), "git_revision": git_revision,
+        "source_checksum": source_checksum or dataset_checksum, "config_hash": config_hash, "versions": dict(versions), "git_revision": git_revision,
         "time": time,
     }  # fmt: skip
 
