@@ -135,7 +135,8 @@ def test_tables_and_statistics(store: tuple[Path, ResultsStore]) -> None:
         "30.5 ± 0.5 (2/3 seeds)",
         "**142.0 ± 1.6**",
     ]  # population std of 50, 52, 54 is 1.63
-    assert _row(md, final, "**average**")[1:] == ["62.0", "51.0", "25.8", "**151.0**"]
+    # bc's average takes 2 of hopper-medium's 3 seeds: marked, not the agent's average yet
+    assert _row(md, final, "**average**")[1:] == ["62.0", "51.0", "25.8 (partial)", "**151.0**"]
     assert _row(md, final, "walker2d-medium")[2] == "60.0 ± 0.0 †"
     assert "dt on walker2d-medium (†): stored with another configuration" in md
     assert "(†): trained on data" not in md  # every run trained on the data pinned now
@@ -206,7 +207,7 @@ def test_bold_marks_the_best_cell_with_every_seed(tmp_path: Path) -> None:
                                                      ("bc", "hopper-medium"): [300.0]})  # fmt: skip
     res2 = collect(load_suite(path), st2)
     avg = _row(render_markdown(res2, aggregates(res2, reps=100)), "Final evaluation", "**average**")
-    assert avg[1:] == ["**62.0**", "51.0", "300.0"]
+    assert avg[1:] == ["**62.0**", "51.0", "300.0 (partial)"]  # and it says so
 
 
 def test_notes_say_when_agents_have_unequal_chances_at_their_best_evaluation(

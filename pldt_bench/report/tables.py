@@ -77,12 +77,15 @@ def row_best(res: SuiteResults, task: str, which: str = "final") -> set[str]:
     return _best({a: v[0] for a, v in row_values(res, task, which).items() if v[2] >= asked})
 
 
+def full_seeds(res: SuiteResults, agent: str) -> bool:
+    """Whether the agent has every seed the suite asks for on every normalised task."""
+    return all((c := res.cell(agent, t)) is not None and c.n >= c.seeds_asked
+               for t in res.normalised_tasks)  # fmt: skip
+
+
 def average_best(res: SuiteResults, which: str = "final") -> set[str]:
     """The agents bold in the average row: the best of those with every seed on every task."""
-    full = {a: v for a, v in average_row(res, which).items()
-            if all((c := res.cell(a, t)) is not None and c.n >= c.seeds_asked
-                   for t in res.normalised_tasks)}  # fmt: skip
-    return _best(full)
+    return _best({a: v for a, v in average_row(res, which).items() if full_seeds(res, a)})
 
 
 def score_table(res: SuiteResults, which: str = "final", fmt: str = "md") -> str:
@@ -125,9 +128,12 @@ def score_table(res: SuiteResults, which: str = "final", fmt: str = "md") -> str
                 continue
             text = _num(avg[a])
             if fmt == "md":
-                cells.append(f"**{text}**" if a in bold else text)
+                text = f"**{text}**" if a in bold else text
             else:
-                cells.append(rf"\textbf{{{text}}}" if a in bold else text)
+                text = rf"\textbf{{{text}}}" if a in bold else text
+            if not full_seeds(res, a):  # over some cells' first seeds: not the agent's average
+                text += " (partial)"
+            cells.append(text)
         rows.append(["average" if fmt != "md" else "**average**", *cells])
     if fmt == "latex":
         return latex_table(["task", *agents], rows)
