@@ -99,17 +99,19 @@ def test_a_curve_reads_only_the_suites_current_runs(tmp_path: Path) -> None:
     from pldt_bench.runner import expand, load_suite
 
     (tmp_path / "b.toml").write_text(
-        'name = "b"\ntasks = ["hopper-medium"]\nseeds = [0, 1]\n'
+        'name = "b"\ntasks = ["hopper-medium"]\nseeds = [0, 1, 2]\n'
         "[budget]\nsteps = 20\neval_every = 10\neval_episodes = 2\n"
         '[[agent]]\ncard = "bc"\n'
     )
     store = ResultsStore(tmp_path / "results")
-    s0, s1 = expand(load_suite(tmp_path / "b.toml"))
-    for spec, cfg in ((s0, s0.config_hash), (s1, "sha256:old")):
+    s0, s1, s2 = expand(load_suite(tmp_path / "b.toml"))
+    rebuilt = {"dataset_checksum": "sha256:" + "ab" * 32}  # the card pins other data now
+    for spec, cfg, more in ((s0, s0.config_hash, {}), (s1, "sha256:old", {}),
+                            (s2, s2.config_hash, rebuilt)):  # fmt: skip
         path = store.run_path("b", spec.key)
         path.parent.mkdir(parents=True, exist_ok=True)
         line = {"format": "pldt-bench-result", "format_version": 1, "kind": "eval", "step": 10,
-                "steps": 20, "score": 1.0, "returns": [1.0], "config_hash": cfg}  # fmt: skip
+                "steps": 20, "score": 1.0, "returns": [1.0], "config_hash": cfg, **more}  # fmt: skip
         path.write_text(json.dumps(line) + "\n")
     orphan = store.run_path("b", "dt/hopper-medium/seed0")
     orphan.parent.mkdir(parents=True)
@@ -117,5 +119,6 @@ def test_a_curve_reads_only_the_suites_current_runs(tmp_path: Path) -> None:
     runs, left_out = suite_runs(store, tmp_path / "b.toml")
     assert list(runs) == [s0.key]
     assert left_out == (
-        "bc/hopper-medium/seed1 (another configuration); dt/hopper-medium/seed0 (not in the suite)"
+        "bc/hopper-medium/seed1 (another configuration); bc/hopper-medium/seed2 (data rebuilt "
+        "since); dt/hopper-medium/seed0 (not in the suite)"
     )

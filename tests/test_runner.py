@@ -163,6 +163,22 @@ def test_interval_variant_trains_on_released_rewards_and_scores_the_true_return(
     assert emitted == [0.0, 0.0, 0.0, 0.0]
 
 
+def test_a_run_on_moved_rewards_states_the_data_it_transformed(tmp_path: Path) -> None:
+    # Every line says what its training set was made from: what the stale check compares.
+    path = tiny_suite(tmp_path, extra="reward_intervals = [1, 5]", steps=10, every=10)
+    out = run_suite(load_suite(path), results_root=tmp_path / "r", runs_root=tmp_path / "runs",
+                    progress=False)  # fmt: skip
+    assert not out.failed
+    raw = EpisodeSet.load_npz(tmp_path / "tiny.npz").checksum()
+    store = ResultsStore(tmp_path / "r")
+    for interval in (1, 5):
+        rec = store.read("tiny", f"bc/hopper-medium@interval{interval}/seed0")
+        lines = [rec.header, *rec.evals]
+        assert {x["source_checksum"] for x in lines} == {raw}
+        trained = {x["dataset_checksum"] for x in lines}
+        assert trained == ({raw} if interval == 1 else trained - {raw}) and len(trained) == 1
+
+
 def test_a_run_without_data_fails_alone_with_one_line(tmp_path: Path) -> None:
     path = tiny_suite(tmp_path, extra="")
     text = path.read_text().replace(

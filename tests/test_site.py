@@ -45,6 +45,11 @@ SCORES = {("pldt", "hopper-medium"): 50.0, ("dt", "hopper-medium"): 70.0,
 
 @pytest.fixture()
 def site(tmp_path: Path) -> Path:
+    return _make_site(tmp_path)
+
+
+def _make_site(tmp_path: Path, unfinished: str = "") -> Path:
+    """The site of SUITE's results; the run ``unfinished`` (a key) stops before its end."""
     path = tmp_path / "web.toml"
     path.write_text(SUITE)
     store = ResultsStore(tmp_path / "results")
@@ -54,7 +59,7 @@ def site(tmp_path: Path) -> Path:
         rf.write_header({"run": spec.key, "config_hash": spec.config_hash, "task": spec.task_id,
                          "dataset_checksum": "sha256:" + "cd" * 32, "git_revision": "abc123",
                          "config": {}, "train": {"steps": 100}})  # fmt: skip
-        for step, v in ((50, s - 10), (100, s)):
+        for step, v in ((50, s - 10), (100, s))[: 1 if spec.key == unfinished else 2]:
             rf.write_eval({"run": spec.key, "step": step, "steps": 100, "returns": [v],
                            "lengths": [5], "normalized": [v], "return_mean": v, "score": v,
                            "config_hash": spec.config_hash, "time": "2026-12-14T01:00:00Z"})  # fmt: skip
@@ -83,6 +88,14 @@ def test_site_is_self_contained_with_every_part(site: Path) -> None:
     # rank test finds nothing (p = 1).
     assert ("pldt and dt not distinguishable: P(pldt &gt; dt) = 0.50, 95 % CI "
             "[0.50, 0.50]; exact rank test p = 1, above 0.05") in page  # fmt: skip
+
+
+def test_an_average_over_unfinished_cells_says_partial(tmp_path: Path) -> None:
+    page = (_make_site(tmp_path, "bc/walker2d-medium/seed2") / "web" / "index.html").read_text()
+    final = page.split('id="final"')[1].split("</section>")[0]
+    rows = {r.split("</td>")[0].rsplit(">", 1)[-1]: r for r in final.split("<tr>")[2:]}
+    assert "(partial)" in rows["bc"] and "(2/3 seeds)" in rows["bc"]
+    assert "(partial)" not in rows["pldt"] + rows["dt"]
 
 
 def _chromium() -> str:

@@ -10,9 +10,16 @@ import pytest
 
 from pldt_bench.data.cache import resolve
 from pldt_bench.results import ResultsStore
-from pldt_bench.runner import expand, load_suite
+from pldt_bench.runner import currency, expand, load_suite
 from pldt_bench.runner.driver import SUPERSEDED, plan, supersede
 from pldt_bench.runner.execute import run_dir
+
+
+@pytest.fixture(autouse=True)
+def _no_cached_data(monkeypatch: pytest.MonkeyPatch) -> None:
+    """As on a machine whose cache holds no dataset (whatever PLDT_BENCH_HOME_KEEP keeps)."""
+    monkeypatch.setattr(currency, "_cache_header", lambda dataset_id: None)
+
 
 SUITE = """
 name = "stale"
@@ -124,9 +131,13 @@ def test_a_delayed_variant_is_not_stale_for_training_on_its_parents_data_transfo
     )
     (spec,) = expand(load_suite(tmp_path / "stale.toml"))
     store = ResultsStore(tmp_path / "results")
-    _store_run(store, spec, "sha256:" + "cd" * 32)  # the delayed data's own checksum
+    path = _store_run(store, spec, "sha256:" + "cd" * 32)  # the delayed data's own checksum
+    _add_source(path, resolve("hopper-medium")[0].checksum)  # made from the parent's pin
     (state,) = plan([spec], store, tmp_path / "runs")
     assert state.complete and not state.stale
+    _add_source(path, "sha256:" + "ab" * 32)  # made from the parent's data before a rebuild
+    (state,) = plan([spec], store, tmp_path / "runs")
+    assert state.stale == "sha256:" + "ab" * 32
 
 
 def _interval_spec(tmp_path: Path, interval: int = 10):  # type: ignore[no-untyped-def]
@@ -160,12 +171,10 @@ def test_old_records_on_moved_rewards_are_checked_against_the_pinned_data_transf
 ) -> None:
     # Records written before runs stated their source: the stored checksum is compared with
     # what the pinned data gives transformed now.
-    from pldt_bench.runner import driver
-
     spec = _interval_spec(tmp_path)
     store = ResultsStore(tmp_path / "results")
     now = "sha256:" + "cd" * 32
-    monkeypatch.setattr(driver, "transformed_checksum", lambda task, k: now)
+    monkeypatch.setattr(currency, "transformed_checksum", lambda task, k: now)
     _store_run(store, spec, now)
     (state,) = plan([spec], store, tmp_path / "runs")
     assert state.complete and not state.stale
@@ -174,7 +183,7 @@ def test_old_records_on_moved_rewards_are_checked_against_the_pinned_data_transf
     (state,) = plan([spec], store, tmp_path / "runs")
     assert state.stale == old and not state.complete
     # Without the data built there is nothing to compare with: kept, never moved aside.
-    monkeypatch.setattr(driver, "transformed_checksum", lambda task, k: None)
+    monkeypatch.setattr(currency, "transformed_checksum", lambda task, k: None)
     (state,) = plan([spec], store, tmp_path / "runs")
     assert state.complete and not state.stale
 
@@ -197,3 +206,93 @@ def test_a_stale_interval_cell_is_marked_in_the_report(tmp_path: Path) -> None:
 def _add_source(path: Path, source: str) -> None:
     lines = [json.loads(x) for x in path.read_text().splitlines()]
     path.write_text("".join(json.dumps({**x, "source_checksum": source}) + "\n" for x in lines))
+
+
+def test_an_interval_of_one_is_the_data_itself(tmp_path: Path) -> None:
+    # Interval 1 releases every reward where it is: its training set is the task's data, so an
+    # old record is compared with the pin directly, built or not (the sparse-sweep's interval-1
+    # runs on rebuilt data read "complete" on a machine without the data).
+    spec = _interval_spec(tmp_path, 1)
+    store = ResultsStore(tmp_path / "results")
+    _store_run(store, spec, "sha256:" + "ab" * 32)
+    (state,) = plan([spec], store, tmp_path / "runs")
+    assert state.stale == "sha256:" + "ab" * 32
+
+
+def test_each_line_is_judged_on_its_own(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A run resumed after an upgrade keeps its old header (no source_checksum) and adds lines
+    # that state it: a stale source in the new lines is not hidden by the old header.
+    spec = _interval_spec(tmp_path)
+    store = ResultsStore(tmp_path / "results")
+    trained = "sha256:" + "cd" * 32
+    monkeypatch.setattr(currency, "transformed_checksum", lambda task, k: trained)
+    path = _store_run(store, spec, trained)
+    lines = [json.loads(x) for x in path.read_text().splitlines()]
+    lines[-1]["source_checksum"] = "sha256:" + "ab" * 32
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    (state,) = plan([spec], store, tmp_path / "runs")
+    assert state.stale == "sha256:" + "ab" * 32
+
+
+@pytest.mark.parametrize(
+    ("meta", "current"),
+    [
+        ({"origin": "import:d4rl_hdf5"}, True),  # the user's import for this card
+        ({"accepted_mismatch": True, "card_checksum": "PIN"}, True),  # accepted against the pin
+        ({"accepted_mismatch": True, "card_checksum": "sha256:other"}, False),  # another pin's
+        ({}, False),  # a card build of other data (refused where a run loads it)
+    ],
+)
+def test_imported_or_accepted_data_is_what_the_task_trains_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, meta: dict, current: bool
+) -> None:
+    # Every run on a user's imported data records its checksum, never the pin: judged against
+    # the pin alone, each would be moved aside and retrained on every `pldt-bench run`.
+    (tmp_path / "stale.toml").write_text(SUITE)
+    (spec,) = expand(load_suite(tmp_path / "stale.toml"))
+    pinned = resolve("hopper-medium")[0].checksum
+    held = "sha256:" + "77" * 32
+    meta = {k: pinned if v == "PIN" else v for k, v in meta.items()}
+    monkeypatch.setattr(currency, "_cache_header", lambda dataset_id: (held, meta))
+    assert currency.current_checksum("hopper-medium") == (held if current else pinned)
+    store = ResultsStore(tmp_path / "results")
+    _store_run(store, spec, held)
+    (state,) = plan([spec], store, tmp_path / "runs")
+    assert state.complete is current and bool(state.stale) is not current
+
+
+def test_the_transformed_checksum_is_what_a_run_trains_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The legacy comparison is only as good as this equality: the checksum computed from the
+    # cache is the checksum of the training set a run loads (delayed, and an interval).
+    from conftest import hopper_episodes
+
+    from pldt_bench.data import cache
+    from pldt_bench.runner.execute import load_episodes
+
+    dense = hopper_episodes(n=3, steps=25)
+    pinned = resolve("hopper-medium")[0].checksum
+
+    def load(task_id: str, **_: object):  # type: ignore[no-untyped-def]
+        task = cache.resolve(task_id)[1]
+        return (
+            cache._reward_transform("delayed")(dense) if task and task.reward_transform else dense
+        )
+
+    monkeypatch.setattr(currency, "_cache_header", lambda dataset_id: (pinned, {}))
+    monkeypatch.setattr(currency, "load_dataset", load)
+    monkeypatch.setattr(cache, "load_dataset", load)
+    monkeypatch.setattr(cache, "is_built", lambda dataset_id: True)
+    currency._transformed.cache_clear()
+    spec = _interval_spec(tmp_path, 10)
+    assert currency.transformed_checksum("hopper-medium", 10) == load_episodes(spec).checksum()
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "stale.toml").write_text(
+        SUITE.replace('"hopper-medium"', '"hopper-medium-delayed"')
+    )
+    (delayed,) = expand(load_suite(tmp_path / "d" / "stale.toml"))
+    got = currency.transformed_checksum("hopper-medium-delayed", None)
+    assert got == load_episodes(delayed).checksum() != dense.checksum()
+    assert load_episodes(delayed).metadata["source_checksum"] == dense.checksum()
+    currency._transformed.cache_clear()

@@ -255,9 +255,7 @@ def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
     rows = []
     for s in states:
         if s.stale:
-            state = (
-                f"stale: trained on {s.stale.split(':')[-1][:12]}, the card pins other data; reruns"
-            )
+            state = f"stale: its data {s.stale.split(':')[-1][:12]} is not what the card pins now; reruns"
         elif s.complete:
             state = "complete"
         elif s.evals_stored or s.checkpoint_step:

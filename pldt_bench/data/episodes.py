@@ -318,14 +318,16 @@ class EpisodeSet:
 
     def with_rewards(self, rewards: np.ndarray, **metadata: Any) -> EpisodeSet:
         """The same set with other per-step rewards (used by reward transforms). Its metadata
-        keeps ``source_checksum``, the checksum of the set the first transform started from:
-        what a run on transformed rewards compares with its dataset card's pin."""
+        records ``source_checksum``, the checksum of the set the first transform started from
+        (this set's own, unless its metadata says it was transformed already): what a run on
+        moved rewards compares with the data its task trains on."""
         rewards = np.asarray(rewards, dtype=np.float32)
         if rewards.shape != self.rewards.shape:
             raise DataError(
                 f"new rewards have shape {rewards.shape}, expected {self.rewards.shape}"
             )
-        source = self.metadata.get("source_checksum") or self.checksum()
+        derived = self.metadata.get("reward_transform") is not None
+        source = (derived and self.metadata.get("source_checksum")) or self.checksum()
         return EpisodeSet(
             self.observations, self.actions, rewards, self.offsets, self.terminated,
             self.truncated, self.final_observations, self.frame_stack, self.extras,

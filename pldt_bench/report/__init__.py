@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from pldt_bench.catalog import get_task
+from pldt_bench.catalog.agents import load_card
 from pldt_bench.catalog.suites import Suite
 from pldt_bench.errors import BenchError
 from pldt_bench.io import atomic_write_text
@@ -62,8 +63,6 @@ def variant_text(spec: RunSpec) -> str:
     """'extractor = none, prompt_window = first': the settings that make a suite entry a variant
     of its card's method (the card's ``variant_fields`` set to another value), beyond the
     prompt length the model summary shows as K′."""
-    from pldt_bench.catalog.agents import load_card
-
     try:
         names = load_card(spec.card).variant_settings(spec.task(), spec.overrides)
     except BenchError:

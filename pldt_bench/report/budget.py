@@ -35,6 +35,8 @@ from pldt_bench.paths import catalog_dir
 from pldt_bench.report.plots import _plt, _save
 from pldt_bench.report.summary import eval_score
 from pldt_bench.results import ResultsStore, RunRecords
+from pldt_bench.runner.driver import stale_checksum
+from pldt_bench.runner.runs import expand, load_suite, stored_runs
 
 WINDOW = 3
 """Evaluations that must agree for a curve to count as flat (the issue's "last three")."""
@@ -94,9 +96,6 @@ def suite_runs(store: ResultsStore, name: str | Path) -> tuple[dict[str, RunReco
     """The suite's stored runs that are its runs now — in its grid, at its configuration,
     trained on the data the cards pin — and what else the store holds ('' if nothing): a
     curve must not mix a run of an old configuration into the seeds of the current one."""
-    from pldt_bench.runner.driver import stale_checksum
-    from pldt_bench.runner.runs import expand, load_suite, stored_runs
-
     suite = load_suite(name)
     grid = {spec.key: spec for spec in expand(suite)}
     stored = stored_runs(store, suite.name, list(grid.values()))

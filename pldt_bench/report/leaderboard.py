@@ -10,7 +10,7 @@ same file).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -32,13 +32,20 @@ from pldt_bench.report.summary import (
 )
 from pldt_bench.report.tables import md_table
 from pldt_bench.results import ResultsStore
-from pldt_bench.runner.driver import is_complete, source_checksums
+from pldt_bench.runner.currency import current_checksum, source_checksums
+from pldt_bench.runner.driver import is_complete
 from pldt_bench.runner.runs import expand, load_suite, stored_runs
 
 if TYPE_CHECKING:
     from pldt_bench.catalog.datasets import DatasetRegistry
 
 MAIN = "cpu-leaderboard"
+
+
+def _interval(header: Mapping[str, Any]) -> int | None:
+    """The reward interval a results header states (None: none, or not a valid one)."""
+    k = header.get("reward_interval")
+    return k if type(k) is int and k >= 1 else None
 
 
 def datasets_table(res: SuiteResults) -> str:
@@ -51,8 +58,13 @@ def datasets_table(res: SuiteResults) -> str:
     rebuilt: list[str] = []
     for t in res.suite.tasks:
         task = get_task(t.id)
-        checksums = sorted({c for h in res.headers.values() if h.get("task") == t.id
-                            for c in source_checksums(t.id, h.get("reward_interval"), [h])})  # fmt: skip
+        heads = [h for h in res.headers.values() if h.get("task") == t.id]
+        if t.dataset_file:  # the file's own checksums, whatever the task's card pins
+            checksums = sorted({str(h["dataset_checksum"]) for h in heads
+                                if h.get("dataset_checksum")})  # fmt: skip
+        else:  # the data each run was made from (before a delayed task moved its rewards)
+            checksums = sorted({c for h in heads
+                                for c in source_checksums(t.id, _interval(h), [h])})  # fmt: skip
         if t.dataset_file:
             rows.append(
                 [
@@ -72,12 +84,13 @@ def datasets_table(res: SuiteResults) -> str:
             how += f" ({' + '.join(card.components)})"
         # Each checksum is marked on its own: a run added on the current data must not take
         # the mark off the older runs' checksum.
-        old = [c for c in checksums if card.checksum and c != card.checksum]
+        now = current_checksum(t.id)  # the pin, or this cache's import / accepted build of it
+        old = [c for c in checksums if now and c != now]
         short = ", ".join(c.split(":")[-1][:12] + (" †" if c in old else "") for c in checksums)
         short = short or "—"
         behaviour = "; ".join(_behaviour(cards, card.id)) or "—"
-        if old and card.checksum:
-            rebuilt.append(f"{card.id} (now {card.checksum.split(':')[-1][:12]})")
+        if old:
+            rebuilt.append(f"{card.id} (now {now.split(':')[-1][:12]})")
         rows.append([t.id, card.id, how, behaviour, f"{card.n_steps:,} steps", short])
     header = ["task", "dataset", "made by", "behaviour policy: measured normalised score",
               "size", "checksum (sha256, first 12)"]  # fmt: skip
@@ -215,8 +228,7 @@ def suite_board(
 def _rebuilt_note(res: SuiteResults, tasks: Sequence[str]) -> str:
     """' †: …' when some stored runs on these tasks trained on data their card no longer pins."""
     labels = set(tasks) or set(res.normalised_tasks)
-    old = sorted({t for (_, t), c in res.cells.items()
-                  if t in labels and c.provenance.stale_checksums})  # fmt: skip
+    old = sorted({t for (_, t), c in res.cells.items() if t in labels and c.rebuilt})
     if not old:
         return ""
     return (

@@ -45,6 +45,7 @@ from pldt_bench.report.tables import (
     average_row,
     direction_table,
     direction_tasks,
+    full_seeds,
     improvement_table,
     reported_table,
     row_best,
@@ -203,7 +204,8 @@ def score_table_html(res: SuiteResults, which: str) -> str:
         if len(head) > len(res.tasks) + 1:
             if a in avg:
                 cls = ' class="best"' if a in avg_best else ""
-                row.append(f'<td{cls} data-v="{avg[a]:.6g}">{avg[a]:.1f}</td>')
+                partial = "" if full_seeds(res, a) else " (partial)"
+                row.append(f'<td{cls} data-v="{avg[a]:.6g}">{avg[a]:.1f}{partial}</td>')
             else:
                 row.append('<td class="missing" data-v="">—</td>')
         out.append("<tr>" + "".join(row) + "</tr>")

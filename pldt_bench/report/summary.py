@@ -27,7 +27,7 @@ import numpy as np
 from pldt_bench.catalog import get_task
 from pldt_bench.catalog.suites import Claim, Suite
 from pldt_bench.results import ResultsStore, RunRecords
-from pldt_bench.runner.driver import stale_data
+from pldt_bench.runner.currency import stale_data
 from pldt_bench.runner.runs import RunSpec, expand, stored_runs, task_label
 from pldt_bench.scoring import (
     RANK_TEST_MAX_SPLITS,
@@ -63,7 +63,7 @@ class Provenance:
     """Distinct UTC dates (YYYY-MM-DD) of the runs' evaluations."""
     stale_checksums: tuple[str, ...] = ()
     """Of ``dataset_checksums``, those of runs trained on data the task's card no longer pins
-    (:func:`~pldt_bench.runner.driver.stale_data`): marked † where shown."""
+    (:func:`~pldt_bench.runner.currency.stale_data`): marked † where shown."""
 
     def text(self) -> str:
         """One line: seeds, dates, data checksum, config hash, code revision."""
@@ -213,7 +213,7 @@ def _cell(agent: str, task: str, seeds: Sequence[int], runs: Mapping[str, RunRec
           expected: Mapping[str, str], directions: Sequence[float] = (),
           stale_of: Callable[[RunRecords], str] | None = None) -> Cell:  # fmt: skip
     """``stale_of``: a run's records → the checksum of data its card no longer pins, or ''
-    (:func:`~pldt_bench.runner.driver.stale_data`; None: the suite's own data file)."""
+    (:func:`~pldt_bench.runner.currency.stale_data`; None: the suite's own data file)."""
     final, best, curves, walls = {}, {}, {}, {}
     rebuilt = False
     stale_data_seen: set[str] = set()

@@ -8,15 +8,13 @@ store keeps each (run, step) once, so the same command can be repeated after any
 
 from __future__ import annotations
 
-import functools
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from pldt_bench.algos.registry import agent_class
-from pldt_bench.catalog import get_task
 from pldt_bench.catalog.agents import load_card
 from pldt_bench.catalog.suites import Suite
 from pldt_bench.data.cache import cache_root, is_built, load_dataset, resolve
@@ -25,6 +23,7 @@ from pldt_bench.io import check_writable
 from pldt_bench.paths import home
 from pldt_bench.results import ResultsStore, RunRecords
 from pldt_bench.runner.backends import BACKENDS, import_ray, run_local, run_ray
+from pldt_bench.runner.currency import current_checksum, stale_data
 from pldt_bench.runner.execute import check_store, run_dir
 from pldt_bench.runner.progress import Board
 from pldt_bench.runner.runs import RunSpec, expand, stored_runs
@@ -67,8 +66,9 @@ class RunState:
     checkpoint_step: int | None
     """Step of the run dir's last checkpoint (a crashed run resumes there), if any."""
     stale: str = ""
-    """The dataset checksum the stored results were trained on, when the task's card now pins
-    another (the data was rebuilt): the run is redone (see :func:`supersede`). Empty: current."""
+    """The checksum of the data the stored results were made from (before any reward move),
+    when the task trains on other data now (the card re-pinned: the data was rebuilt): the run
+    is redone (see :func:`supersede`). Empty: current."""
 
 
 def plan(runs: Sequence[RunSpec], store: ResultsStore, runs_root: str | Path) -> list[RunState]:
@@ -108,82 +108,12 @@ def is_complete(store: ResultsStore, spec: RunSpec) -> bool:
     return spec.train.steps in records.steps_done and not stale_checksum(store, spec, records)
 
 
-def pinned_checksum(task_id: str) -> str:
-    """The checksum the task's dataset card pins now ('' where there is none to compare a run
-    with: no pin, or an unknown task, reported where the run needs its data). A variant that
-    moves the rewards (a delayed task) has its dense parent's pin: the data it transforms."""
-    try:
-        return resolve(task_id)[0].checksum or ""
-    except BenchError:
-        return ""
-
-
-def moves_rewards(task_id: str, reward_interval: int | None) -> bool:
-    """Whether a run trains on its dataset with the rewards moved (a delayed task, or a
-    suite's ``reward_intervals``): the data it trains on then has its own checksum, never the
-    pin, and what is compared with the pin is the checksum of the data it was made from."""
-    if reward_interval is not None:
-        return True
-    try:
-        return get_task(task_id).reward_transform is not None
-    except BenchError:
-        return False
-
-
-def source_checksums(
-    task_id: str, reward_interval: int | None, lines: Iterable[Mapping[str, Any]]
-) -> set[str]:
-    """Checksums of the data a run's results lines (header, evaluations) say its training set
-    was made from: what the dataset card pinned when it ran.
-
-    A run on the data as stored trained on it (``dataset_checksum``). A run that moves the
-    rewards states the data it transformed (``source_checksum``); in lines written before they
-    stated one, its stored checksum stands for the pin when it is what the pinned data gives
-    transformed now (computed once per process, from the cache; with the data not built there
-    is nothing to compare with, and the pin is assumed)."""
-    lines = list(lines)
-    trained = {str(x["dataset_checksum"]) for x in lines if x.get("dataset_checksum")}
-    if not moves_rewards(task_id, reward_interval):
-        return trained
-    stated = {str(x["source_checksum"]) for x in lines if x.get("source_checksum")}
-    if stated or not trained:
-        return stated
-    now = transformed_checksum(task_id, reward_interval)
-    pinned = pinned_checksum(task_id)
-    return {pinned if c == now or now is None else c for c in trained}
-
-
-def stale_data(task_id: str, reward_interval: int | None, records: RunRecords) -> str:
-    """The checksum of the data a run's records say it was made from, when the task's dataset
-    card now pins other data (rebuilt since); '' when they agree or the card pins nothing."""
-    pinned = pinned_checksum(task_id)
-    if not pinned:
-        return ""
-    lines = (records.header or {}, *records.evals)
-    old = sorted(c for c in source_checksums(task_id, reward_interval, lines) if c != pinned)
-    return old[0] if old else ""
-
-
-@functools.lru_cache(maxsize=64)
-def transformed_checksum(task_id: str, reward_interval: int | None) -> str | None:
-    """The checksum of the pinned data with the task's reward transform (and the interval)
-    applied, as a run trains on it now; None when the data is not built."""
-    from pldt_bench.data.transforms import interval_rewards
-
-    if not is_built(resolve(task_id)[0].id):
-        return None
-    episodes = load_dataset(task_id, build=False, progress=False)
-    if reward_interval is not None:
-        episodes = interval_rewards(episodes, reward_interval)
-    return episodes.checksum()
-
-
 def stale_checksum(store: ResultsStore, spec: RunSpec, records: RunRecords | None = None) -> str:
-    """:func:`stale_data` of a stored run ('' for a suite's own data file, whose pin is the
-    suite's business). ``records``: the run's records when the caller has read them already."""
+    """:func:`~pldt_bench.runner.currency.stale_data` of a stored run ('' for a suite's own
+    data file, whose pin is the suite's business). ``records``: the run's records when the caller has read them already."""
     if spec.dataset_file is not None:
         return ""
-    if not pinned_checksum(spec.task_id):
+    if not current_checksum(spec.task_id):
         return ""
     records = records if records is not None else store.read(spec.suite, spec.key)
     return stale_data(spec.task_id, spec.reward_interval, records)

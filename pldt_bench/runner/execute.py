@@ -40,6 +40,7 @@ from pldt_bench.errors import BenchError
 from pldt_bench.evaluation import EvalResult
 from pldt_bench.io import LockHeld, disk_error, file_lock
 from pldt_bench.results import ResultsStore, RunFile, eval_record, read_run
+from pldt_bench.runner.currency import moves_rewards
 from pldt_bench.runner.runs import RunSpec
 from pldt_bench.training.trainer import TrainProgress, train
 
@@ -228,7 +229,8 @@ def _run_one(
                 f"run {key}: the card {spec.card!r} changed since the suite was expanded; run again"
             )
         checksum = str(episodes.checksum())
-        source = str(episodes.metadata.get("source_checksum") or checksum)
+        moved = moves_rewards(spec.task_id, spec.reward_interval)
+        source = str((moved and episodes.metadata.get("source_checksum")) or checksum)
         dataset_id = Path(spec.dataset_file).name if spec.dataset_file else task.dataset_id
         head = header(spec, card.name, dataset_id, checksum, source)
         run_file.write_header(head)
