@@ -710,3 +710,15 @@ def test_the_budget_table_names_what_makes_each_arm_a_variant(tmp_path: Path) ->
     assert "; extractor = none" in rows["pldt-no-extractor"]
     assert "; extractor_scope = local" in rows["pldt-local"]
     assert ";" not in rows["pldt"] and ";" not in rows["dt"]
+
+
+def test_the_hours_a_run_took_are_its_training_and_its_evaluations(tmp_path: Path) -> None:
+    from pldt_bench.report.leaderboard import run_seconds
+    from pldt_bench.results import RunRecords
+
+    evals = tuple({"step": k, "steps": 20, "train_wall_time": 10.0 * k, "eval_wall_time": 2.5}
+                  for k in (10, 20))  # fmt: skip
+    assert run_seconds(RunRecords("bc/t/seed0", None, evals, tmp_path)) == 200.0 + 2 * 2.5
+    assert (
+        run_seconds(RunRecords("bc/t/seed0", None, evals[:1], tmp_path)) == 2.5
+    )  # not complete: no final

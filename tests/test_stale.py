@@ -94,7 +94,10 @@ def test_the_leaderboards_run_count_is_the_dry_runs(tmp_path: Path) -> None:
     other.write_text(other.read_text().replace(specs[3].config_hash, "sha256:other"))
     assert not is_complete(store, specs[3])
     table = "\n".join(run_status(store, [str(tmp_path / "stale.toml")]))
-    assert "| `stale` | 1 of 4 | 1 of 4 | — | `pldt-bench run stale --results results` |" in table
+    assert (
+        "| `stale` | 1 of 4 | 1 of 4 | — | 0.0 | no stated cost | "
+        "`pldt-bench run stale --results results` |"
+    ) in table  # these hand-made runs record no times; the suite states no cost
 
 
 def test_a_cell_trained_on_rebuilt_data_is_marked_with_the_reason(tmp_path: Path) -> None:

@@ -31,10 +31,10 @@ from pldt_bench.report.summary import (
     collect,
 )
 from pldt_bench.report.tables import md_table
-from pldt_bench.results import ResultsStore
+from pldt_bench.results import ResultsStore, RunRecords
 from pldt_bench.runner.currency import current_checksum, source_checksums
 from pldt_bench.runner.driver import is_complete
-from pldt_bench.runner.runs import expand, load_suite, stored_runs
+from pldt_bench.runner.runs import estimate_seconds, expand, load_suite, stored_runs
 
 if TYPE_CHECKING:
     from pldt_bench.catalog.datasets import DatasetRegistry
@@ -299,6 +299,16 @@ def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
     ]
 
 
+def run_seconds(records: RunRecords) -> float:
+    """Measured seconds of one complete run: training up to its last evaluation plus every
+    evaluation's own time (0 where the run recorded none)."""
+    final = records.final() or {}
+    train = final.get("train_wall_time")
+    evals = [e.get("eval_wall_time") for e in records.evals]
+    timed = [float(x) for x in (train, *evals) if isinstance(x, int | float) and x == x]
+    return sum(timed)
+
+
 def run_status(store: ResultsStore, suites: Sequence[str]) -> list[str]:
     """Markdown lines: every shipped suite's complete runs (as ``pldt-bench run SUITE
     --dry-run`` counts them), its shared runs apart."""
@@ -308,12 +318,17 @@ def run_status(store: ResultsStore, suites: Sequence[str]) -> list[str]:
         grid = expand(suite)
         own = [s for s in grid if s.suite == name]
         shared = [s for s in grid if s.suite != name]
-        done_own = sum(is_complete(store, s) for s in own)
-        done_shared = sum(is_complete(store, s) for s in shared)
+        complete = {s.key: is_complete(store, s) for s in grid}
+        done_own = sum(complete[s.key] for s in own)
+        done_shared = sum(complete[s.key] for s in shared)
         homes = ", ".join(sorted({f"`{s.suite}`" for s in shared}))
+        spent = sum(run_seconds(store.read(s.suite, s.key)) for s in own if complete[s.key])
+        left = estimate_seconds(suite, [s for s in own if not complete[s.key]])
         rows.append([
             f"`{name}`", f"{done_own + done_shared} of {len(grid)}", f"{done_own} of {len(own)}",
             f"{done_shared} of {len(shared)} (stored in {homes})" if shared else "—",
+            f"{spent / 3600:.1f}" if done_own else "—",
+            "no stated cost" if left is None else f"{left / 3600:.1f}" if left else "—",
             "all complete" if done_own + done_shared == len(grid)
             else f"`pldt-bench run {name} --results results`",
         ])  # fmt: skip
@@ -323,9 +338,24 @@ def run_status(store: ResultsStore, suites: Sequence[str]) -> list[str]:
         "Per shipped suite, the runs whose final evaluation is stored at the suite's "
         "configuration, trained on the data its card pins now: what `pldt-bench run SUITE "
         "--dry-run --results results` counts complete in this checkout. A shared run "
-        "(`runs_from`) is stored once, in the suite that defines it, and counts in both.",
+        "(`runs_from`) is stored once, in the suite that defines it, and counts in both. "
+        "Hours spent: the measured training and evaluation time of the suite's own complete "
+        "runs (one core each; the machines differ, so this is what they took, not a "
+        "benchmark); hours left: the runs not complete, by the suite's stated costs "
+        "(`pldt-bench run SUITE --dry-run` gives the same estimate).",
         "",
-        md_table(["suite", "complete", "own runs", "shared runs", "to finish"], rows),
+        md_table(
+            [
+                "suite",
+                "complete",
+                "own runs",
+                "shared runs",
+                "hours spent",
+                "hours left",
+                "to finish",
+            ],
+            rows,
+        ),
         "",
     ]
 
