@@ -578,7 +578,8 @@ def test_claims_are_judged_from_the_interval(tmp_path: Path) -> None:
     verdict = claim_verdict(collect(suite, partial, only_stored=True), suite.claims[0], reps=500)
     assert verdict == (
         "PLDT beats DT (seed paper Table 2): **undecided**: no complete runs yet of pldt on "
-        "walker2d-medium; a verdict needs both agents' seeds on hopper-medium, walker2d-medium."
+        "walker2d-medium (3 of its 6 runs complete); a verdict needs both agents' seeds on "
+        "hopper-medium, walker2d-medium."
     ), verdict
 
 

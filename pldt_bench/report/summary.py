@@ -322,8 +322,11 @@ def missing_runs(res: SuiteResults, agents: Sequence[str], tasks: Sequence[str])
     lacking = []
     for agent in agents:
         tasks_without = [t for t in tasks if (c := res.cell(agent, t)) is None or c.n == 0]
+        done = sum(c.n for t in tasks if (c := res.cell(agent, t)) is not None)
+        asked = sum(len(res.suite.seeds_for(t)) for t in tasks)
         if tasks_without:
-            lacking.append(f"{agent} on {', '.join(tasks_without)}")
+            so_far = f" ({done} of its {asked} runs complete)" if done else ""
+            lacking.append(f"{agent} on {', '.join(tasks_without)}{so_far}")
         elif score_matrix(res, agent, tasks) is None:
             lacking.append(f"{agent}: no seed complete on every task")
     return "no complete runs yet of " + "; ".join(lacking) if lacking else "no complete runs yet"
