@@ -163,6 +163,19 @@ def test_interval_variant_trains_on_released_rewards_and_scores_the_true_return(
     assert emitted == [0.0, 0.0, 0.0, 0.0]
 
 
+def test_runs_go_seed_by_seed(tmp_path: Path) -> None:
+    # Every agent on every task with the first seed before any second seed: a board stopped
+    # halfway is balanced, not one agent done and another not started.
+    path = tiny_suite(tmp_path, seeds="[0, 1]", steps=10, every=10)
+    grid = [s.key for s in expand(load_suite(path))]
+    assert grid == ["dt/hopper-medium/seed0", "dt/hopper-medium/seed1",
+                    "bc/hopper-medium/seed0", "bc/hopper-medium/seed1"]  # fmt: skip
+    out = run_suite(load_suite(path), results_root=tmp_path / "r", runs_root=tmp_path / "runs",
+                    progress=False)  # fmt: skip
+    assert out.done == ["dt/hopper-medium/seed0", "bc/hopper-medium/seed0",
+                        "dt/hopper-medium/seed1", "bc/hopper-medium/seed1"]  # fmt: skip
+
+
 def test_a_run_on_moved_rewards_states_the_data_it_transformed(tmp_path: Path) -> None:
     # Every line says what its training set was made from: what the stale check compares.
     path = tiny_suite(tmp_path, extra="reward_intervals = [1, 5]", steps=10, every=10)

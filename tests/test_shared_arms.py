@@ -86,6 +86,39 @@ def test_a_shared_arm_is_trained_once_where_it_is_defined(
     assert "dt on hopper-medium: the runs of suite tiny (a shared arm" in report
 
 
+def test_a_queue_of_suites_runs_in_one_pool_and_a_shared_run_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # `pldt-bench run A B`: both suites' runs in order in one pool (the workers do not wait at
+    # a suite's end), the run B shares with A trained once, its evaluations counted once.
+    from pldt_bench.runner import run_queue
+
+    folder = tmp_path / "suites"
+    base, exp = tiny_suite(folder), sharing_suite(folder)
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    args = ["--results", str(results), "--runs-dir", str(runs)]
+    assert main(["run", str(base), str(exp), "--dry-run", *args]) == 0
+    out = capsys.readouterr().out
+    assert "== suite tiny (1 of 2)" in out and "\n== suite exp (2 of 2)" in out
+    queue = [load_suite(base), load_suite(exp)]
+    done = run_queue(queue, results_root=results, runs_root=runs, progress=False, workers=2)
+    assert done.total == 3 and not done.failed
+    assert sorted(done.done) == [
+        "bc-own/hopper-medium/seed0", "bc/hopper-medium/seed0", "dt/hopper-medium/seed0"
+    ]  # fmt: skip
+    assert done.evals_after == 6  # 3 runs × 2 evaluations: the shared run's counted once
+    assert main(["run", str(base), str(exp), *args, "--no-progress"]) == 0
+    assert (
+        "suites tiny, exp: 3/3 runs complete (3 before, 0 now), 0 failed" in capsys.readouterr().out
+    )
+    # A suite named twice is refused before anything runs.
+    assert main(["run", str(base), str(base), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == (
+        "pldt-bench: error: suite 'tiny' is named twice in the queue; name each suite once"
+    )
+
+
 def test_runs_on_tasks_the_defining_suite_lacks_are_the_suites_own(tmp_path: Path) -> None:
     folder = tmp_path / "suites"
     tiny_suite(folder)

@@ -33,7 +33,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "interrupted ones from their checkpoints, and store every evaluation. "
         "Example: pldt-bench run cpu-leaderboard --workers 2",
     )
-    r.add_argument("suite", nargs="?", help="suite name (`pldt-bench run --list`) or a suite .toml")
+    r.add_argument(
+        "suite", nargs="*", metavar="SUITE",
+        help="suite name (`pldt-bench run --list`) or a suite .toml; several run as one queue, "
+        "in order, in one pool of workers (a run they share runs once)",
+    )  # fmt: skip
     r.add_argument("--list", action="store_true", help="list the shipped suites and exit")
     r.add_argument("--workers", type=int, default=1, help="runs at once (default 1)")
     r.add_argument("--backend", choices=("local", "ray"), default="local",
@@ -158,11 +162,12 @@ def read_root(suite_name: str | None, given: str | None) -> Path:
 
 
 # ---------------------------------------------------------------------------- run
-def _suite(args: argparse.Namespace) -> Any:
+def _suite(args: argparse.Namespace, name: str | None = None) -> Any:
+    """The suite ``name`` (default ``args.suite``) with the command's --agent / --only-*."""
     from pldt_bench.catalog.suites import agent_entry
     from pldt_bench.runner.runs import load_suite
 
-    suite = load_suite(args.suite)
+    suite = load_suite(name if name is not None else args.suite)
     if getattr(args, "agent", None):
         suite = suite.with_agents([agent_entry(a) for a in args.agent])
     if any(getattr(args, k, None) for k in ("only_agent", "only_task", "only_seed")):
@@ -194,7 +199,7 @@ def _sigterm_interrupts() -> Iterator[None]:
 
 def _run(args: argparse.Namespace) -> int:
     from pldt_bench.catalog.suites import list_suites
-    from pldt_bench.runner.driver import default_results_root, default_runs_root, run_suite
+    from pldt_bench.runner.driver import default_results_root, default_runs_root, run_queue
     from pldt_bench.runner.runs import expand, load_suite
 
     if args.list or not args.suite:
@@ -212,22 +217,29 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     if args.threads is not None and args.threads < 1:
         raise BenchError(f"--threads must be a positive integer, got {args.threads}")
-    suite = _suite(args)
+    suites = [_suite(args, name) for name in args.suite]  # every suite checked before any run
     results = Path(args.results) if args.results else default_results_root()
     runs_dir = Path(args.runs_dir) if args.runs_dir else default_runs_root()
-    print(f"suite {suite.name}: results in {results / suite.name}", file=sys.stderr)
+    for suite in suites:
+        print(f"suite {suite.name}: results in {results / suite.name}", file=sys.stderr)
     if args.dry_run:
-        return _dry_run(suite, results, runs_dir, args.workers)
+        for i, suite in enumerate(suites):
+            if len(suites) > 1:
+                print(("\n" if i else "") + f"== suite {suite.name} ({i + 1} of {len(suites)})")
+            _dry_run(suite, results, runs_dir, args.workers)
+        return 0
     with _sigterm_interrupts():
-        out = run_suite(
-            suite, backend=args.backend, workers=args.workers, address=args.address,
+        out = run_queue(
+            suites, backend=args.backend, workers=args.workers, address=args.address,
             results_root=results, runs_root=runs_dir, progress=not args.no_progress,
             threads=args.threads,
         )  # fmt: skip
+    names = ", ".join(s.name for s in suites)
     print(
-        f"suite {suite.name}: {out.already_complete + len(out.done)}/{out.total} runs complete "
-        f"({out.already_complete} before, {len(out.done)} now), {len(out.failed)} failed; "
-        f"{out.evals_after} evaluations stored ({out.written} new from this process)"
+        f"suite{'s' * (len(suites) > 1)} {names}: {out.already_complete + len(out.done)}/"
+        f"{out.total} runs complete ({out.already_complete} before, {len(out.done)} now), "
+        f"{len(out.failed)} failed; {out.evals_after} evaluations stored ({out.written} new from "
+        "this process)"
     )
     for key, err in out.failed.items():
         print(f"  failed {key}: {err}")
@@ -237,8 +249,9 @@ def _run(args: argparse.Namespace) -> int:
         print(f"  stale, redone: {note}")
     if not out.failed:
         where = f" --results {args.results}" if args.results else ""
-        print(f"next: pldt-bench report {args.suite}{where}; "
-              f"pldt-bench leaderboard {args.suite}{where} --html SITE_DIR")  # fmt: skip
+        for name in args.suite:
+            print(f"next: pldt-bench report {name}{where}; "
+                  f"pldt-bench leaderboard {name}{where} --html SITE_DIR")  # fmt: skip
     return 1 if out.failed else 0
 
 

@@ -342,7 +342,8 @@ def run_status(store: ResultsStore, suites: Sequence[str]) -> list[str]:
         "Hours spent: the measured training and evaluation time of the suite's own complete "
         "runs (one core each; the machines differ, so this is what they took, not a "
         "benchmark); hours left: the runs not complete, by the suite's stated costs "
-        "(`pldt-bench run SUITE --dry-run` gives the same estimate).",
+        "(what `pldt-bench run SUITE --dry-run` estimates on a machine with no saved "
+        "`pldt-bench bench` of its own).",
         "",
         md_table(
             [

@@ -11,6 +11,7 @@ from typing import Any
 _EXPORTS = {
     "SuiteOutcome": "pldt_bench.runner.driver",
     "default_results_root": "pldt_bench.runner.driver",
+    "run_queue": "pldt_bench.runner.driver",
     "run_suite": "pldt_bench.runner.driver",
     "RunSpec": "pldt_bench.runner.runs",
     "Suite": "pldt_bench.catalog.suites",

@@ -9,7 +9,7 @@ store keeps each (run, step) once, so the same command can be repeated after any
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -239,9 +239,19 @@ def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path)
             )
 
 
-def _count(store: ResultsStore, suite_name: str, grid: Sequence[RunSpec]) -> int:
-    """Evaluations stored for a suite's grid (its shared arms' where they live)."""
-    return sum(len(r.evals) for r in stored_runs(store, suite_name, grid).values())
+def run_order(grids: Mapping[str, Sequence[RunSpec]]) -> dict[tuple[str, str], tuple[int, ...]]:
+    """(home suite, key) → its place in the queue: suite by suite, and within a suite seed by
+    seed — every agent on every task with its first seed, then the second, … — so that a board
+    stopped halfway has every cell at about the same number of seeds, not some agents done and
+    others not started (the grid's own order, agent by agent, stays the tables' order)."""
+    order: dict[tuple[str, str], tuple[int, ...]] = {}
+    for si, g in enumerate(grids.values()):
+        seen: dict[tuple[str, str], int] = {}
+        for i, r in enumerate(g):
+            cell = (r.agent_id, r.task_label)
+            rank = seen[cell] = seen.get(cell, -1) + 1  # the run's seed is its cell's rank-th
+            order.setdefault((r.suite, r.key), (si, rank, i))
+    return order
 
 
 def run_suite(
@@ -257,7 +267,49 @@ def run_suite(
     runs: Sequence[RunSpec] | None = None,
 ) -> SuiteOutcome:
     """Run every incomplete run of ``suite`` (or of ``runs``, a subset of its grid)."""
+    grid = list(runs) if runs is not None else expand(suite)
+    return _run_grids(
+        {suite.name: grid}, backend=backend, workers=workers, address=address,
+        results_root=results_root, runs_root=runs_root, progress=progress, threads=threads,
+    )  # fmt: skip
 
+
+def run_queue(
+    suites: Sequence[Suite],
+    *,
+    backend: str = "local",
+    workers: int = 1,
+    address: str | None = None,
+    results_root: str | Path | None = None,
+    runs_root: str | Path | None = None,
+    progress: bool = True,
+    threads: int | None = 1,
+) -> SuiteOutcome:
+    """Run several suites as one queue: their incomplete runs in the suites' order, in one pool,
+    so the workers stay busy across a suite's end (``--workers 2`` does not wait for a suite's
+    last run before starting the next). A run two suites share (``runs_from``) runs once."""
+    names = [s.name for s in suites]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise BenchError(f"suite {dup!r} is named twice in the queue; name each suite once")
+    return _run_grids(
+        {s.name: expand(s) for s in suites}, backend=backend, workers=workers, address=address,
+        results_root=results_root, runs_root=runs_root, progress=progress, threads=threads,
+    )  # fmt: skip
+
+
+def _run_grids(
+    grids: Mapping[str, Sequence[RunSpec]],
+    *,
+    backend: str,
+    workers: int,
+    address: str | None,
+    results_root: str | Path | None,
+    runs_root: str | Path | None,
+    progress: bool,
+    threads: int | None,
+) -> SuiteOutcome:
+    """Suite name → its runs: every incomplete one, in order, each (home suite, key) once."""
     if backend not in BACKENDS:
         raise BenchError(f"unknown backend {backend!r}; use one of {', '.join(BACKENDS)}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -268,11 +320,22 @@ def run_suite(
     runs_root = Path(runs_root) if runs_root is not None else default_runs_root()
     store = ResultsStore(results_root)
     t0 = time.perf_counter()
-    grid = list(runs) if runs is not None else expand(suite)
+    unique = {(r.suite, r.key): r for g in grids.values() for r in g}
+    grid = list(unique.values())
     states = plan(grid, store, runs_root)
-    todo = [s.spec for s in states if not s.complete]
+    order = run_order(grids)
+    todo = sorted((s.spec for s in states if not s.complete), key=lambda r: order[r.suite, r.key])
     out = SuiteOutcome(total=len(grid), already_complete=len(grid) - len(todo))
-    out.evals_before = out.evals_after = _count(store, suite.name, grid)
+
+    def count() -> int:  # evaluations stored for the suites, a shared run's once
+        seen: dict[tuple[str, str], int] = {}
+        for name, g in grids.items():
+            homes = {r.key: r.suite for r in g}
+            for key, rec in stored_runs(store, name, g).items():
+                seen[(homes.get(key, name), key)] = len(rec.evals)
+        return sum(seen.values())
+
+    out.evals_before = out.evals_after = count()
     if not todo:
         out.seconds = time.perf_counter() - t0
         return out
@@ -282,7 +345,7 @@ def run_suite(
             dest = supersede(store, state, runs_root)
             out.superseded.append(f"{state.spec.key}: trained on {state.stale}; kept as {dest}")
     if out.superseded:
-        out.evals_before = out.evals_after = _count(store, suite.name, grid)
+        out.evals_before = out.evals_after = count()
     if backend == "local" or address is None:  # workers share this machine's cache
         import sys
 
@@ -317,6 +380,6 @@ def run_suite(
                       threads=threads)  # fmt: skip
     finally:
         board.close()
-        out.evals_after = _count(store, suite.name, grid)
+        out.evals_after = count()
         out.seconds = time.perf_counter() - t0
     return out
