@@ -30,8 +30,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "run",
         help="run a suite (agents × tasks × seeds), resuming whatever is already done",
         description="Expand a suite into runs, skip the ones whose results are stored, resume "
-        "interrupted ones from their checkpoints, and store every evaluation. "
-        "Example: pldt-bench run cpu-leaderboard --workers 2",
+        "interrupted ones from their checkpoints, and store every evaluation; runs go seed by "
+        "seed. Several suites run as one queue. Examples: pldt-bench run cpu-leaderboard "
+        "--workers 2; pldt-bench run delayed prompt-quality cpu-leaderboard --workers 2",
     )
     r.add_argument(
         "suite", nargs="*", metavar="SUITE",
