@@ -719,7 +719,6 @@ def test_the_hours_a_run_took_are_its_training_and_its_evaluations(tmp_path: Pat
 
     evals = tuple({"step": k, "steps": 20, "train_wall_time": 10.0 * k, "eval_wall_time": 2.5}
                   for k in (10, 20))  # fmt: skip
-    assert run_seconds(RunRecords("bc/t/seed0", None, evals, tmp_path)) == 200.0 + 2 * 2.5
-    assert (
-        run_seconds(RunRecords("bc/t/seed0", None, evals[:1], tmp_path)) == 2.5
-    )  # not complete: no final
+    # The trainer takes train_wall_time after each evaluation: the evaluations are in it.
+    assert run_seconds(RunRecords("bc/t/seed0", None, evals, tmp_path)) == 200.0
+    assert run_seconds(RunRecords("bc/t/seed0", None, evals[:1], tmp_path)) == 0.0  # no final

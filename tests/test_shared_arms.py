@@ -111,12 +111,27 @@ def test_a_queue_of_suites_runs_in_one_pool_and_a_shared_run_once(
     assert (
         "suites tiny, exp: 3/3 runs complete (3 before, 0 now), 0 failed" in capsys.readouterr().out
     )
-    # A suite named twice is refused before anything runs.
-    assert main(["run", str(base), str(base), *args]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1] == (
-        "pldt-bench: error: suite 'tiny' is named twice in the queue; name each suite once"
-    )
+    # A suite named twice (by name and by file too) is refused before anything runs or prints.
+    shipped = Path(__file__).resolve().parents[1] / "suites" / "quick.toml"
+    for twice in ([str(base), str(base)], [str(base), str(base), "--dry-run"],
+                  ["quick", str(shipped), "--dry-run"]):  # fmt: skip
+        assert main(["run", *twice, *args]) == 2
+        out, err = capsys.readouterr()
+        assert out == "" and len(err.strip().splitlines()) == 1, err
+        assert "is named twice in the queue; name each suite once" in err
+
+
+def test_a_queue_tells_apart_two_suites_runs_of_the_same_key(tmp_path: Path) -> None:
+    # Both suites have their own dt/hopper-medium/seed0: the outcome names each by its suite.
+    from pldt_bench.runner import run_queue
+
+    a = tiny_suite(tmp_path / "suites", steps=10, every=10)
+    b = tiny_suite(tmp_path / "suites", name="tiny2", steps=10, every=10)
+    out = run_queue([load_suite(a), load_suite(b)], results_root=tmp_path / "results",
+                    runs_root=tmp_path / "runs", progress=False)  # fmt: skip
+    assert out.total == 4 and not out.failed
+    assert out.done == ["tiny:dt/hopper-medium/seed0", "tiny:bc/hopper-medium/seed0",
+                        "tiny2:dt/hopper-medium/seed0", "tiny2:bc/hopper-medium/seed0"]  # fmt: skip
 
 
 def test_runs_on_tasks_the_defining_suite_lacks_are_the_suites_own(tmp_path: Path) -> None:

@@ -200,7 +200,12 @@ def _sigterm_interrupts() -> Iterator[None]:
 
 def _run(args: argparse.Namespace) -> int:
     from pldt_bench.catalog.suites import list_suites
-    from pldt_bench.runner.driver import default_results_root, default_runs_root, run_queue
+    from pldt_bench.runner.driver import (
+        check_queue,
+        default_results_root,
+        default_runs_root,
+        run_queue,
+    )
     from pldt_bench.runner.runs import expand, load_suite
 
     if args.list or not args.suite:
@@ -219,6 +224,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.threads is not None and args.threads < 1:
         raise BenchError(f"--threads must be a positive integer, got {args.threads}")
     suites = [_suite(args, name) for name in args.suite]  # every suite checked before any run
+    check_queue(suites)
     results = Path(args.results) if args.results else default_results_root()
     runs_dir = Path(args.runs_dir) if args.runs_dir else default_runs_root()
     for suite in suites:

@@ -114,11 +114,11 @@ def suite_runs(store: ResultsStore, name: str | Path) -> tuple[dict[str, RunReco
 
 
 def _wall_s(rec: RunRecords, step: int) -> float:
-    """Training wall time at ``step`` plus the evaluations up to it (nan if not recorded)."""
-    evals = [e for e in rec.evals if int(e["step"]) <= step]
+    """Wall time of the run up to ``step``: its recorded ``train_wall_time`` there, which the
+    trainer takes after that step's evaluation, so every evaluation up to it is in it (nan if
+    not recorded)."""
     try:
-        train = float(next(e for e in evals if int(e["step"]) == step)["train_wall_time"])
-        return train + sum(float(e["eval_wall_time"]) for e in evals)
+        return float(next(e for e in rec.evals if int(e["step"]) == step)["train_wall_time"])
     except (StopIteration, KeyError, TypeError, ValueError):
         return math.nan
 

@@ -300,13 +300,11 @@ def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
 
 
 def run_seconds(records: RunRecords) -> float:
-    """Measured seconds of one complete run: training up to its last evaluation plus every
-    evaluation's own time (0 where the run recorded none)."""
-    final = records.final() or {}
-    train = final.get("train_wall_time")
-    evals = [e.get("eval_wall_time") for e in records.evals]
-    timed = [float(x) for x in (train, *evals) if isinstance(x, int | float) and x == x]
-    return sum(timed)
+    """Measured seconds of one complete run: the ``train_wall_time`` of its final evaluation,
+    which the trainer takes after that evaluation, so every evaluation is in it (0 where the
+    run recorded none)."""
+    x = (records.final() or {}).get("train_wall_time")
+    return float(x) if isinstance(x, int | float) and x == x else 0.0
 
 
 def run_status(store: ResultsStore, suites: Sequence[str]) -> list[str]:
@@ -339,7 +337,7 @@ def run_status(store: ResultsStore, suites: Sequence[str]) -> list[str]:
         "configuration, trained on the data its card pins now: what `pldt-bench run SUITE "
         "--dry-run --results results` counts complete in this checkout. A shared run "
         "(`runs_from`) is stored once, in the suite that defines it, and counts in both. "
-        "Hours spent: the measured training and evaluation time of the suite's own complete "
+        "Hours spent: the recorded wall time (training and evaluations) of the suite's own complete "
         "runs (one core each; the machines differ, so this is what they took, not a "
         "benchmark); hours left: the runs not complete, by the suite's stated costs "
         "(what `pldt-bench run SUITE --dry-run` estimates on a machine with no saved "

@@ -85,7 +85,8 @@ def run_inline(
 ) -> None:  # fmt: skip
     sink = CallbackSink(on_event)
     for spec in specs:
-        on_outcome(run_one(spec, results_root, runs_root, sink, threads=threads))
+        outcome = run_one(spec, results_root, runs_root, sink, threads=threads)
+        on_outcome({**outcome, "suite": spec.suite})
 
 
 def run_local(
@@ -122,7 +123,7 @@ def run_local(
                         outcome = {"key": spec.key, "status": "failed", "seconds": 0.0,
                                    "written": 0, "records": [],
                                    "error": f"worker process died ({exc}); run the suite again to resume"}  # fmt: skip
-                    on_outcome(outcome)
+                    on_outcome({**outcome, "suite": spec.suite})
         except BaseException:  # Ctrl-C or SIGTERM: stop the workers too, do not wait for runs
             import signal
 
@@ -209,7 +210,7 @@ def run_ray(
                                "records": [], "error": f"Ray task failed: {str(exc).splitlines()[0]}"}  # fmt: skip
                 if not local:
                     merge_records(results_root, spec.suite, outcome)
-                on_outcome(outcome)
+                on_outcome({**outcome, "suite": spec.suite})
         drain()
     finally:
         if started:

@@ -9,7 +9,7 @@ store keeps each (run, step) once, so the same command can be repeated after any
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -140,11 +140,11 @@ def supersede(store: ResultsStore, state: RunState, runs_root: str | Path) -> Pa
     return dest
 
 
-def datasets_needed(specs: Sequence[RunSpec]) -> dict[str, list[str]]:
-    """Dataset ids to build before the runs start → the run keys that need each (a delayed
-    task shares its dense parent's dataset; PLDT's ``prompt_dataset`` is one more)."""
+def datasets_needed(specs: Sequence[RunSpec]) -> dict[str, list[RunSpec]]:
+    """Dataset ids to build before the runs start → the runs that need each (a delayed task
+    shares its dense parent's dataset; PLDT's ``prompt_dataset`` is one more)."""
 
-    need: dict[str, list[str]] = {}
+    need: dict[str, list[RunSpec]] = {}
     for s in specs:
         idents = [] if s.dataset_file is not None else [s.task_id]
         prompt = s.config.get("prompt_dataset") if s.config.get("use_prompt", True) else None
@@ -155,24 +155,28 @@ def datasets_needed(specs: Sequence[RunSpec]) -> dict[str, list[str]]:
                 ident = resolve(ident)[0].id
             except BenchError:
                 pass  # reported by prepare_datasets
-            need.setdefault(ident, []).append(s.key)
+            need.setdefault(ident, []).append(s)
     return need
 
 
-def prepare_datasets(specs: Sequence[RunSpec], progress: bool = True) -> dict[str, str]:
+def prepare_datasets(
+    specs: Sequence[RunSpec], progress: bool = True, label: Callable[[RunSpec], str] | None = None
+) -> dict[str, str]:
     """Build (or open) every dataset the runs need, here, one at a time — not in N workers at
-    once. Returns {run key: error} for runs whose data cannot be had (they are not started)."""
+    once. Returns {run label (default its key): error} for runs whose data cannot be had
+    (they are not started)."""
 
+    label = label or (lambda r: r.key)
     failed: dict[str, str] = {}
-    for ident, keys in datasets_needed(specs).items():
+    for ident, runs in datasets_needed(specs).items():
         try:
             spec, _ = resolve(ident)
             if not is_built(spec.id):
                 print(f"building dataset {spec.id} (once; cached under {home()})", flush=True)
             load_dataset(ident, progress=progress)
         except BenchError as exc:
-            for k in keys:
-                failed.setdefault(k, f"dataset {ident}: {exc}")
+            for r in runs:
+                failed.setdefault(label(r), f"dataset {ident}: {exc}")
     return failed
 
 
@@ -181,21 +185,22 @@ class SuiteOutcome:
     """What one `pldt-bench run` did."""
 
     total: int
-    """Runs in the grid."""
+    """Runs in the grid (of every suite of a queue, a shared run once)."""
     already_complete: int
     """Runs complete before this session (skipped)."""
     done: list[str] = field(default_factory=list)
-    """Runs completed in this session."""
+    """Runs completed in this session, by label: the run key, or in a queue whose suites have
+    runs of the same key, 'suite:key'."""
     failed: dict[str, str] = field(default_factory=dict)
-    """Run key → one-line error."""
+    """Run label → one-line error."""
     evals_before: int = 0
-    """Evaluations in the store for the suite before the session."""
+    """Evaluations in the store for the suite (the queue's suites) before the session."""
     evals_after: int = 0
     """... and after."""
     seconds: float = 0.0
     """Wall time of the session."""
     busy: dict[str, str] = field(default_factory=dict)
-    """Run key → one line: runs another process was running (left alone here)."""
+    """Run label → one line: runs another process was running (left alone here)."""
     written: int = 0
     """Evaluations this session wrote (another process's, meanwhile, are not counted)."""
     superseded: list[str] = field(default_factory=list)
@@ -274,6 +279,14 @@ def run_suite(
     )  # fmt: skip
 
 
+def check_queue(suites: Sequence[Suite]) -> None:
+    """A queue names each suite once (by name or file: a suite is its name)."""
+    names = [s.name for s in suites]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise BenchError(f"suite {dup!r} is named twice in the queue; name each suite once")
+
+
 def run_queue(
     suites: Sequence[Suite],
     *,
@@ -288,10 +301,7 @@ def run_queue(
     """Run several suites as one queue: their incomplete runs in the suites' order, in one pool,
     so the workers stay busy across a suite's end (``--workers 2`` does not wait for a suite's
     last run before starting the next). A run two suites share (``runs_from``) runs once."""
-    names = [s.name for s in suites]
-    if len(set(names)) != len(names):
-        dup = next(n for n in names if names.count(n) > 1)
-        raise BenchError(f"suite {dup!r} is named twice in the queue; name each suite once")
+    check_queue(suites)
     return _run_grids(
         {s.name: expand(s) for s in suites}, backend=backend, workers=workers, address=address,
         results_root=results_root, runs_root=runs_root, progress=progress, threads=threads,
@@ -320,8 +330,24 @@ def _run_grids(
     runs_root = Path(runs_root) if runs_root is not None else default_runs_root()
     store = ResultsStore(results_root)
     t0 = time.perf_counter()
-    unique = {(r.suite, r.key): r for g in grids.values() for r in g}
+    unique: dict[tuple[str, str], RunSpec] = {}
+    for g in grids.values():
+        for r in g:
+            first = unique.setdefault((r.suite, r.key), r)
+            if first.config_hash != r.config_hash:  # two suites disagree on a shared run
+                raise BenchError(
+                    f"run {r.key} of suite {r.suite!r} is configured one way in one suite of "
+                    "the queue and another way in another; run those suites separately"
+                )
     grid = list(unique.values())
+    # Outcomes are reported by run key; where two suites of the queue have runs of the same
+    # key (each its own), 'suite:key' tells them apart.
+    qualify = len({r.key for r in grid}) < len(grid)
+
+    def label(r: RunSpec | Mapping[str, Any]) -> str:
+        key, suite = (r.key, r.suite) if isinstance(r, RunSpec) else (r["key"], r.get("suite"))
+        return f"{suite}:{key}" if qualify else key
+
     states = plan(grid, store, runs_root)
     order = run_order(grids)
     todo = sorted((s.spec for s in states if not s.complete), key=lambda r: order[r.suite, r.key])
@@ -343,15 +369,17 @@ def _run_grids(
     for state in states:
         if state.stale:
             dest = supersede(store, state, runs_root)
-            out.superseded.append(f"{state.spec.key}: trained on {state.stale}; kept as {dest}")
+            out.superseded.append(f"{label(state.spec)}: trained on {state.stale}; kept as {dest}")
     if out.superseded:
         out.evals_before = out.evals_after = count()
     if backend == "local" or address is None:  # workers share this machine's cache
         import sys
 
         # The builders' progress bars only on a terminal (in a log they are thousands of lines).
-        out.failed.update(prepare_datasets(todo, progress=progress and sys.stderr.isatty()))
-    todo = [s for s in todo if s.key not in out.failed]
+        out.failed.update(
+            prepare_datasets(todo, progress=progress and sys.stderr.isatty(), label=label)
+        )
+    todo = [s for s in todo if label(s) not in out.failed]
 
     board = Board(len(grid), out.already_complete, enabled=progress)
     for key, err in out.failed.items():
@@ -360,14 +388,15 @@ def _run_grids(
 
     def on_outcome(o: dict[str, Any]) -> None:
         out.written += int(o.get("written") or 0)
+        name = label(o)
         if o["status"] == "busy":
-            out.busy[o["key"]] = o.get("note") or f"run {o['key']} is busy elsewhere"
-            board.write(out.busy[o["key"]])
+            out.busy[name] = o.get("note") or f"run {name} is busy elsewhere"
+            board.write(out.busy[name])
         elif o["status"] == "done":
-            out.done.append(o["key"])
+            out.done.append(name)
         elif o["status"] == "failed":
-            out.failed[o["key"]] = o["error"]
-            board.write(f"failed {o['key']}: {o['error']}")
+            out.failed[name] = o["error"]
+            board.write(f"failed {name}: {o['error']}")
         elif o["status"] == "skipped":
             board.handle(("end", o["key"], "done", 0.0))
 
