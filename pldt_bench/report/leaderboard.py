@@ -263,11 +263,14 @@ def claims_section(store: ResultsStore, *, reps: int = 2000) -> list[str]:
     """Every shipped suite's ``[[claim]]`` with its verdict from the committed results (a suite
     not run yet says so), as Markdown lines; empty when no suite states a claim."""
     lines: list[str] = []
-    for name in list_suites():
-        suite = load_suite(name)
-        if not suite.claims:
-            continue
-        if _has_results(store, suite):
+    suites = [load_suite(name) for name in list_suites()]
+    suites = [s for s in suites if s.claims]
+    ran = {s.name: _has_results(store, s) for s in suites}
+    # The main board first, then the suites with results, then those not run yet.
+    suites.sort(key=lambda s: (s.name != MAIN, not ran[s.name]))
+    for suite in suites:
+        name = suite.name
+        if ran[name]:
             res = collect(suite, store)  # over every task the suite names, stored or not
             verdicts = [claim_verdict(res, c, reps=reps) + _rebuilt_note(res, c.tasks)
                         for c in suite.claims]  # fmt: skip
