@@ -135,6 +135,9 @@ def test_tables_and_statistics(store: tuple[Path, ResultsStore]) -> None:
         "30.5 ± 0.5 (2/3 seeds)",
         "**142.0 ± 1.6**",
     ]  # population std of 50, 52, 54 is 1.63
+    from pldt_bench.report import IMPROVEMENT_TEXT
+
+    assert "Probability of improvement of pldt" in md and IMPROVEMENT_TEXT in md  # P and p said
     # bc's average takes 2 of hopper-medium's 3 seeds: marked, not the agent's average yet
     assert _row(md, final, "**average**")[1:] == ["62.0", "51.0", "25.8 (partial)", "**151.0**"]
     assert _row(md, final, "walker2d-medium")[2] == "60.0 ± 0.0 †"

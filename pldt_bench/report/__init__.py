@@ -59,6 +59,15 @@ def model_summary(config: Mapping[str, Any]) -> str:
     return ", ".join(parts)
 
 
+IMPROVEMENT_TEXT = (
+    "P(X > Y): the chance that a run of X scores above a run of Y on the same task (ties count "
+    "half), averaged over tasks (rliable's probability of improvement), with its 95 % "
+    "stratified-bootstrap CI; p: an exact stratified rank (permutation) test of the same P. A "
+    "reading names a winner only when the CI is off 0.5 and p ≤ 0.05 (docs/runner.md, "
+    '"Claims").'
+)
+
+
 def variant_text(spec: RunSpec) -> str:
     """'extractor = none, prompt_window = first': the settings that make a suite entry a variant
     of its card's method (the card's ``variant_fields`` set to another value), beyond the
@@ -272,7 +281,7 @@ def render_markdown(
         ]
         if agg.improvement:
             lines += [f"{h}# Probability of improvement of {agg.reference} (final evaluation)", "",
-                      improvement_table(agg), ""]  # fmt: skip
+                      IMPROVEMENT_TEXT, "", improvement_table(agg), ""]  # fmt: skip
             lines += [f"- {agg.verdict(a)}" for a in agg.improvement]
             lines.append("")
     for seed_paper, (title, text) in REPORTED.items():
