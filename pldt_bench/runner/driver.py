@@ -308,6 +308,53 @@ def run_queue(
     )  # fmt: skip
 
 
+def check_backend(backend: str, workers: int) -> None:
+    """A known backend (Ray importable) and a positive number of workers, before anything
+    is built."""
+    if backend not in BACKENDS:
+        raise BenchError(f"unknown backend {backend!r}; use one of {', '.join(BACKENDS)}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise BenchError(f"--workers must be a positive integer, got {workers!r}")
+    if backend == "ray":
+        import_ray()
+
+
+def _unique_runs(
+    grids: Mapping[str, Sequence[RunSpec]],
+) -> tuple[list[RunSpec], Callable[[RunSpec | Mapping[str, Any]], str]]:
+    """The queue's runs, each (home suite, key) once (two suites configuring a shared run
+    differently are refused), and how outcomes name them: by run key, or, where two suites of
+    the queue have runs of the same key (each its own), 'suite:key'."""
+    unique: dict[tuple[str, str], RunSpec] = {}
+    for g in grids.values():
+        for r in g:
+            first = unique.setdefault((r.suite, r.key), r)
+            if first.config_hash != r.config_hash:
+                raise BenchError(
+                    f"run {r.key} of suite {r.suite!r} is configured one way in one suite of "
+                    "the queue and another way in another; run those suites separately"
+                )
+    grid = list(unique.values())
+    qualify = len({r.key for r in grid}) < len(grid)
+
+    def label(r: RunSpec | Mapping[str, Any]) -> str:
+        key, suite = (r.key, r.suite) if isinstance(r, RunSpec) else (r["key"], r.get("suite"))
+        return f"{suite}:{key}" if qualify else key
+
+    return grid, label
+
+
+def _count_evals(store: ResultsStore, grids: Mapping[str, Sequence[RunSpec]]) -> int:
+    """Evaluations stored for the suites (their folders and their shared arms'), a run two of
+    them share counted once."""
+    seen: dict[tuple[str, str], int] = {}
+    for name, g in grids.items():
+        homes = {r.key: r.suite for r in g}
+        for key, rec in stored_runs(store, name, g).items():
+            seen[(homes.get(key, name), key)] = len(rec.evals)
+    return sum(seen.values())
+
+
 def _run_grids(
     grids: Mapping[str, Sequence[RunSpec]],
     *,
@@ -320,46 +367,20 @@ def _run_grids(
     threads: int | None,
 ) -> SuiteOutcome:
     """Suite name → its runs: every incomplete one, in order, each (home suite, key) once."""
-    if backend not in BACKENDS:
-        raise BenchError(f"unknown backend {backend!r}; use one of {', '.join(BACKENDS)}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise BenchError(f"--workers must be a positive integer, got {workers!r}")
-    if backend == "ray":
-        import_ray()  # fail before building anything
+    check_backend(backend, workers)
     results_root = Path(results_root) if results_root is not None else default_results_root()
     runs_root = Path(runs_root) if runs_root is not None else default_runs_root()
     store = ResultsStore(results_root)
     t0 = time.perf_counter()
-    unique: dict[tuple[str, str], RunSpec] = {}
-    for g in grids.values():
-        for r in g:
-            first = unique.setdefault((r.suite, r.key), r)
-            if first.config_hash != r.config_hash:  # two suites disagree on a shared run
-                raise BenchError(
-                    f"run {r.key} of suite {r.suite!r} is configured one way in one suite of "
-                    "the queue and another way in another; run those suites separately"
-                )
-    grid = list(unique.values())
-    # Outcomes are reported by run key; where two suites of the queue have runs of the same
-    # key (each its own), 'suite:key' tells them apart.
-    qualify = len({r.key for r in grid}) < len(grid)
-
-    def label(r: RunSpec | Mapping[str, Any]) -> str:
-        key, suite = (r.key, r.suite) if isinstance(r, RunSpec) else (r["key"], r.get("suite"))
-        return f"{suite}:{key}" if qualify else key
+    grid, label = _unique_runs(grids)
 
     states = plan(grid, store, runs_root)
     order = run_order(grids)
     todo = sorted((s.spec for s in states if not s.complete), key=lambda r: order[r.suite, r.key])
     out = SuiteOutcome(total=len(grid), already_complete=len(grid) - len(todo))
 
-    def count() -> int:  # evaluations stored for the suites, a shared run's once
-        seen: dict[tuple[str, str], int] = {}
-        for name, g in grids.items():
-            homes = {r.key: r.suite for r in g}
-            for key, rec in stored_runs(store, name, g).items():
-                seen[(homes.get(key, name), key)] = len(rec.evals)
-        return sum(seen.values())
+    def count() -> int:
+        return _count_evals(store, grids)
 
     out.evals_before = out.evals_after = count()
     if not todo:
