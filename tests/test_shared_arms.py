@@ -100,6 +100,8 @@ def test_a_queue_of_suites_runs_in_one_pool_and_a_shared_run_once(
     assert main(["run", str(base), str(exp), "--dry-run", *args]) == 0
     out = capsys.readouterr().out
     assert "== suite tiny (1 of 2)" in out and "\n== suite exp (2 of 2)" in out
+    # The queue's total counts the shared run once (these suites state no costs).
+    assert "== queue: 3 runs to do over 2 suites; cost: not stated for every agent" in out
     queue = [load_suite(base), load_suite(exp)]
     done = run_queue(queue, results_root=results, runs_root=runs, progress=False, workers=2)
     assert done.total == 3 and not done.failed
@@ -229,3 +231,19 @@ def test_a_chain_of_shares_names_the_suite_that_defines_the_agent(tmp_path: Path
     two = sharing_suite(folder, "two", shared='id = "dt"\nruns_from = "one.toml"')
     with pytest.raises(CatalogError, match="itself shared from suite 'tiny'; point runs_from at"):
         load_suite(two)
+
+
+def test_a_queues_cost_counts_each_run_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # delayed shares its dense arms with cpu-leaderboard: in a queue of both they are priced once.
+    from pldt_bench.runner.runs import estimate_seconds
+
+    board, delayed = load_suite("cpu-leaderboard"), load_suite("delayed")
+    own = [r for r in expand(delayed) if r.suite == "delayed"]
+    want = estimate_seconds(board, expand(board)) + estimate_seconds(delayed, own)  # type: ignore[operator]
+    args = ["--results", str(tmp_path / "r"), "--runs-dir", str(tmp_path / "runs")]
+    assert main(["run", "delayed", "cpu-leaderboard", "--dry-run", *args]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.startswith(f"== queue: {len(expand(board)) + len(own)} runs to do over 2 suites")
+    assert f"cost: {want / 3600:.1f} CPU-hours" in line

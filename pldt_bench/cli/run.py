@@ -230,10 +230,20 @@ def _run(args: argparse.Namespace) -> int:
     for suite in suites:
         print(f"suite {suite.name}: results in {results / suite.name}", file=sys.stderr)
     if args.dry_run:
+        from pldt_bench.runner.progress import fmt_seconds
+
+        todo: dict[tuple[str, str], float | None] = {}
         for i, suite in enumerate(suites):
             if len(suites) > 1:
                 print(("\n" if i else "") + f"== suite {suite.name} ({i + 1} of {len(suites)})")
-            _dry_run(suite, results, runs_dir, args.workers)
+            todo.update(_dry_run(suite, results, runs_dir, args.workers))
+        if len(suites) > 1:  # each run once, a shared one in whichever suite holds it
+            costs = list(todo.values())
+            total = "not stated for every agent" if None in costs else (
+                f"{sum(c or 0.0 for c in costs) / 3600:.1f} CPU-hours, about "
+                f"{fmt_seconds(sum(c or 0.0 for c in costs) / max(args.workers, 1))} wall time "
+                f"with --workers {args.workers}")  # fmt: skip
+            print(f"\n== queue: {len(todo)} runs to do over {len(suites)} suites; cost: {total}")
         return 0
     with _sigterm_interrupts():
         out = run_queue(
@@ -262,7 +272,11 @@ def _run(args: argparse.Namespace) -> int:
     return 1 if out.failed else 0
 
 
-def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
+def _dry_run(
+    suite: Any, results: Path, runs_dir: Path, workers: int
+) -> dict[tuple[str, str], float | None]:
+    """Print the suite's runs, their state, the datasets and the estimated cost; returns each
+    run still to do, as (home suite, key), with its estimated seconds (None: not stated)."""
     from pldt_bench.cli.common import render_table
     from pldt_bench.data.cache import is_built, resolve
     from pldt_bench.results import ResultsStore
@@ -337,7 +351,8 @@ def _dry_run(suite: Any, results: Path, runs_dir: Path, workers: int) -> int:
         print(f"plus {len(shared)} runs of shared arms still to do in {', '.join(homes)}"
               + ("" if theirs is None else f" ({theirs / 3600:.1f} CPU-hours)")
               + ": they count in that suite's cost, and run here too if not done there first")  # fmt: skip
-    return 0
+    priced = replace(suite, agents=agents)
+    return {(r.suite, r.key): estimate_seconds(priced, [r]) for r in todo}
 
 
 # ---------------------------------------------------------------------------- report
