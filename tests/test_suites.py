@@ -133,7 +133,13 @@ def test_budget_merges_card_then_suite_then_agent() -> None:
 def test_reward_interval_variants() -> None:
     suite = load_suite("sparse-sweep")
     labels = {r.task_label for r in expand(suite)}
-    assert "hopper-medium@interval10" in labels and "halfcheetah-medium@interval200" in labels
+    assert labels == {f"hopper-medium-expert@interval{k}" for k in (1, 10, 100)}
+    # At the board's budget: its agents are the board's, their interval runs the sweep's own.
+    board = {r.agent_id: r for r in expand(load_suite("cpu-leaderboard"))
+             if r.task_id == "hopper-medium-expert"}  # fmt: skip
+    for r in expand(suite):
+        assert r.suite == "sparse-sweep" and r.config == board[r.agent_id].config
+        assert r.train.steps == board[r.agent_id].train.steps
     task = with_reward_interval(get_task("hopper-medium"), 10)
     assert task.id == "hopper-medium" and task.wrappers[-1].name == "interval_reward"
     assert dict(task.wrappers[-1].kwargs) == {"interval": 10} and not task.paper_scores
