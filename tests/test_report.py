@@ -401,13 +401,15 @@ def test_score_vs_interval_and_dense_vs_delayed(tmp_path: Path) -> None:
         "k = 10",
         "k = 50",
         "seeds",
+        "P(k = 50 > k = 1) [95 % CI]; rank test p",
     ]
     # Means over seeds and the change from k = 1 in brackets; the seeds each cell is over.
     assert _row(part, "**hopper-medium**", "pldt") == [
-        "pldt", "52.0 ± 2.0", "41.0 ± 1.0 (-11.0)", "30.0 (-22.0)", "2 of 2 / 2 of 2 / 1 of 2"
+        "pldt", "52.0 ± 2.0", "41.0 ± 1.0 (-11.0)", "30.0 (-22.0)", "2 of 2 / 2 of 2 / 1 of 2",
+        "—",  # too few seeds to compare
     ]  # fmt: skip
     assert _row(part, "**hopper-medium**", "dt") == [
-        "dt", "45.0 ± 0.0", "—", "—", "2 of 2 / 0 of 2 / 0 of 2"  # empty columns count too
+        "dt", "45.0 ± 0.0", "—", "—", "2 of 2 / 0 of 2 / 0 of 2", "—"  # empty columns count too
     ]  # fmt: skip
     assert "| bc |" not in part  # an agent with nothing stored on the task has no row
 
@@ -415,10 +417,14 @@ def test_score_vs_interval_and_dense_vs_delayed(tmp_path: Path) -> None:
     delayed.write_text(SUITE.replace('name = "rep"', 'name = "dl"').replace(
         'tasks = ["hopper-medium", "walker2d-medium"]',
         'tasks = ["hopper-medium", "hopper-medium-delayed", "walker2d-medium"]'))  # fmt: skip
-    fill(st, delayed, {("dt", "hopper-medium"): [60.0], ("dt", "hopper-medium-delayed"): [55.5]})
+    fill(st, delayed, {("dt", "hopper-medium"): [60.0], ("dt", "hopper-medium-delayed"): [55.5],
+                       ("pldt", "hopper-medium"): [60.0, 61.0, 62.0],
+                       ("pldt", "hopper-medium-delayed"): [50.0, 51.0, 52.0]})  # fmt: skip
     md = render_markdown(collect(load_suite(delayed), st), None)
     part = md.split("## Dense vs delayed reward", 1)[1]
-    assert _row(part, "**hopper-medium**", "dt") == ["dt", "60.0", "55.5 (-4.5)", "1 of 3"]
+    assert _row(part, "**hopper-medium**", "dt") == ["dt", "60.0", "55.5 (-4.5)", "1 of 3", "—"]
+    # Every delayed seed below every dense one: P = 0, and 3 vs 3 seeds give p = 0.1 at best.
+    assert _row(part, "**hopper-medium**", "pldt")[3:] == ["3 of 3", "0.00 [0.00, 0.00]; p 0.1"]
     # Suites without reward variants have no such section.
     assert "Dense vs delayed" not in render_markdown(collect(load_suite(sweep), st), None)
     rep = tmp_path / "rep.toml"

@@ -182,13 +182,19 @@ VARIANT_HEADINGS = {
         "Score vs reward-release interval (final evaluation)",
         "Reward released every k steps and at the episode's end (k = 1: dense), in the data and "
         "in the environment; the score is the normalised true return, mean ± std over seeds; "
-        "in brackets the change from the first column, in normalised points.",
+        "in brackets the change from the first column, in normalised points. The last column: "
+        "whether the sparsest interval changes the agent's score, P(sparsest > densest) over "
+        "the complete seeds (runs trained apart) with its 95 % bootstrap CI and the exact rank "
+        "test's p (3 seeds each at least; a description, not a claim: one test per agent).",
     ),
     "delayed": (
         "Dense vs delayed reward (final evaluation)",
         "Delayed: all of an episode's reward at its last step, in the data and in the "
         "environment; the score is the normalised true (dense) return, mean ± std over seeds; in "
-        "brackets the change from dense, in normalised points.",
+        "brackets the change from dense, in normalised points. The last column: whether delayed "
+        "rewards change the agent's score, P(delayed > dense) over the complete seeds (runs "
+        "trained apart) with its 95 % bootstrap CI and the exact rank test's p (3 seeds each at "
+        "least; a description, not a claim: one test per agent).",
     ),
 }
 

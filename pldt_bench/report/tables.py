@@ -23,7 +23,12 @@ from pldt_bench.catalog.suites import AgentEntry
 from pldt_bench.errors import BenchError
 from pldt_bench.report.summary import MIN_RUNS_TO_COMPARE, Aggregates, SuiteResults
 from pldt_bench.runner.runs import task_label
-from pldt_bench.scoring import Interval, summarize_seeds
+from pldt_bench.scoring import (
+    Interval,
+    probability_of_improvement,
+    rank_test_p_value,
+    summarize_seeds,
+)
 
 WHICH = {
     "final": "Final evaluation: score at the run's last step",
@@ -334,8 +339,26 @@ def variant_table(
                 seeds = f"{per_column[0]} of {asks[0]}"
             else:  # each column's own count (an empty column is 0 of its seeds, not left out)
                 seeds = " / ".join(f"{n} of {k}" for n, k in zip(per_column, asks, strict=True))
-            rows.append([a, *cells, seeds])
-    return md_table(["agent", *(col for col, _ in columns), "seeds"], rows)
+            rows.append([a, *cells, seeds, variant_change(res, a, columns, which)])
+    first, last = columns[0][0], columns[-1][0]
+    return md_table(["agent", *(col for col, _ in columns), "seeds",
+                     f"P({last} > {first}) [95 % CI]; rank test p"], rows)  # fmt: skip
+
+
+def variant_change(
+    res: SuiteResults, agent: str, columns: Sequence[tuple[str, str]], which: str = "final"
+) -> str:
+    """Whether the last variant changes the agent's score from the first (delayed vs dense, the
+    sparsest interval vs the densest): P(last > first) over its complete seeds with the 95 %
+    bootstrap CI and the exact rank test's p; '—' with fewer than MIN_RUNS_TO_COMPARE seeds in
+    either (the runs of the two variants are trained apart: an unpaired comparison)."""
+    cells = [res.cell(agent, lab) for _, lab in (columns[0], columns[-1])]
+    vals = [c.final if which == "final" else c.best for c in cells if c is not None]
+    if len(vals) < 2 or min(len(v) for v in vals) < MIN_RUNS_TO_COMPARE:
+        return "—"
+    y, x = (np.array(sorted(v.values()), dtype=np.float64)[:, None] for v in vals)
+    p = probability_of_improvement(x, y, reps=2000, seed=0)
+    return f"{p.estimate:.2f} [{p.low:.2f}, {p.high:.2f}]; p {rank_test_p_value(x, y):.3g}"
 
 
 def direction_tasks(res: SuiteResults) -> list[str]:
