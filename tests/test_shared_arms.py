@@ -247,3 +247,21 @@ def test_a_queues_cost_counts_each_run_once(
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert line.startswith(f"== queue: {len(expand(board)) + len(own)} runs to do over 2 suites")
     assert f"cost: {want / 3600:.1f} CPU-hours" in line
+
+
+def test_the_queue_order_is_suite_by_suite_then_seed_by_seed() -> None:
+    # A run a later suite shares keeps the place of the first suite that names it; within a
+    # suite every agent on every task takes its first seed before any takes its second, per-task
+    # seed lists included (hopper-medium-expert runs 5 seeds on the board, the others 3).
+    from pldt_bench.runner.driver import run_order
+
+    delayed, board = expand(load_suite("delayed")), expand(load_suite("cpu-leaderboard"))
+    order = run_order({"delayed": delayed, "cpu-leaderboard": board})
+    assert order["cpu-leaderboard", "pldt/hopper-medium-expert/seed0"][:2] == (0, 0)  # delayed's
+    assert order["cpu-leaderboard", "pldt/hopper-medium/seed0"][:2] == (1, 0)
+    assert order["cpu-leaderboard", "pldt/hopper-medium-expert/seed4"][:2] == (0, 4)
+    queue = sorted(order, key=order.__getitem__)
+    board_only = [k for k in queue if order[k][0] == 1]
+    seeds = [int(k[1].rsplit("seed", 1)[1]) for k in board_only]
+    assert seeds == sorted(seeds)  # seed by seed (the shared hopper-medium-expert ones went first)
+    assert len(queue) == len({(r.suite, r.key) for r in delayed + board})
