@@ -387,21 +387,21 @@ def test_score_vs_interval_and_dense_vs_delayed(tmp_path: Path) -> None:
                      .replace("seeds = [0, 1, 2]", "seeds = [0, 1]\nreward_intervals = [1, 10, 50]"))  # fmt: skip
     st = ResultsStore(tmp_path / "results")
     _fill_labels(st, sweep, {
-        ("pldt", "hopper-medium@interval1"): [50.0, 54.0],
+        ("pldt", "hopper-medium"): [50.0, 54.0],  # interval 1: the dense task itself
         ("pldt", "hopper-medium@interval10"): [40.0, 42.0],
         ("pldt", "hopper-medium@interval50"): [30.0],  # seed 1 missing
-        ("dt", "hopper-medium@interval1"): [45.0, 45.0],
+        ("dt", "hopper-medium"): [45.0, 45.0],
     })  # fmt: skip
     md = render_markdown(collect(load_suite(sweep), st), None)
     part = md.split("## Score vs reward-release interval", 1)[1].split("\n## ", 1)[0]
     assert "**walker2d-medium**" not in part  # nothing stored for it: no table
     assert _row(part, "**hopper-medium**", "agent") == [
         "agent",
-        "k = 1",
+        "dense",
         "k = 10",
         "k = 50",
         "seeds",
-        "P(k = 50 > k = 1) [95 % CI]; rank test p",
+        "P(k = 50 > dense) [95 % CI]; rank test p",
     ]
     # Means over seeds and the change from k = 1 in brackets; the seeds each cell is over.
     assert _row(part, "**hopper-medium**", "pldt") == [

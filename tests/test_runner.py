@@ -184,8 +184,9 @@ def test_a_run_on_moved_rewards_states_the_data_it_transformed(tmp_path: Path) -
     assert not out.failed
     raw = EpisodeSet.load_npz(tmp_path / "tiny.npz").checksum()
     store = ResultsStore(tmp_path / "r")
-    for interval in (1, 5):
-        rec = store.read("tiny", f"bc/hopper-medium@interval{interval}/seed0")
+    for interval in (1, 5):  # interval 1 is the dense task itself: key without a label
+        tail = "" if interval == 1 else f"@interval{interval}"
+        rec = store.read("tiny", f"bc/hopper-medium{tail}/seed0")
         lines = [rec.header, *rec.evals]
         assert {x["source_checksum"] for x in lines} == {raw}
         trained = {x["dataset_checksum"] for x in lines}

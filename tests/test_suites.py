@@ -133,13 +133,21 @@ def test_budget_merges_card_then_suite_then_agent() -> None:
 def test_reward_interval_variants() -> None:
     suite = load_suite("sparse-sweep")
     labels = {r.task_label for r in expand(suite)}
-    assert labels == {f"hopper-medium-expert@interval{k}" for k in (1, 10, 100)}
+    # Interval 1 is the dense task itself: its runs are the board's (shared arms).
+    assert suite.reward_intervals == (None, 10, 100)
+    assert labels == {"hopper-medium-expert"} | {
+        f"hopper-medium-expert@interval{k}" for k in (10, 100)
+    }
     # At the board's budget: its agents are the board's, their interval runs the sweep's own.
-    board = {r.agent_id: r for r in expand(load_suite("cpu-leaderboard"))
-             if r.task_id == "hopper-medium-expert"}  # fmt: skip
+    board = {r.key: r for r in expand(load_suite("cpu-leaderboard"))}
+    mine = {r.agent_id: r for r in board.values() if r.task_id == "hopper-medium-expert"}
     for r in expand(suite):
-        assert r.suite == "sparse-sweep" and r.config == board[r.agent_id].config
-        assert r.train.steps == board[r.agent_id].train.steps
+        assert r.config == mine[r.agent_id].config
+        assert r.train.steps == mine[r.agent_id].train.steps
+        if r.reward_interval is None:
+            assert r.suite == "cpu-leaderboard" and board[r.key].config_hash == r.config_hash
+        else:
+            assert r.suite == "sparse-sweep"
     task = with_reward_interval(get_task("hopper-medium"), 10)
     assert task.id == "hopper-medium" and task.wrappers[-1].name == "interval_reward"
     assert dict(task.wrappers[-1].kwargs) == {"interval": 10} and not task.paper_scores
@@ -213,6 +221,8 @@ def test_a_field_added_with_omit_at_default_keeps_stored_hashes() -> None:
         (MIN.replace("[budget]", "seeds = [0, 0]\n[budget]"), "lists a seed twice"),
         ('tasks = ["hopper-medium-delayed"]\nreward_intervals = [5]\n' + MIN[MIN.index("[budget]"):],
          "needs dense tasks"),
+        (MIN.replace("[budget]", "reward_intervals = [1, 10, 1]\n[budget]"),
+         "'reward_intervals' lists an interval twice"),
         (MIN.replace('[budget]', '[task.hopper-medium]\ndataset_file = "nope.npz"\n[budget]'),
          "does not exist"),
         ('tasks = ["hopper-medium"]\n[[agent]]\ncard = "dt"\n[budget]\nstep = 3\n', "unknown"),

@@ -130,7 +130,9 @@ def read_seeds(doc: Mapping[str, Any], where: str) -> list[int]:
 def read_intervals(
     doc: Mapping[str, Any], where: str, task_ids: Sequence[str], reg: TaskRegistry
 ) -> tuple[int | None, ...]:
-    """``reward_intervals`` (None: the tasks as registered); only dense tasks take them."""
+    """``reward_intervals`` (None: the tasks as registered); only dense tasks take them.
+    Interval 1 releases every reward where it is: it is the dense task itself (None here), so
+    its runs are the dense task's (and, for a shared arm, the defining suite's)."""
     intervals_raw = doc.get("reward_intervals")
     if intervals_raw is None:
         return (None,)
@@ -141,9 +143,11 @@ def read_intervals(
         raise bad_field(
             where, "reward_intervals", "a non-empty list of integers >= 1 (steps)", intervals_raw
         )
+    if len(set(intervals_raw)) != len(intervals_raw):
+        raise CatalogError(f"{where}: field 'reward_intervals' lists an interval twice")
     for tid in task_ids:
         if reg[tid].reward_transform is not None:
             raise CatalogError(
                 f"{where}: task {tid!r} already transforms its rewards; reward_intervals needs dense tasks (use {reg[tid].parent!r})"
             )
-    return tuple(intervals_raw)
+    return tuple(None if k == 1 else k for k in intervals_raw)

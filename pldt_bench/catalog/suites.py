@@ -51,7 +51,9 @@ authors' protocol), the suite's ``[budget]``, the agent entry's ``budget``. A su
 ``reward_interval = k`` turns a dense task into its interval-reward variant at run time: the
 data's rewards are released every k steps (``pldt_bench.data.transforms.interval_rewards``) and
 the evaluation env gets the matching ``IntervalReward(k)`` wrapper; the score stays the true
-return, which the wrapper keeps in ``info["dense_reward"]``.
+return, which the wrapper keeps in ``info["dense_reward"]``. ``k = 1`` is the dense task itself
+(``reward_intervals`` holds None for it): its runs are the dense task's, shared with the
+defining suite where the agent is a shared arm.
 """
 
 from __future__ import annotations

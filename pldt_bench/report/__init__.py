@@ -180,7 +180,8 @@ def notes(res: SuiteResults) -> list[str]:
 VARIANT_HEADINGS = {
     "interval": (
         "Score vs reward-release interval (final evaluation)",
-        "Reward released every k steps and at the episode's end (k = 1: dense), in the data and "
+        "Reward released every k steps and at the episode's end (k = 1 is the dense task itself: "
+        "the column 'dense'), in the data and "
         "in the environment; the score is the normalised true return, mean ± std over seeds; "
         "in brackets the change from the first column, in normalised points. The last column: "
         "whether the sparsest interval changes the agent's score, P(sparsest > densest) over "
