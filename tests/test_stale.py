@@ -212,10 +212,14 @@ def _add_source(path: Path, source: str) -> None:
 
 
 def test_an_interval_of_one_is_the_data_itself(tmp_path: Path) -> None:
-    # Interval 1 releases every reward where it is: its training set is the task's data, so an
-    # old record is compared with the pin directly, built or not (the sparse-sweep's interval-1
-    # runs on rebuilt data read "complete" on a machine without the data).
-    spec = _interval_spec(tmp_path, 1)
+    # Interval 1 releases every reward where it is: it is the dense task itself, so a record is
+    # compared with the pin directly, built or not (interval-1 runs on rebuilt data had read
+    # "complete" on a machine without the data).
+    text = SUITE.replace("seeds = [0]", "seeds = [0]\nreward_intervals = [1, 10]")
+    (tmp_path / "stale.toml").write_text(text)
+    spec, _ = expand(load_suite(tmp_path / "stale.toml"))
+    assert spec.reward_interval is None and spec.key == "bc/hopper-medium/seed0"  # dense itself
+    assert not currency.moves_rewards("hopper-medium", 1)  # an old header's interval 1 too
     store = ResultsStore(tmp_path / "results")
     _store_run(store, spec, "sha256:" + "ab" * 32)
     (state,) = plan([spec], store, tmp_path / "runs")

@@ -135,6 +135,12 @@ def test_reward_interval_variants() -> None:
     labels = {r.task_label for r in expand(suite)}
     # Interval 1 is the dense task itself: its runs are the board's (shared arms).
     assert suite.reward_intervals == (None, 10, 100)
+    # Densest first, whatever the order listed: the first column is what the others compare with.
+    from pldt_bench.catalog.suite_fields import read_intervals
+    from pldt_bench.catalog.tasks import registry
+
+    got = read_intervals({"reward_intervals": [100, 1, 10]}, "s", ["hopper-medium"], registry())
+    assert got == (None, 10, 100)
     assert labels == {"hopper-medium-expert"} | {
         f"hopper-medium-expert@interval{k}" for k in (10, 100)
     }
@@ -223,6 +229,7 @@ def test_a_field_added_with_omit_at_default_keeps_stored_hashes() -> None:
          "needs dense tasks"),
         (MIN.replace("[budget]", "reward_intervals = [1, 10, 1]\n[budget]"),
          "'reward_intervals' lists an interval twice"),
+        (MIN.replace("[budget]", "reward_intervals = [1]\n[budget]"), "the dense task alone"),
         (MIN.replace('[budget]', '[task.hopper-medium]\ndataset_file = "nope.npz"\n[budget]'),
          "does not exist"),
         ('tasks = ["hopper-medium"]\n[[agent]]\ncard = "dt"\n[budget]\nstep = 3\n', "unknown"),

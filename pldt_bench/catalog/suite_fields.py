@@ -132,7 +132,8 @@ def read_intervals(
 ) -> tuple[int | None, ...]:
     """``reward_intervals`` (None: the tasks as registered); only dense tasks take them.
     Interval 1 releases every reward where it is: it is the dense task itself (None here), so
-    its runs are the dense task's (and, for a shared arm, the defining suite's)."""
+    its runs are the dense task's (and, for a shared arm, the defining suite's). Sorted densest
+    first."""
     intervals_raw = doc.get("reward_intervals")
     if intervals_raw is None:
         return (None,)
@@ -145,9 +146,14 @@ def read_intervals(
         )
     if len(set(intervals_raw)) != len(intervals_raw):
         raise CatalogError(f"{where}: field 'reward_intervals' lists an interval twice")
+    if set(intervals_raw) == {1}:
+        raise CatalogError(
+            f"{where}: reward_intervals = [1] is the dense task alone, no variant; drop the field"
+        )
     for tid in task_ids:
         if reg[tid].reward_transform is not None:
             raise CatalogError(
                 f"{where}: task {tid!r} already transforms its rewards; reward_intervals needs dense tasks (use {reg[tid].parent!r})"
             )
-    return tuple(None if k == 1 else k for k in intervals_raw)
+    # Densest first (the tables' first column, which the others are compared with).
+    return tuple(None if k == 1 else k for k in sorted(intervals_raw))
