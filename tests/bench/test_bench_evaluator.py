@@ -4,7 +4,7 @@
 Two policies:
 
 - a free policy (random actions, batched): measures what the evaluator itself costs. Target:
-  >= 0.5x the raw rate — always asserted.
+  >= 0.5x the raw rate, best of 3 interleaved rounds each — always asserted.
 - DT at K 20, 128-d, 3 layers (the DT code's MuJoCo model): target >= 0.5x the raw rate. On a
   CPU the transformer's forward pass costs far more than 10 Hopper steps: 0.53 GFLOP of matmuls
   per batched step once the window is full (torch's FlopCounterMode), 8.5 ms of one core's time
@@ -64,17 +64,21 @@ def raw_rate(n_steps: int = 3000) -> float:
 
 
 def test_evaluator_overhead(benchmark) -> None:  # type: ignore[no-untyped-def]
-    raw = raw_rate()
-    result = benchmark(
-        lambda: evaluate(RandomPolicy(), TASK, N_ENVS, seed=0, max_episode_steps=MAX_STEPS)
-    )
-    ratio = result.steps_per_second / raw
-    benchmark.extra_info.update(
-        raw_steps_per_s=raw, eval_steps_per_s=result.steps_per_second, ratio=ratio
-    )
-    print(
-        f"\nfree policy: raw {raw:.0f} steps/s, evaluator {result.steps_per_second:.0f} steps/s, ratio {ratio:.2f}"
-    )
+    # Interleaved rounds, best of each: load on a shared machine hits both rates alike (one
+    # round of each read 0.4999 beside two training runs, 0.69 on quiet cores).
+    def once() -> float:
+        run = evaluate(RandomPolicy(), TASK, N_ENVS, seed=0, max_episode_steps=MAX_STEPS)
+        return run.steps_per_second
+
+    raws, evals = [], []
+    for _ in range(3):
+        raws.append(raw_rate())
+        evals.append(once())
+    benchmark(once)
+    raw, rate = max(raws), max(evals)
+    ratio = rate / raw
+    benchmark.extra_info.update(raw_steps_per_s=raw, eval_steps_per_s=rate, ratio=ratio)
+    print(f"\nfree policy: raw {raw:.0f} steps/s, evaluator {rate:.0f} steps/s, ratio {ratio:.2f}")
     assert ratio >= TARGET
 
 
