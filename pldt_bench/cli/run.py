@@ -272,6 +272,21 @@ def _run(args: argparse.Namespace) -> int:
     return 1 if out.failed else 0
 
 
+def _state_text(s: Any, suite_name: str) -> str:
+    """A run's state in the dry run's table (a RunState)."""
+    if s.stale:
+        state = (
+            f"stale: its data {s.stale.split(':')[-1][:12]} is not what the card pins now; reruns"
+        )
+    elif s.complete:
+        state = "complete"
+    elif s.evals_stored or s.checkpoint_step:
+        state = f"partial: {s.evals_stored} evals, checkpoint at {s.checkpoint_step or 0}"
+    else:
+        state = "pending"
+    return state + (f" (stored in {s.spec.suite})" if s.spec.suite != suite_name else "")
+
+
 def _dry_run(
     suite: Any, results: Path, runs_dir: Path, workers: int
 ) -> dict[tuple[str, str], float | None]:
@@ -288,20 +303,9 @@ def _dry_run(
     states = plan(runs, ResultsStore(results), runs_dir)
     rows = []
     for s in states:
-        if s.stale:
-            state = f"stale: its data {s.stale.split(':')[-1][:12]} is not what the card pins now; reruns"
-        elif s.complete:
-            state = "complete"
-        elif s.evals_stored or s.checkpoint_step:
-            state = f"partial: {s.evals_stored} evals, checkpoint at {s.checkpoint_step or 0}"
-        else:
-            state = "pending"
-        if s.spec.suite != suite.name:
-            state += f" (stored in {s.spec.suite})"
         t = s.spec.train
-        rows.append(
-            [s.spec.key, str(t.steps), f"{t.eval_every or t.steps}×{t.eval_episodes}", state]
-        )
+        rows.append([s.spec.key, str(t.steps), f"{t.eval_every or t.steps}×{t.eval_episodes}",
+                     _state_text(s, suite.name)])  # fmt: skip
     print(render_table(["run", "steps", "eval", "state"], rows))
     todo = [s.spec for s in states if not s.complete]
     print(f"\n{len(runs)} runs, {len(runs) - len(todo)} complete, {len(todo)} to do")
