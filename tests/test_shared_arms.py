@@ -5,6 +5,7 @@ and a suite cannot share with itself or in a circle."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -265,3 +266,29 @@ def test_the_queue_order_is_suite_by_suite_then_seed_by_seed() -> None:
     seeds = [int(k[1].rsplit("seed", 1)[1]) for k in board_only]
     assert seeds == sorted(seeds)  # seed by seed (the shared hopper-medium-expert ones went first)
     assert len(queue) == len({(r.suite, r.key) for r in delayed + board})
+
+
+def test_a_queue_builds_only_its_first_suites_data_before_it_starts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A later suite's data is built by the worker that first needs it (under the cache's build
+    # lock): the queue does not hold every worker while it builds data for hours of later runs.
+    from pldt_bench.runner import driver, run_queue
+
+    built: list[list[str]] = []
+
+    def prepare(specs, progress=True, label=None):  # type: ignore[no-untyped-def]
+        built.append([s.suite for s in specs])
+        return {}
+
+    monkeypatch.setattr(driver, "prepare_datasets", prepare)
+    a = tiny_suite(tmp_path / "suites", steps=10, every=10)
+    b = tiny_suite(tmp_path / "suites", name="tiny2", steps=10, every=10)
+    out = run_queue([load_suite(a), load_suite(b)], results_root=tmp_path / "results",
+                    runs_root=tmp_path / "runs", progress=False)  # fmt: skip
+    assert built == [["tiny", "tiny"]] and len(out.done) == 4
+    # An id nothing resolves still fails before anything runs, in any suite of the queue.
+    spec = expand(load_suite(b))[0]
+    bad = dataclasses.replace(spec, config={**spec.config, "prompt_dataset": "no-such-data"})
+    failed = driver.unresolved_datasets([bad], lambda r: r.key)
+    assert list(failed) == [spec.key] and "no-such-data" in failed[spec.key]

@@ -180,6 +180,41 @@ def prepare_datasets(
     return failed
 
 
+def _prepare_first_suite(
+    todo: Sequence[RunSpec], order: Mapping[tuple[str, str], tuple[int, ...]],
+    label: Callable[[RunSpec], str], progress: bool,
+) -> dict[str, str]:  # fmt: skip
+    """The first suite's data built here, before its runs; a later suite's by the worker that
+    first needs it (under the cache's build lock), so that in a queue the other worker keeps
+    training meanwhile. Every id is resolved now (an unknown one fails here). ``todo`` is in
+    queue order. The builders' progress bars only on a terminal (in a log they are thousands
+    of lines)."""
+    import sys
+
+    if not todo:
+        return {}
+    lead = order[todo[0].suite, todo[0].key][0]
+    first = [r for r in todo if order[r.suite, r.key][0] == lead]
+    failed = prepare_datasets(first, progress=progress and sys.stderr.isatty(), label=label)
+    failed.update(unresolved_datasets(todo[len(first) :], label))
+    return failed
+
+
+def unresolved_datasets(
+    specs: Sequence[RunSpec], label: Callable[[RunSpec], str]
+) -> dict[str, str]:
+    """{run label: error} for runs naming a dataset no card or task resolves (checked without
+    building anything)."""
+    failed: dict[str, str] = {}
+    for ident, runs in datasets_needed(specs).items():
+        try:
+            resolve(ident)
+        except BenchError as exc:
+            for r in runs:
+                failed.setdefault(label(r), f"dataset {ident}: {exc}")
+    return failed
+
+
 @dataclass
 class SuiteOutcome:
     """What one `pldt-bench run` did."""
@@ -394,12 +429,7 @@ def _run_grids(
     if out.superseded:
         out.evals_before = out.evals_after = count()
     if backend == "local" or address is None:  # workers share this machine's cache
-        import sys
-
-        # The builders' progress bars only on a terminal (in a log they are thousands of lines).
-        out.failed.update(
-            prepare_datasets(todo, progress=progress and sys.stderr.isatty(), label=label)
-        )
+        out.failed.update(_prepare_first_suite(todo, order, label, progress))
     todo = [s for s in todo if label(s) not in out.failed]
 
     board = Board(len(grid), out.already_complete, enabled=progress)
