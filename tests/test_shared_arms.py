@@ -276,9 +276,11 @@ def test_a_queue_builds_only_its_first_suites_data_before_it_starts(
     from pldt_bench.runner import driver, run_queue
 
     built: list[list[str]] = []
+    real = driver.prepare_datasets
 
-    def prepare(specs, progress=True, label=None):  # type: ignore[no-untyped-def]
-        built.append([s.suite for s in specs])
+    def prepare(specs, progress=True, label=None, *, build=True):  # type: ignore[no-untyped-def]
+        if build:  # what is built before the queue starts
+            built.append([s.suite for s in specs])
         return {}
 
     monkeypatch.setattr(driver, "prepare_datasets", prepare)
@@ -290,5 +292,5 @@ def test_a_queue_builds_only_its_first_suites_data_before_it_starts(
     # An id nothing resolves still fails before anything runs, in any suite of the queue.
     spec = expand(load_suite(b))[0]
     bad = dataclasses.replace(spec, config={**spec.config, "prompt_dataset": "no-such-data"})
-    failed = driver.unresolved_datasets([bad], lambda r: r.key)
+    failed = real([bad], build=False)
     assert list(failed) == [spec.key] and "no-such-data" in failed[spec.key]

@@ -75,6 +75,7 @@ def source_checksums(
     set is what that data gives transformed now, or where that cannot be computed here."""
     moved = moves_rewards(task_id, reward_interval)
     out: set[str] = set()
+    legacy: list[str] = []  # moved-reward lines that state no source: compared once, below
     for x in lines:
         trained = x.get("dataset_checksum")
         if not trained:
@@ -84,8 +85,11 @@ def source_checksums(
         elif x.get("source_checksum"):
             out.add(str(x["source_checksum"]))
         else:
-            now = transformed_checksum(task_id, reward_interval)
-            out.add(current_checksum(task_id) if now in (None, trained) else str(trained))
+            legacy.append(str(trained))
+    if legacy:
+        now = transformed_checksum(task_id, reward_interval)
+        current = current_checksum(task_id)
+        out.update(current if now in (None, c) else c for c in legacy)
     return out
 
 

@@ -8,6 +8,7 @@ store keeps each (run, step) once, so the same command can be repeated after any
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -23,7 +24,7 @@ from pldt_bench.io import check_writable
 from pldt_bench.paths import home
 from pldt_bench.results import ResultsStore, RunRecords
 from pldt_bench.runner.backends import BACKENDS, import_ray, run_local, run_ray
-from pldt_bench.runner.currency import current_checksum, stale_data
+from pldt_bench.runner.currency import stale_data
 from pldt_bench.runner.execute import check_store, run_dir
 from pldt_bench.runner.progress import Board
 from pldt_bench.runner.runs import RunSpec, expand, stored_runs
@@ -110,10 +111,9 @@ def is_complete(store: ResultsStore, spec: RunSpec) -> bool:
 
 def stale_checksum(store: ResultsStore, spec: RunSpec, records: RunRecords | None = None) -> str:
     """:func:`~pldt_bench.runner.currency.stale_data` of a stored run ('' for a suite's own
-    data file, whose pin is the suite's business). ``records``: the run's records when the caller has read them already."""
+    data file, whose pin is the suite's business). ``records``: the run's records when the
+    caller has read them already."""
     if spec.dataset_file is not None:
-        return ""
-    if not current_checksum(spec.task_id):
         return ""
     records = records if records is not None else store.read(spec.suite, spec.key)
     return stale_data(spec.task_id, spec.reward_interval, records)
@@ -160,20 +160,23 @@ def datasets_needed(specs: Sequence[RunSpec]) -> dict[str, list[RunSpec]]:
 
 
 def prepare_datasets(
-    specs: Sequence[RunSpec], progress: bool = True, label: Callable[[RunSpec], str] | None = None
-) -> dict[str, str]:
+    specs: Sequence[RunSpec], progress: bool = True, label: Callable[[RunSpec], str] | None = None,
+    *, build: bool = True,
+) -> dict[str, str]:  # fmt: skip
     """Build (or open) every dataset the runs need, here, one at a time — not in N workers at
-    once. Returns {run label (default its key): error} for runs whose data cannot be had
-    (they are not started)."""
+    once; with ``build=False`` only check that each id resolves (nothing is built). Returns
+    {run label (default its key): error} for runs whose data cannot be had (they are not
+    started)."""
 
     label = label or (lambda r: r.key)
     failed: dict[str, str] = {}
     for ident, runs in datasets_needed(specs).items():
         try:
             spec, _ = resolve(ident)
-            if not is_built(spec.id):
-                print(f"building dataset {spec.id} (once; cached under {home()})", flush=True)
-            load_dataset(ident, progress=progress)
+            if build:
+                if not is_built(spec.id):
+                    print(f"building dataset {spec.id} (once; cached under {home()})", flush=True)
+                load_dataset(ident, progress=progress)
         except BenchError as exc:
             for r in runs:
                 failed.setdefault(label(r), f"dataset {ident}: {exc}")
@@ -189,29 +192,12 @@ def _prepare_first_suite(
     training meanwhile. Every id is resolved now (an unknown one fails here). ``todo`` is in
     queue order. The builders' progress bars only on a terminal (in a log they are thousands
     of lines)."""
-    import sys
-
     if not todo:
         return {}
     lead = order[todo[0].suite, todo[0].key][0]
     first = [r for r in todo if order[r.suite, r.key][0] == lead]
     failed = prepare_datasets(first, progress=progress and sys.stderr.isatty(), label=label)
-    failed.update(unresolved_datasets(todo[len(first) :], label))
-    return failed
-
-
-def unresolved_datasets(
-    specs: Sequence[RunSpec], label: Callable[[RunSpec], str]
-) -> dict[str, str]:
-    """{run label: error} for runs naming a dataset no card or task resolves (checked without
-    building anything)."""
-    failed: dict[str, str] = {}
-    for ident, runs in datasets_needed(specs).items():
-        try:
-            resolve(ident)
-        except BenchError as exc:
-            for r in runs:
-                failed.setdefault(label(r), f"dataset {ident}: {exc}")
+    failed.update(prepare_datasets(todo[len(first) :], label=label, build=False))
     return failed
 
 
