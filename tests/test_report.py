@@ -14,6 +14,7 @@ import pytest
 from pldt_bench.cli import main
 from pldt_bench.report import collect, render_markdown, write_report
 from pldt_bench.report.leaderboard import render_leaderboard
+from pldt_bench.report.site import render_page
 from pldt_bench.report.summary import aggregates, verdict
 from pldt_bench.results import ResultsStore
 from pldt_bench.runner import expand, load_suite
@@ -425,6 +426,16 @@ def test_score_vs_interval_and_dense_vs_delayed(tmp_path: Path) -> None:
     assert _row(part, "**hopper-medium**", "dt") == ["dt", "60.0", "55.5 (-4.5)", "1 of 3", "—"]
     # Every delayed seed below every dense one: P = 0, and 3 vs 3 seeds give p = 0.1 at best.
     assert _row(part, "**hopper-medium**", "pldt")[3:] == ["3 of 3", "0.00 [0.00, 0.00]; p 0.1"]
+    # The same table in the HTML page and the LaTeX report.
+    res = collect(load_suite(delayed), st)
+    page = render_page(res, aggregates(res, reps=100))
+    html = page.split('id="variants"', 1)[1].split("</section>", 1)[0]
+    assert "Dense vs delayed reward" in html and "<b>hopper-medium</b>" in html
+    assert '>51.0 ± 0.8 (-10.0)</td>' in html and '>0.00 [0.00, 0.00]; p 0.1</td>' in html
+    tex = write_report(load_suite(delayed), st, tmp_path / "tex", ["latex"], plots=False)
+    latex = tex["latex"].read_text().split("% Dense vs delayed reward", 1)[1]
+    assert r"pldt & 61.0 $\pm$ 0.8 & 51.0 $\pm$ 0.8 (-10.0) & 3 of 3 & 0.00 [0.00, 0.00]; p 0.1" in latex
+    assert r"P(delayed > dense) [95 \% CI]; rank test p \\" in latex
     # Suites without reward variants have no such section.
     assert "Dense vs delayed" not in render_markdown(collect(load_suite(sweep), st), None)
     rep = tmp_path / "rep.toml"

@@ -78,6 +78,10 @@ def test_a_shared_arm_is_trained_once_where_it_is_defined(
     theirs = collect(load_suite(base), store).cell("dt", "hopper-medium")
     assert theirs is not None and dt.final == theirs.final
     assert second.evals_after == 4  # the suite's evaluations, the shared run's included
+    # The board's "N evaluations in …" line names both folders the evaluations came from.
+    assert res.homes == {"exp": 2, "tiny": 2}
+    assert res.stored_in() == "`results/exp/` (2) and `results/tiny/` (2, shared runs)"
+    assert collect(load_suite(base), store).stored_in() == "`results/tiny/`"
     # The suite's report and its evaluations.csv include the shared run (stored under `tiny`).
     assert main(["report", str(exp), "--results", str(results), "--out", str(tmp_path / "rep"),
                  "--no-plots"]) == 0  # fmt: skip

@@ -24,6 +24,7 @@ from pldt_bench.report.tables import (
     direction_table,
     direction_tasks,
     improvement_table,
+    latex_from_md,
     md_table,
     reported_table,
     score_table,
@@ -343,10 +344,13 @@ def write_report(
             suite.name, written["evaluations"], runs=stored_runs(store, suite.name, expand(suite))
         )
     if "latex" in formats:
-        tex = (
-            "\n\n".join(f"% {WHICH[w]}\n{score_table(res, w, 'latex')}" for w in ("final", "best"))
-            + "\n"
-        )
+        parts = [f"% {WHICH[w]}\n{score_table(res, w, 'latex')}" for w in ("final", "best")]
+        kind, groups = variant_groups(res)
+        parts += [f"% {VARIANT_HEADINGS[kind][0]}: {task}\n{latex_from_md(variant_table(res, cols))}"
+                  for task, cols in groups]  # fmt: skip
+        parts += [f"% {DIRECTION_HEADING[0]}: {task}\n{latex_from_md(direction_table(res, task))}"
+                  for task in direction_tasks(res)]  # fmt: skip
+        tex = "\n\n".join(parts) + "\n"
         written["latex"] = atomic_write_text(out / "report.tex", tex)
     return written
 

@@ -206,7 +206,7 @@ def suite_board(
     lines = [f"{h} {suite.description or suite.name}", ""]
     lines += [f"Suite `{suite.name}`. Measured {res.measured()}; seeds "
               f"{suite.seeds_text()}; {res.n_evals} evaluations in "
-              f"`{results_label}{suite.name}/`.", ""]  # fmt: skip
+              f"{res.stored_in(results_label)}.", ""]  # fmt: skip
     statement = _pldt_vs_dt(res, agg)
     if statement:
         lines += [f"**{statement}**", ""]

@@ -28,7 +28,13 @@ from typing import Any
 
 from pldt_bench.catalog.suites import list_suites
 from pldt_bench.io import atomic_write_text
-from pldt_bench.report import DIRECTION_HEADING, REPORTED, budget_table, notes
+from pldt_bench.report import (
+    DIRECTION_HEADING,
+    REPORTED,
+    VARIANT_HEADINGS,
+    budget_table,
+    notes,
+)
 from pldt_bench.report.leaderboard import (
     MAIN,
     PLOTS,
@@ -49,6 +55,8 @@ from pldt_bench.report.tables import (
     improvement_table,
     reported_table,
     row_best,
+    variant_groups,
+    variant_table,
 )
 from pldt_bench.results import ResultsStore
 from pldt_bench.runner.runs import load_suite
@@ -235,7 +243,7 @@ def render_page(
     parts.append(
         f'<p class="meta">Suite <code>{_e(s.name)}</code>. Measured {_e(res.measured())}; '
         f"seeds {_e(s.seeds_text())}; {res.n_evals} evaluations in "
-        f"<code>{_e(results_label + s.name)}/</code>. Scores are normalised (100 × (R − random) "
+        f"{_md_inline(res.stored_in(results_label))}. Scores are normalised (100 × (R − random) "
         "/ (expert − random)) unless marked raw; mean ± std over seeds. Hover a score for its "
         "provenance; click a column header to sort.</p>"
     )
@@ -246,6 +254,12 @@ def render_page(
                      + "</ul></div>")  # fmt: skip
     for which in ("final", "best"):
         parts.append(_section(WHICH[which], which, score_table_html(res, which)))
+    kind, groups = variant_groups(res)
+    if groups:
+        title, text = VARIANT_HEADINGS[kind]
+        parts.append(_section(title, "variants", f"<p>{_md_inline(text)}</p>" + "".join(
+            f"<p><b>{_e(t)}</b></p>" + md_table_html(variant_table(res, cols))
+            for t, cols in groups)))  # fmt: skip
     if directed := direction_tasks(res):
         title, text = DIRECTION_HEADING
         parts.append(_section(title, "directions", f"<p>{_e(text)}</p>" + "".join(

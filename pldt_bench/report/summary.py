@@ -157,6 +157,21 @@ class SuiteResults:
     """Suite tasks left out because nothing of them is stored (``collect(only_stored=True)``)."""
     dates: Mapping[str, int] = field(default_factory=dict)
     """UTC date (YYYY-MM-DD) → evaluations stored that day, oldest first."""
+    homes: Mapping[str, int] = field(default_factory=dict)
+    """Suite folder → evaluations read from it: the suite's own first, then the folders of its
+    shared arms' runs."""
+
+    def stored_in(self, results_label: str = "results/") -> str:
+        """Where the evaluations were read from, e.g. "`results/sparse-sweep/`" or, with shared
+        arms, "`results/sparse-sweep/` (144) and `results/cpu-leaderboard/` (72, shared runs)"
+        (Markdown; plain folder names, so the HTML page can escape them itself)."""
+        own = self.suite.name
+        others = [(h, n) for h, n in self.homes.items() if h != own]
+        if not others:
+            return f"`{results_label}{own}/`"
+        parts = [f"`{results_label}{own}/` ({self.homes.get(own, 0)})"]
+        parts += [f"`{results_label}{h}/` ({n}, shared runs)" for h, n in others]
+        return ", ".join(parts[:-1]) + " and " + parts[-1]
 
     def measured(self) -> str:
         """When the evaluations were made: one date, or the range with the count per date
@@ -298,7 +313,12 @@ def collect(
     days: dict[str, int] = {}
     for t in sorted(times):
         days[t[:10]] = days.get(t[:10], 0) + 1
-    return SuiteResults(suite, agents, tasks, cells, headers, n, latest, not_run, days)
+    home_of = {spec.key: spec.suite for spec in grid}
+    homes: dict[str, int] = {suite.name: 0}
+    for key, r in stored.items():
+        h = home_of.get(key, suite.name)
+        homes[h] = homes.get(h, 0) + len(r.evals)
+    return SuiteResults(suite, agents, tasks, cells, headers, n, latest, not_run, days, homes)
 
 
 # ---------------------------------------------------------------------------- aggregates

@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -170,6 +171,23 @@ def latex_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
         out.append(" & ".join([_tex(r[0]), *r[1:]]) + r" \\")
     out += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(out)
+
+
+def latex_from_md(md: str) -> str:
+    """A Markdown table (as :func:`md_table` writes it) as a booktabs tabular: ``±`` as
+    ``$\\pm$``, ``**bold**`` as ``\\textbf``, ``†`` as ``\\dag``; every cell escaped like
+    :func:`latex_table`'s first column."""
+    lines = [x for x in md.strip().splitlines() if x.startswith("|")]
+    cells = [[c.strip() for c in x.strip().strip("|").split("|")] for x in lines]
+    if len(cells) < 2:
+        return ""
+
+    def tex(c: str) -> str:
+        c = re.sub(r"\*\*([^*]+)\*\*", r"\\textbf{\1}", _tex(c).replace("±", r"$\pm$"))
+        return c.replace("†", r"\dag{}")
+
+    head, rows = cells[0], cells[2:]
+    return latex_table(head, [[r[0].strip("*"), *(tex(c) for c in r[1:])] for r in rows])
 
 
 def _iv(iv: Interval, runs: int) -> str:
