@@ -128,6 +128,26 @@ def test_same_seed_same_weights_other_seed_differs() -> None:
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
 
 
+@pytest.mark.parametrize("top_fraction", [1.0, 0.5])
+def test_reward_timing_blind_holds_bc_trains_the_same_on_delayed_and_interval_rewards(
+    top_fraction: float,
+) -> None:
+    """BC's ``reward_timing_blind`` (a reward-variant table names it a control) is a fact:
+    the same weights from dense, delayed and every-5-steps rewards, top_fraction or not."""
+    from pldt_bench.data.transforms import delayed_rewards, interval_rewards
+
+    data, task = point_data(n_episodes=8)
+    cfg = BCConfig(hidden_dim=16, batch_size=16, top_fraction=top_fraction)
+    states = []
+    for d in (data, delayed_rewards(data), interval_rewards(data, 5)):
+        assert d is data or not np.array_equal(d.rewards, data.rewards)
+        agent = BC(task, cfg, 0)
+        train(agent, d, 5, batch_size=16)
+        states.append(agent.state_dict())
+    assert BC.reward_timing_blind
+    assert all(torch.equal(s[k], states[0][k]) for s in states[1:] for k in s)
+
+
 def test_save_load_round_trip(tmp_path) -> None:
     data, task = point_data(n_episodes=4)
     cfg = BCConfig(hidden_dim=32)

@@ -420,9 +420,12 @@ def test_score_vs_interval_and_dense_vs_delayed(tmp_path: Path) -> None:
         'tasks = ["hopper-medium", "hopper-medium-delayed", "walker2d-medium"]'))  # fmt: skip
     fill(st, delayed, {("dt", "hopper-medium"): [60.0], ("dt", "hopper-medium-delayed"): [55.5],
                        ("pldt", "hopper-medium"): [60.0, 61.0, 62.0],
-                       ("pldt", "hopper-medium-delayed"): [50.0, 51.0, 52.0]})  # fmt: skip
+                       ("pldt", "hopper-medium-delayed"): [50.0, 51.0, 52.0],
+                       ("bc", "hopper-medium"): [40.0], ("bc", "hopper-medium-delayed"): [41.0]})  # fmt: skip
     md = render_markdown(collect(load_suite(delayed), st), None)
     part = md.split("## Dense vs delayed reward", 1)[1]
+    # BC reads no per-step reward: its row is named a control, the sequence models' are not.
+    assert "\nbc reads no per-step reward, at most each trajectory's total return" in part
     assert _row(part, "**hopper-medium**", "dt") == ["dt", "60.0", "55.5 (-4.5)", "1 of 3", "—"]
     # Every delayed seed below every dense one: P = 0, and 3 vs 3 seeds give p = 0.1 at best.
     assert _row(part, "**hopper-medium**", "pldt")[3:] == ["3 of 3", "0.00 [0.00, 0.00]; p 0.1"]

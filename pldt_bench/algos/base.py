@@ -201,6 +201,9 @@ class Agent(ABC):
     batch_kind: ClassVar[str] = "segments"
     supports_discrete: ClassVar[bool] = False
     supports_continuous: ClassVar[bool] = True
+    reward_timing_blind: ClassVar[bool] = False
+    """True when training reads no per-step reward, at most each trajectory's total return
+    (which delayed and interval rewards keep): in a reward-variant table the agent is a control."""
 
     def __init__(self, task: TaskInfo, config: Any, seed: int, device: str = "cpu") -> None:
         if task.discrete and not self.supports_discrete:

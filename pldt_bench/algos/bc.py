@@ -139,6 +139,7 @@ class BC(Agent):
     Config = BCConfig
     batch_kind = "transitions"
     supports_discrete = True
+    reward_timing_blind = True  # top_fraction ranks by total return; nothing else reads rewards
 
     def __init__(self, task: TaskInfo, config: BCConfig, seed: int, device: str = "cpu") -> None:
         super().__init__(task, config, seed, device)

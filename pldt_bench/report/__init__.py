@@ -27,6 +27,7 @@ from pldt_bench.report.tables import (
     latex_from_md,
     md_table,
     reported_table,
+    reward_timing_controls,
     score_table,
     summary_csv,
     variant_groups,
@@ -230,6 +231,8 @@ def variant_section(res: SuiteResults, h: str = "#") -> list[str]:
     lines = [f"{h}# {title}", "", text, ""]
     for task, cols in groups:
         lines += [f"**{task}**", "", variant_table(res, cols), ""]
+        if control := reward_timing_controls(res, cols):
+            lines += [control, ""]
     return lines
 
 

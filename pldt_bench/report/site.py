@@ -54,6 +54,7 @@ from pldt_bench.report.tables import (
     full_seeds,
     improvement_table,
     reported_table,
+    reward_timing_controls,
     row_best,
     variant_groups,
     variant_table,
@@ -259,6 +260,7 @@ def render_page(
         title, text = VARIANT_HEADINGS[kind]
         parts.append(_section(title, "variants", f"<p>{_md_inline(text)}</p>" + "".join(
             f"<p><b>{_e(t)}</b></p>" + md_table_html(variant_table(res, cols))
+            + (f"<p>{_e(c)}</p>" if (c := reward_timing_controls(res, cols)) else "")
             for t, cols in groups)))  # fmt: skip
     if directed := direction_tasks(res):
         title, text = DIRECTION_HEADING

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from pldt_bench.algos.registry import config_for
+from pldt_bench.algos.registry import agent_class, config_for
 from pldt_bench.catalog import get_task
 from pldt_bench.catalog.agents import load_card
 from pldt_bench.catalog.suites import AgentEntry
@@ -325,6 +325,23 @@ def variant_groups(res: SuiteResults) -> tuple[str, list[tuple[str, list[tuple[s
         if any((c := res.cell(a, lab)) is not None and c.curves for a in res.agents for _, lab in g[1])
     ]  # fmt: skip
     return kind, stored
+
+
+def reward_timing_controls(res: SuiteResults, columns: Sequence[tuple[str, str]]) -> str:
+    """A line naming the agents of a variant table that read no per-step reward (their class's
+    ``reward_timing_blind``): a change in their rows is seed noise or a change of code between
+    their runs, not the reward's timing. Empty when there are none."""
+    labels = [lab for _, lab in columns]
+    entries = {e.id: e for e in res.suite.agents}
+    blind = [a for a in res.agents if a in entries
+             and agent_class(load_card(entries[a].card)).reward_timing_blind
+             and any((c := res.cell(a, lab)) is not None and c.curves for lab in labels)]  # fmt: skip
+    if not blind:
+        return ""
+    who = ", ".join(blind) + (" reads" if len(blind) == 1 else " read")
+    return (f"{who} no per-step reward, at most each trajectory's total return, which "
+            "these variants keep: a control, whose change is seed noise or a change of code "
+            "between runs (their revisions: Provenance), not the reward's timing.")  # fmt: skip
 
 
 def variant_table(
