@@ -434,10 +434,13 @@ def test_score_vs_interval_and_dense_vs_delayed(tmp_path: Path) -> None:
     page = render_page(res, aggregates(res, reps=100))
     html = page.split('id="variants"', 1)[1].split("</section>", 1)[0]
     assert "Dense vs delayed reward" in html and "<b>hopper-medium</b>" in html
-    assert '>51.0 ± 0.8 (-10.0)</td>' in html and '>0.00 [0.00, 0.00]; p 0.1</td>' in html
+    assert ">51.0 ± 0.8 (-10.0)</td>" in html and ">0.00 [0.00, 0.00]; p 0.1</td>" in html
     tex = write_report(load_suite(delayed), st, tmp_path / "tex", ["latex"], plots=False)
     latex = tex["latex"].read_text().split("% Dense vs delayed reward", 1)[1]
-    assert r"pldt & 61.0 $\pm$ 0.8 & 51.0 $\pm$ 0.8 (-10.0) & 3 of 3 & 0.00 [0.00, 0.00]; p 0.1" in latex
+    assert (
+        r"pldt & 61.0 $\pm$ 0.8 & 51.0 $\pm$ 0.8 (-10.0) & 3 of 3 & 0.00 [0.00, 0.00]; p 0.1"
+        in latex
+    )
     assert r"P(delayed > dense) [95 \% CI]; rank test p \\" in latex
     # Suites without reward variants have no such section.
     assert "Dense vs delayed" not in render_markdown(collect(load_suite(sweep), st), None)
