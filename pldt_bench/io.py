@@ -146,14 +146,16 @@ def check_writable(folder: str | Path, what: str = "output") -> Path:
     """Create `folder` if needed and prove it takes a file (cheap: one empty temp file), so a
     read-only or full home is refused before any expensive work starts."""
     folder = Path(folder)
+    probe = folder / f".write-test-{os.getpid()}"
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / f".write-test-{os.getpid()}"
-        with open(probe, "wb") as f:
-            f.write(b"x")
-            f.flush()
-            os.fsync(f.fileno())
-        probe.unlink()
+        try:
+            with open(probe, "wb") as f:
+                f.write(b"x")
+                f.flush()
+                os.fsync(f.fileno())
+        finally:
+            probe.unlink(missing_ok=True)  # a full disk leaves it created but empty
     except OSError as exc:
         err = disk_error(exc, folder)
         if err is None:

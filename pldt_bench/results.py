@@ -116,6 +116,8 @@ def _eval_problem(obj: Mapping[str, Any]) -> str | None:
         not isinstance(normalized, list) or not all(_finite(r) for r in normalized)
     ):
         return "its 'normalized' is not a list of finite numbers"
+    if normalized is not None and len(normalized) != len(returns):
+        return f"it has {len(returns)} 'returns' but {len(normalized)} 'normalized' scores"
     return None
 
 
@@ -138,7 +140,7 @@ def _read_lines(path: Path) -> tuple[list[tuple[int, dict[str, Any]]], list[str]
             if not isinstance(obj, dict):
                 raise ValueError("not an object")
         except (ValueError, RecursionError):
-            if not last:
+            if not last or b"\0" in raw:  # a torn write holds no NUL bytes; a disk fault may
                 problems.append(
                     f"{path}:{i + 1}: not valid JSON (edited by hand?); restore it from git or "
                     "delete the line"
@@ -148,11 +150,15 @@ def _read_lines(path: Path) -> tuple[list[tuple[int, dict[str, Any]]], list[str]
     return out, problems
 
 
-def read_run(path: str | Path, key: str = "") -> RunRecords:
-    """One run file, tolerating a torn last line. Malformed lines are skipped and listed in
-    ``problems`` (file:line); an identical duplicate of a (run, step) is dropped; a second line
-    for a stored step with *different* content is a DataError naming both lines."""
+def read_run(path: str | Path, key: str = "", suite: str = "") -> RunRecords:
+    """One run file, tolerating a torn last line. Malformed lines, lines of another run or
+    suite (given ``key``, ``suite``) and a second header of another configuration are skipped
+    and listed in ``problems`` (file:line); an identical duplicate of a (run, step) is dropped;
+    a second line for a stored step with *different* content is a DataError naming both lines;
+    a broken or looping symlink is a DataError."""
     path = Path(path)
+    if path.is_symlink() and not path.exists():
+        raise DataError(f"{path} is a broken or looping symlink; delete it (or point it at a file)")
     lines, problems = _read_lines(path) if path.exists() else ([], [])
     header = None
     evals: dict[int, tuple[int, dict[str, Any]]] = {}
@@ -170,7 +176,19 @@ def read_run(path: str | Path, key: str = "") -> RunRecords:
         if key and obj.get("run") not in (None, key):
             problems.append(f"{where}: a line of run {obj.get('run')!r}, not {key!r} (a copy?)")
             continue
+        if suite and obj.get("suite") not in (None, suite):
+            problems.append(
+                f"{where}: a line of suite {obj.get('suite')!r}, not {suite!r} (a copy?); "
+                "not counted"
+            )
+            continue
         if obj.get("kind") == "run":
+            if header is not None and obj.get("config_hash") != header.get("config_hash"):
+                problems.append(
+                    f"{where}: a second run header, of another configuration (config_hash "
+                    f"{obj.get('config_hash')!r}, the first {header.get('config_hash')!r}); "
+                    "delete the lines that are not this run's"
+                )
             header = header or obj
         elif obj.get("kind") == "eval":
             bad = _eval_problem(obj)
@@ -268,7 +286,7 @@ class ResultsStore:
         return RunFile(self.run_path(suite, key))
 
     def read(self, suite: str, key: str) -> RunRecords:
-        return read_run(self.run_path(suite, key), key)
+        return read_run(self.run_path(suite, key), key, suite)
 
     def suites(self) -> list[str]:
         """Suites with at least one run file."""
@@ -295,7 +313,7 @@ class ResultsStore:
                 self._report(f"{path}: not a run file of suite {suite!r} (expected "
                              "<agent>/<task>/seed<k>.jsonl); not counted", report)  # fmt: skip
                 continue
-            records = read_run(path, key)
+            records = read_run(path, key, suite)
             for problem in records.problems:
                 self._report(problem, report)
             out[key] = records

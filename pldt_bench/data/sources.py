@@ -118,6 +118,19 @@ def _real(f: Any, name: str, path: Path, ndim: int) -> np.ndarray:
     return np.asarray(node[()])
 
 
+def _f32(arr: np.ndarray, name: str, path: Path) -> np.ndarray:
+    """`arr` as float32; values beyond float32's range are refused here, by name (the cast
+    would turn them into inf, with a numpy warning, and the finiteness check blame inf)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = arr.astype(np.float32, copy=False)
+    if out is not arr and np.isinf(out).any() and not np.isinf(arr).any():
+        raise DataError(
+            f"{path}: {name!r} holds values beyond float32's range (±3.4e38, largest "
+            f"{float(np.nanmax(np.abs(arr))):.3g}); is this the task's data?"
+        )
+    return out
+
+
 def _flags(f: Any, name: str, path: Path) -> np.ndarray:
     """A D4RL flag array (terminals, timeouts) as bools: booleans, or numbers that are 0 or 1
     (a 0.5 would otherwise mark every such step an episode end)."""
@@ -178,9 +191,14 @@ def read_d4rl_hdf5(path: str | Path, *, append_goal: bool = False) -> EpisodeSet
         if nxt is not None:
             nxt = np.concatenate([nxt, goal], axis=1)  # the goal stays put within an episode
     if np.issubdtype(act.dtype, np.integer):
+        if act.ndim > 1 and int(np.prod(act.shape[1:])) != 1:
+            raise DataError(
+                f"{path}: 'actions' are integers of shape {act.shape}: discrete actions are one "
+                f"index per step, shape ({n},); continuous ones must be stored as floats"
+            )
         act = act.astype(np.int64).reshape(-1)
     else:
-        act = act.astype(np.float32, copy=False)
+        act = _f32(act, "actions", path)
     ends = terminals | timeouts
     ends[-1] = True
     last = np.flatnonzero(ends)  # (E,) index of each episode's last step
@@ -220,13 +238,13 @@ def _read_d4rl_arrays(path: Path, append_goal: bool) -> _D4RLArrays:
                     if missing == ["timeouts"] else ""
                 )  # fmt: skip
                 raise DataError(f"{path} lacks the D4RL key {missing[0]!r}{hint}")
-            obs = _real(f, "observations", path, ndim=2).astype(np.float32, copy=False)
+            obs = _f32(_real(f, "observations", path, ndim=2), "observations", path)
             act = _real(f, "actions", path, ndim=1)
-            rew = _real(f, "rewards", path, ndim=1).astype(np.float32, copy=False).reshape(-1)
+            rew = _f32(_real(f, "rewards", path, ndim=1), "rewards", path).reshape(-1)
             terminals = _flags(f, "terminals", path)
             timeouts = _flags(f, "timeouts", path)
             nxt = (
-                _real(f, "next_observations", path, ndim=2).astype(np.float32, copy=False)
+                _f32(_real(f, "next_observations", path, ndim=2), "next_observations", path)
                 if "next_observations" in f else None
             )  # fmt: skip
             goal = None
@@ -236,7 +254,7 @@ def _read_d4rl_arrays(path: Path, append_goal: bool) -> _D4RLArrays:
                         f"{path} has no 'infos/goal', which this goal-reaching task needs "
                         "appended to the observation; is it a Maze2D file?"
                     )
-                goal = _real(f, "infos/goal", path, ndim=2).astype(np.float32, copy=False)
+                goal = _f32(_real(f, "infos/goal", path, ndim=2), "infos/goal", path)
     except (OSError, KeyError, TypeError, ValueError) as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
         raise DataError(f"{path} is truncated or corrupt ({first}); fetch the file again") from None

@@ -17,13 +17,16 @@ from pldt_bench.environments import make_task_env
 def load_training_set(
     task: TaskSpec, dataset_file: str | None = None, progress: bool = True
 ) -> EpisodeSet:
-    """The task's training set: a user's .npz (checked against the task's spaces, its rewards
-    delayed when the task is a delayed variant), or the dataset cache (built on first use)."""
+    """The task's training set: a user's .npz (checked against the task's spaces and action box
+    as ``datasets import`` checks a file; its rewards delayed when the task is a delayed
+    variant), or the dataset cache (built on first use)."""
     if dataset_file:
         episodes = EpisodeSet.load_npz(dataset_file)
         env = make_task_env(task)
         try:
-            episodes.check_spaces(env.observation_space, env.action_space)
+            episodes.check_spaces(
+                env.observation_space, env.action_space, box_tolerance=cache.ACTION_BOX_TOLERANCE
+            )
         finally:
             env.close()
         # A delayed task trains on delayed rewards; a user's dense file is transformed like the

@@ -30,6 +30,7 @@ from pldt_bench.errors import BenchError
 from pldt_bench.io import (
     atomic_write_bytes,
     atomic_write_text,
+    disk_error,
     read_json,
     sha256_bytes,
     sha256_file,
@@ -106,10 +107,44 @@ def save_checkpoint(
     elapsed: float,
     keep: int,
 ) -> None:
-    """Weights + trainer state into step_N/, then the latest.json pointer, then prune."""
+    """Weights + trainer state into step_N/, then the latest.json pointer, then prune. A write
+    that fails (a full disk) removes the unfinished step_N/ and raises one line naming it;
+    latest.json still names the previous checkpoint, which a rerun resumes from."""
     ckpt_root = run_dir / "checkpoints"
     name = f"step_{step:08d}"
     folder = ckpt_root / name
+    try:
+        _write_checkpoint(agent, optimizers, schedulers, generators, folder, step, elapsed)
+    except OSError as exc:
+        if _pointed_at(ckpt_root) != name:  # never the checkpoint latest.json names
+            shutil.rmtree(folder, ignore_errors=True)
+        err = disk_error(exc, folder)
+        if err is None:
+            raise
+        raise err from None
+    old = sorted(p for p in ckpt_root.glob("step_*") if p.is_dir() and p.name != name)
+    for p in old[: max(0, len(old) - (keep - 1))]:
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def _pointed_at(ckpt_root: Path) -> str | None:
+    """The folder name latest.json names, or None (absent or unreadable)."""
+    try:
+        data = json.loads((ckpt_root / "latest.json").read_text("utf-8"))
+    except (OSError, ValueError):
+        return None
+    return data.get("dir") if isinstance(data, dict) else None
+
+
+def _write_checkpoint(
+    agent: Agent,
+    optimizers: Mapping[str, torch.optim.Optimizer],
+    schedulers: Mapping[str, Any],
+    generators: Generators,
+    folder: Path,
+    step: int,
+    elapsed: float,
+) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     agent.save(folder / "agent")
     numpy_json, torch_gens = _generator_states(generators)
@@ -137,12 +172,9 @@ def save_checkpoint(
                            "step": step, "files": files}, indent=1).encode()  # fmt: skip
     atomic_write_bytes(folder / MANIFEST_FILE, manifest)
     atomic_write_text(
-        ckpt_root / "latest.json",
-        json.dumps({"step": step, "dir": name, "manifest": sha256_bytes(manifest)}),
+        folder.parent / "latest.json",
+        json.dumps({"step": step, "dir": folder.name, "manifest": sha256_bytes(manifest)}),
     )
-    old = sorted(p for p in ckpt_root.glob("step_*") if p.is_dir() and p.name != name)
-    for p in old[: max(0, len(old) - (keep - 1))]:
-        shutil.rmtree(p, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------- finding

@@ -1,0 +1,158 @@
+"""Bad artefacts and full disks found by a QA pass (2026-12-22), each once a traceback, a silent
+acceptance or a file left behind: a full disk mid-checkpoint, the write probe on a full disk,
+data given by file whose actions leave the task's box, D4RL arrays of the wrong kind, results
+lines that are not the run's, a looping symlink in place of a results file."""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from conftest import hopper_episodes
+from test_cache import calls  # noqa: F401  (fake generation and spaces: no real build)
+from test_faults import _d4rl, _line, one_line
+from test_trainer import TASK, TINY
+
+from pldt_bench import io as pio
+from pldt_bench.algos.registry import make_agent
+from pldt_bench.catalog import get_task
+from pldt_bench.data import cache
+from pldt_bench.data.episodes import EpisodeSet
+from pldt_bench.data.training_set import load_training_set
+from pldt_bench.errors import BenchError, DataError
+from pldt_bench.results import ResultsStore, read_run
+from pldt_bench.training import TrainConfig, checkpoints, train
+
+
+@pytest.fixture(scope="module")
+def episodes() -> EpisodeSet:
+    return hopper_episodes()
+
+
+def _enospc(*_: object, **__: object) -> None:
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+# ---------------------------------------------------------------------------- full disks
+def test_a_full_disk_mid_checkpoint_leaves_the_previous_one_and_names_the_folder(
+    episodes: EpisodeSet, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Before: "cannot write a folder: the disk is full" and an empty step_00000010/ left."""
+    cfg = TrainConfig(steps=10, eval_every=0, eval_episodes=1, log_every=5, checkpoint_every=5,
+                      eval_max_episode_steps=10, keep_checkpoints=3)  # fmt: skip
+    run = tmp_path / "run"
+    real = checkpoints.atomic_write_bytes
+
+    def fill_at_ten(path: Path, data: bytes) -> Path:
+        if "step_00000010" in str(path):
+            _enospc()
+        return real(path, data)
+
+    monkeypatch.setattr(checkpoints, "atomic_write_bytes", fill_at_ten)
+    with pytest.raises(BenchError, match="the disk is full") as info:
+        train(make_agent("dt", TASK, episodes, 0, TINY), episodes, TASK, cfg, run, progress=False)
+    assert "step_00000010" in one_line(info.value)
+    ckpt = run / "checkpoints"
+    assert sorted(p.name for p in ckpt.iterdir()) == ["latest.json", "step_00000005"]
+    assert checkpoints.latest(run) == (5, ckpt / "step_00000005")
+    monkeypatch.setattr(checkpoints, "atomic_write_bytes", real)  # room again: it resumes
+    train(make_agent("dt", TASK, episodes, 0, TINY), episodes, TASK, cfg, run, progress=False)
+    assert checkpoints.latest(run) == (10, ckpt / "step_00000010")
+
+
+def test_the_write_probe_on_a_full_disk_leaves_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Before: a 0-byte .write-test-<pid> stayed behind (it was unlinked only on success)."""
+    monkeypatch.setattr(os, "fsync", _enospc)
+    with pytest.raises(BenchError, match="the disk is full"):
+        pio.check_writable(tmp_path / "results", "results")
+    assert list((tmp_path / "results").iterdir()) == []
+
+
+# ---------------------------------------------------------------------------- data files
+def test_a_dataset_file_is_held_to_the_action_box_as_an_import_is(
+    episodes: EpisodeSet, tmp_path: Path
+) -> None:
+    """Before: `train --dataset-file` and a suite's dataset_file trained on actions 5× outside
+    the box, which `datasets import` refuses."""
+    path = tmp_path / "mine.npz"
+    episodes.save_npz(path)
+    assert load_training_set(get_task("hopper-medium"), str(path)).n_steps == episodes.n_steps
+    dataclasses.replace(episodes, actions=episodes.actions * 5.0).save_npz(tmp_path / "wide.npz")
+    with pytest.raises(DataError, match="actions lie outside the task's action box") as info:
+        load_training_set(get_task("hopper-medium"), str(tmp_path / "wide.npz"))
+    one_line(info.value)
+
+
+@pytest.mark.usefixtures("calls")
+@pytest.mark.parametrize(
+    ("over", "match"),
+    [
+        # Before: "actions has 900 rows but rewards has 300" (the integer actions were flattened).
+        ({"actions": np.ones((100, 3), np.int64)}, r"integers of shape \(100, 3\): discrete"),
+        # Before: a 3-line numpy RuntimeWarning, then "holds NaN or inf".
+        ({"observations": np.full((100, 11), 1e300)}, "beyond float32's range"),
+    ],
+)
+def test_d4rl_arrays_of_the_wrong_kind_say_what_is_wrong(
+    tmp_path: Path, over: dict, match: str, recwarn: pytest.WarningsRecorder
+) -> None:
+    path = _d4rl(tmp_path / "f.hdf5", **over)
+    with pytest.raises(DataError, match=match) as info:
+        cache.import_dataset("hopper-medium", d4rl=path, progress=False)
+    one_line(info.value)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+    assert h5py.is_hdf5(path)
+
+
+# ---------------------------------------------------------------------------- results lines
+def _eval(**kw: object) -> str:
+    return json.dumps({"format": "pldt-bench-result", "format_version": 1, "kind": "eval",
+                       **_line(10, [1.0]), **kw}) + "\n"  # fmt: skip
+
+
+def test_results_lines_that_are_not_the_runs_are_reported_not_counted(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before: another suite's lines, a second header of another configuration and 'returns'
+    beside fewer 'normalized' were counted without a word; a file of NUL bytes was skipped
+    silently."""
+    store = ResultsStore(tmp_path)
+    rf = store.run_file("s", "dt/hopper-medium/seed0")
+    rf.write_header({"suite": "s", "run": "dt/hopper-medium/seed0", "config_hash": "sha256:x"})
+    rf.write_eval(_line(10, [1.0]))
+    with open(rf.path, "a") as f:
+        f.write(_eval(step=20, suite="other"))
+        f.write(_eval(step=30, returns=[1.0, 2.0, 3.0], normalized=[1.0]))
+        f.write(json.dumps({"format": "pldt-bench-result", "format_version": 1, "kind": "run",
+                            "run": "dt/hopper-medium/seed0", "config_hash": "sha256:z"}) + "\n")  # fmt: skip
+    nul = store.run_path("s", "dt/hopper-medium/seed1")
+    nul.write_bytes(b"\0" * 100)
+    runs = store.runs("s")
+    assert runs["dt/hopper-medium/seed0"].steps_done == {10}
+    assert runs["dt/hopper-medium/seed0"].header["config_hash"] == "sha256:x"
+    assert runs["dt/hopper-medium/seed1"].evals == ()
+    err = capsys.readouterr().err
+    assert f"{rf.path}:3: a line of suite 'other', not 's'" in err
+    assert f"{rf.path}:4: it has 3 'returns' but 1 'normalized' scores" in err
+    assert f"{rf.path}:5: a second run header, of another configuration" in err
+    assert f"{nul}:1: not valid JSON" in err
+
+
+def test_a_looping_symlink_in_place_of_a_results_file_is_one_line(tmp_path: Path) -> None:
+    """Before: `run` failed on it with a bare OSError (rc 1) and `report` skipped it silently."""
+    path = tmp_path / "s" / "dt" / "hopper-medium" / "seed0.jsonl"
+    path.parent.mkdir(parents=True)
+    path.symlink_to(path)
+    with pytest.raises(DataError, match="broken or looping symlink; delete it") as info:
+        read_run(path)
+    one_line(info.value)
+    with pytest.raises(DataError, match="looping symlink"):
+        ResultsStore(tmp_path).runs("s")
