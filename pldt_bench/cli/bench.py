@@ -4,10 +4,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
+from pldt_bench.cli.common import check_file_target, count, json_text
 from pldt_bench.errors import BenchError
 
 
@@ -28,7 +28,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--no-cards", action="store_true", help="skip the cards' own settings")
     b.add_argument("--agent", action="append", default=[], metavar="ID",
                    help="only this agent id (repeatable)")  # fmt: skip
-    b.add_argument("--steps", type=int, default=8, help="timed updates per row (default 8)")
+    b.add_argument("--steps", type=count(1), default=8, help="timed updates per row (default 8)")
     b.add_argument("--quick", action="store_true",
                    help="a few seconds per agent: small GEMMs, 2 steps, 10 envs (a smoke test; "
                    "never saved)")  # fmt: skip
@@ -41,8 +41,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _cmd(args: argparse.Namespace) -> int:
     out = Path(args.json) if args.json else None
-    if out is not None and not out.parent.is_dir():
-        raise BenchError(f"--json {out}: folder {out.parent} does not exist")
+    if out is not None:  # before minutes of timing: written in place, so /dev/stdout works
+        if not out.parent.is_dir():
+            raise BenchError(f"--json {out}: folder {out.parent} does not exist")
+        check_file_target("--json", out, devices=True)
     if args.save and args.quick:
         raise BenchError("--quick figures are not saved (too few steps): drop --save or --quick")
     from pldt_bench.bench import render, run_bench, save
@@ -51,7 +53,7 @@ def _cmd(args: argparse.Namespace) -> int:
     result = run_bench(args.task, suites, not args.no_cards, args.agent, args.steps, args.quick)
     print(render(result))
     if out is not None:
-        out.write_text(json.dumps(result, indent=2, default=str) + "\n", encoding="utf-8")
+        out.write_text(json_text(result, default=str) + "\n", encoding="utf-8")
         print(f"wrote {out}", file=sys.stderr)
     if args.save:
         print(f"saved {save(result)}", file=sys.stderr)

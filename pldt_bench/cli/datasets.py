@@ -9,11 +9,10 @@ s, printed as one line by the top-level CLI.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from typing import Any
 
 from pldt_bench.catalog.datasets import DatasetSpec, dataset_registry
+from pldt_bench.cli.common import ANY_SEED, count, print_json
 from pldt_bench.data import cache, sources
 from pldt_bench.errors import BenchError
 
@@ -111,8 +110,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--from-dqn-replay", metavar="DIR",
         help="a DQN-replay game folder (<Game>/1/replay_logs), sampled with DT's 1%% protocol",
     )  # fmt: skip
-    q.add_argument("--n-steps", type=int, help="DQN-replay: transitions to sample (DT's 500k)")
-    q.add_argument("--seed", type=int, help="DQN-replay: sampling seed (card's)")
+    q.add_argument("--n-steps", type=count(1), help="DQN-replay: transitions to sample (DT's 500k)")
+    q.add_argument("--seed", type=ANY_SEED, help="DQN-replay: sampling seed (card's)")
     q.add_argument("--force", action="store_true", help="replace a dataset already in the cache")
     q.add_argument(
         "--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bars"
@@ -164,8 +163,7 @@ def _list(args: argparse.Namespace) -> int:
         rows.append({**_card_dict(spec), "status": status, "cached": _cached_dict(info),
                      "bytes": info["bytes"] if info else None})  # fmt: skip
     if args.json:
-        json.dump(rows, sys.stdout, indent=1)
-        print()
+        print_json(rows, indent=1)
         return 0
     width = max(len(r["id"]) for r in rows)
     print(f"{'dataset':<{width}}  {'source':<22} {'steps':>9}  status")
@@ -196,8 +194,7 @@ def _show(args: argparse.Namespace) -> int:
             n_episodes=meta.get("n_episodes"), provenance=meta, cached=cached,
         )  # fmt: skip
     if args.json:
-        json.dump(out, sys.stdout, indent=1, default=str)
-        print()
+        print_json(out, indent=1, default=str)
         return 0
     imported = cached is not None and cached["origin"] != "card"
     print(f"card {spec.id} ({spec.card_file})" + (
@@ -252,8 +249,7 @@ def _verify(args: argparse.Namespace) -> int:
     if args.slice:
         sl = cache.check_slice(args.id)
         if args.json:
-            json.dump({**sl.__dict__, "ok": True}, sys.stdout, indent=1)
-            print()
+            print_json({**sl.__dict__, "ok": True}, indent=1)
         else:
             print(f"{sl.dataset_id}: ok, its recipe run for {sl.n_steps:,} steps (card's seed "
                   f"and params) took {sl.wall_s:.1f} s and gave the card's slice checksum "
@@ -261,8 +257,7 @@ def _verify(args: argparse.Namespace) -> int:
         return 0
     report = cache.verify(args.id)
     if args.json:
-        json.dump({**report.__dict__, "ok": True}, sys.stdout, indent=1)
-        print()
+        print_json({**report.__dict__, "ok": True}, indent=1)
         return 0
     if report.origin != "card":
         pinned = f"imported ({report.origin.split(':', 1)[-1]}), not made from the card" + (

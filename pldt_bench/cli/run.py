@@ -21,7 +21,21 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from pldt_bench.cli.common import (
+    MAX_PARALLEL,
+    MAX_REPS,
+    TRAINING_SEED,
+    check_file_target,
+    check_folder,
+    count,
+    folder,
+)
 from pldt_bench.errors import BenchError
+
+WORKERS = count(1, MAX_PARALLEL)
+"""``--workers`` of ``run`` and ``quickstart``."""
+REPS = count(1, MAX_REPS)
+"""``--reps`` of ``report`` and ``leaderboard``."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -40,7 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "in order, in one pool of workers (a run they share runs once)",
     )  # fmt: skip
     r.add_argument("--list", action="store_true", help="list the shipped suites and exit")
-    r.add_argument("--workers", type=int, default=1, help="runs at once (default 1)")
+    r.add_argument("--workers", type=WORKERS, default=1, help="runs at once (default 1)")
     r.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local process pool (default) or Ray (pip install -e .[ray])")  # fmt: skip
     r.add_argument("--address", help="Ray cluster address (default: start a local Ray)")
@@ -61,7 +75,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="only this task id (repeatable)",
     )
     r.add_argument(
-        "--only-seed", action="append", default=[], type=int, metavar="SEED",
+        "--only-seed", action="append", default=[], type=TRAINING_SEED, metavar="SEED",
         help="only this seed (repeatable)",
     )  # fmt: skip
     r.add_argument(
@@ -71,13 +85,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     r.add_argument(
         "--results",
+        type=folder,
         help="results root (default: $PLDT_BENCH_RESULTS, else $PLDT_BENCH_HOME/results; the "
         "checkout's committed store only when named: --results results)",
     )
     r.add_argument(
-        "--runs-dir", help="where run dirs / checkpoints go (default $PLDT_BENCH_HOME/runs/suites)"
+        "--runs-dir",
+        type=folder,
+        help="where run dirs / checkpoints go (default $PLDT_BENCH_HOME/runs/suites)",
     )
-    r.add_argument("--threads", type=int, default=1, help="torch CPU threads per run (default 1)")
+    r.add_argument("--threads", type=count(1, MAX_PARALLEL), default=1,
+                   help="torch CPU threads per run (default 1)")  # fmt: skip
     r.add_argument("--no-progress", action="store_true", help="no progress display")
     r.set_defaults(func=_run)
 
@@ -91,10 +109,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--format", default="md,csv,latex", help="comma list of md, csv, latex (default all)"
     )
-    p.add_argument("--out", help="output folder (default: $PLDT_BENCH_HOME/reports/<suite>)")
-    p.add_argument("--results", help=_READ_HELP)
+    p.add_argument(
+        "--out", type=folder, help="output folder (default: $PLDT_BENCH_HOME/reports/<suite>)"
+    )
+    p.add_argument("--results", type=folder, help=_READ_HELP)
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    p.add_argument("--reps", type=REPS, default=2000, help="bootstrap resamples (default 2000)")
     p.add_argument("--print", action="store_true", help="also print the Markdown report")
     p.set_defaults(func=_report)
 
@@ -108,14 +128,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "pldt-bench leaderboard; pldt-bench leaderboard my_suite.toml --html site/",
     )
     lb.add_argument("suite", nargs="?", help="suite name or .toml (default: the whole board)")
-    lb.add_argument("--results", help=_READ_HELP)
+    lb.add_argument("--results", type=folder, help=_READ_HELP)
     lb.add_argument(
         "--out",
         help="without SUITE: the file to write (default: leaderboard.md next to the results "
         "root); with SUITE: a folder (default $PLDT_BENCH_HOME/leaderboards/<suite>)",
     )
-    lb.add_argument("--html", metavar="DIR", help="also write the static web leaderboard here")
-    lb.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    lb.add_argument(
+        "--html", metavar="DIR", type=folder, help="also write the static web leaderboard here"
+    )
+    lb.add_argument("--reps", type=REPS, default=2000, help="bootstrap resamples (default 2000)")
     lb.add_argument(
         "--no-plots", action="store_true", help="skip the figures (docs/leaderboard/*.png)"
     )
@@ -127,7 +149,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Runs the `quickstart` suite into $PLDT_BENCH_HOME/quickstart and prints "
         "its table and statistics. Tiny budget: it shows the pipeline, not which agent is best.",
     )
-    q.add_argument("--workers", type=int, default=2, help="runs at once (default 2)")
+    q.add_argument("--workers", type=WORKERS, default=2, help="runs at once (default 2)")
     q.add_argument(
         "--fresh", action="store_true", help="discard a previous quickstart's results first"
     )
@@ -221,12 +243,11 @@ def _run(args: argparse.Namespace) -> int:
             print("\ngive a suite: pldt-bench run SUITE", file=sys.stderr)
             return 2
         return 0
-    if args.threads is not None and args.threads < 1:
-        raise BenchError(f"--threads must be a positive integer, got {args.threads}")
     suites = [_suite(args, name) for name in args.suite]  # every suite checked before any run
     check_queue(suites)
-    results = Path(args.results) if args.results else default_results_root()
-    runs_dir = Path(args.runs_dir) if args.runs_dir else default_runs_root()
+    # Checked (a folder, or not there yet) for the defaults too: --results / --runs-dir fix it.
+    results = Path(check_folder("--results", str(args.results or default_results_root())))
+    runs_dir = Path(check_folder("--runs-dir", str(args.runs_dir or default_runs_root())))
     for suite in suites:
         print(f"suite {suite.name}: results in {results / suite.name}", file=sys.stderr)
     if args.dry_run:
@@ -361,11 +382,13 @@ def _dry_run(
 
 # ---------------------------------------------------------------------------- report
 def _report(args: argparse.Namespace) -> int:
+    from pldt_bench.paths import home
     from pldt_bench.report import write_report
     from pldt_bench.results import ResultsStore
     from pldt_bench.runner.runs import expand, stored_runs
 
     suite = _suite(args)
+    out = Path(check_folder("--out", str(args.out or home() / "reports" / suite.name)))
     results = read_root(suite.name, args.results)
     store = ResultsStore(results)
     if not stored_runs(store, suite.name, expand(suite)):
@@ -373,9 +396,6 @@ def _report(args: argparse.Namespace) -> int:
             f"no results for suite {suite.name!r} under {results}; run `pldt-bench run {args.suite}` "
             "first (or pass --results DIR)"
         )
-    from pldt_bench.paths import home
-
-    out = Path(args.out) if args.out else home() / "reports" / suite.name
     formats = [f.strip() for f in args.format.split(",") if f.strip()]
     written = write_report(suite, store, out, formats, plots=not args.no_plots, reps=args.reps)
     if args.print and "md" in written:
@@ -397,14 +417,23 @@ def _results_label(results: Path) -> str:
 
 
 def _leaderboard(args: argparse.Namespace) -> int:
+    from pldt_bench.paths import home
     from pldt_bench.report.leaderboard import write_leaderboard, write_suite_leaderboard
     from pldt_bench.results import ResultsStore
     from pldt_bench.runner.runs import expand, stored_runs
 
-    if args.reps < 1:
-        raise BenchError(f"--reps must be a positive integer, got {args.reps}")
     suite = _suite(args) if args.suite else None
     results = read_root(suite.name if suite else None, args.results)
+    # Where the board goes, checked before anything is computed or written: without SUITE a
+    # file (a folder or a name without suffix holds leaderboard.md), with SUITE a folder.
+    if suite is None:
+        out = Path(args.out) if args.out else results.resolve().parent / "leaderboard.md"
+        if out.is_dir() or (not out.suffix and not out.exists()):
+            out = out / "leaderboard.md"
+        check_file_target("--out", out)
+    else:
+        out = Path(check_folder("--out", args.out)) if args.out else (
+            home() / "leaderboards" / suite.name)  # fmt: skip
     store = ResultsStore(results)
     # The whole board keeps naming its root by folder name (`results/`, also for a copy of the
     # committed store); a suite's board names where its results really are.
@@ -414,29 +443,14 @@ def _leaderboard(args: argparse.Namespace) -> int:
             f"no results for suite {suite.name!r} under {results}; run `pldt-bench run "
             f"{args.suite}` first (or pass --results DIR)"
         )
-    if args.html:  # checked before anything is written
-        html = Path(args.html)
-        if html.exists() and not html.is_dir():
-            raise BenchError(f"--html {html} is a file; give a folder for the site")
     if suite is None:
-        out = Path(args.out) if args.out else results.resolve().parent / "leaderboard.md"
-        if out.is_dir() or not out.suffix:
-            out = out / "leaderboard.md"
         path = write_leaderboard(store, out, reps=args.reps, results_label=label,
                                  plots=not args.no_plots)  # fmt: skip
     else:
-        from pldt_bench.paths import home
-
-        folder = Path(args.out) if args.out else home() / "leaderboards" / suite.name
         path = write_suite_leaderboard(
-            suite,
-            store,
-            folder,
-            reps=args.reps,
-            results_label=label,
-            plots=not args.no_plots,
+            suite, store, out, reps=args.reps, results_label=label, plots=not args.no_plots,
             command=f"pldt-bench leaderboard {args.suite}",
-        )
+        )  # fmt: skip
     print(f"wrote {path}")
     if args.html:
         from pldt_bench.report.site import write_site

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import fields
 from typing import Any
 
 from pldt_bench.catalog import registry
+from pldt_bench.cli.common import print_json
 from pldt_bench.text import render_table
 
 
@@ -59,7 +59,7 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     if args.action == "show":
         spec = reg[args.id]
         if args.json:
-            print(json.dumps(task_record(spec), indent=2))
+            print_json(task_record(spec))
             return 0
         ref = spec.reference
         print(f"{spec.id}  ({spec.family})  gymnasium id: {spec.gym_id}")
@@ -86,7 +86,7 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
     specs = reg.family(args.family) if args.family else list(reg)
     if args.json:
-        print(json.dumps([task_record(s) for s in specs], indent=2))
+        print_json([task_record(s) for s in specs])
         return 0
     rows = [
         [s.id, s.family, s.env_id, s.dataset_id, _fmt(s.reference.min), _fmt(s.reference.max),

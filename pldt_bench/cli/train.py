@@ -19,7 +19,16 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from pldt_bench.cli.common import render_table
+from pldt_bench.cli.common import (
+    ANY_SEED,
+    MAX_PARALLEL,
+    TRAINING_SEED,
+    count,
+    finite,
+    folder,
+    print_json,
+    render_table,
+)
 from pldt_bench.errors import BenchError
 
 if TYPE_CHECKING:
@@ -30,10 +39,8 @@ _THREADS_HELP = "torch CPU threads (default: torch's choice; 1 is often fastest 
 
 
 def _set_threads(n: int | None) -> None:
-    if n is None:
+    if n is None:  # else in [1, MAX_PARALLEL]: its argparse type
         return
-    if n < 1:
-        raise BenchError(f"--threads must be a positive integer, got {n}")
     import torch
 
     torch.set_num_threads(n)
@@ -52,23 +59,31 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--agent", required=True, help="card name (`pldt-bench agents`) or path to a card .toml"
     )
     t.add_argument("--task", required=True, help="task id (`pldt-bench tasks`)")
-    t.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
-    t.add_argument("--steps", type=int, help="gradient updates (default: the card's [training])")
-    t.add_argument("--eval-every", type=int, help="evaluate every N updates (0: only at the end)")
-    t.add_argument("--eval-episodes", type=int, help="episodes per evaluation")
     t.add_argument(
-        "--eval-max-steps", "--max-episode-steps", dest="eval_max_steps", type=int,
+        "--seed", type=TRAINING_SEED, default=0, help="training seed in [0, 1000) (default 0)"
+    )
+    t.add_argument(
+        "--steps", type=count(1), help="gradient updates (default: the card's [training])"
+    )
+    t.add_argument(
+        "--eval-every", type=count(0), help="evaluate every N updates (0: only at the end)"
+    )
+    t.add_argument("--eval-episodes", type=count(1), help="episodes per evaluation")
+    t.add_argument(
+        "--eval-max-steps", "--max-episode-steps", dest="eval_max_steps", type=count(1),
         metavar="N", help="cap evaluation episodes at N steps (smoke runs)",
     )  # fmt: skip
     t.add_argument(
-        "--target-return", type=float, help="return to condition on (default: the task's)"
+        "--target-return", type=finite(), help="return to condition on (default: the task's)"
     )
     t.add_argument(
-        "--checkpoint-every", type=int,
+        "--checkpoint-every", type=count(0),
         help="checkpoint every N updates (default: a tenth of the steps)",
     )  # fmt: skip
-    t.add_argument("--log-every", type=int, help="metrics.csv row every N updates (default 100)")
-    t.add_argument("--run-dir", help="where the run lives")
+    t.add_argument(
+        "--log-every", type=count(1), help="metrics.csv row every N updates (default 100)"
+    )
+    t.add_argument("--run-dir", type=folder, help="where the run lives")
     t.add_argument(
         "--resume", action=argparse.BooleanOptionalAction, default=True,
         help="continue from the run's last checkpoint (default) or start over",
@@ -82,7 +97,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train on this EpisodeSet .npz (EpisodeSet.save_npz) instead of the task's dataset",
     )
     t.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
-    t.add_argument("--threads", type=int, help=_THREADS_HELP)
+    t.add_argument("--threads", type=count(1, MAX_PARALLEL), help=_THREADS_HELP)
     t.add_argument(
         "--no-progress", action="store_true",
         help="no training progress bar (a dataset build still says when it starts and ends)",
@@ -100,21 +115,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument(
         "--task", help="task id (default: the task the checkpoint records it was trained on)"
     )
-    e.add_argument("--episodes", type=int, default=10, help="episodes (default 10)")
-    e.add_argument("--seed", type=int, default=0, help="episode i is reset with SEED + i")
+    e.add_argument("--episodes", type=count(1), default=10, help="episodes (default 10)")
+    e.add_argument("--seed", type=ANY_SEED, default=0, help="episode i is reset with SEED + i")
     e.add_argument(
-        "--target-return", type=float, help="return to condition on (default: the task's)"
+        "--target-return", type=finite(), help="return to condition on (default: the task's)"
     )
     e.add_argument(
-        "--eval-max-steps", "--max-episode-steps", dest="max_episode_steps", type=int,
+        "--eval-max-steps", "--max-episode-steps", dest="max_episode_steps", type=count(1),
         metavar="N", help="cap episodes at N steps (as train's --eval-max-steps)",
     )  # fmt: skip
     e.add_argument("--no-progress", action="store_true", help="accepted for symmetry: "
                    "evaluate shows no progress bar")  # fmt: skip
-    e.add_argument("--n-envs", type=int, help="environments at once (default: all episodes)")
+    e.add_argument("--n-envs", type=count(1), help="environments at once (default: all episodes)")
     e.add_argument("--agent", help="card (name or path) of a user agent the checkpoint came from")
     e.add_argument("--device", default="cpu", help="torch device")
-    e.add_argument("--threads", type=int, help=_THREADS_HELP)
+    e.add_argument("--threads", type=count(1, MAX_PARALLEL), help=_THREADS_HELP)
     e.add_argument("--json", action="store_true", help="print JSON")
     e.set_defaults(func=_evaluate)
 
@@ -137,7 +152,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     chk.add_argument("card", help="card name or path to a card .toml")
     chk.add_argument("--task", help="task id (default: a small task of the card's first family)")
-    chk.add_argument("--steps", type=int, default=10, help="updates per training run (default 10)")
+    chk.add_argument(
+        "--steps", type=count(1), default=10, help="updates per training run (default 10)"
+    )
     chk.add_argument("--no-progress", action="store_true", help="accepted; the check prints lines")
     chk.set_defaults(func=_agents_check)
 
@@ -192,7 +209,7 @@ def _train(args: argparse.Namespace) -> int:
         run_info=info,
     )  # fmt: skip
     if args.json:
-        print(json.dumps(result.to_json(), indent=2))
+        print_json(result.to_json())
         return 0
     resumed = "" if result.resumed_from is None else f" (resumed from step {result.resumed_from})"
     print(f"trained {card.name} on {task.id}, seed {args.seed}: {result.steps} steps{resumed}")
@@ -316,9 +333,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         max_episode_steps=args.max_episode_steps,
     )  # fmt: skip
     if args.json:
-        print(
-            json.dumps({"checkpoint": str(stem), "agent": cls.name, **result.to_json()}, indent=2)
-        )
+        print_json({"checkpoint": str(stem), "agent": cls.name, **result.to_json()})
         return 0
     print(f"{cls.name} on {task.id} ({stem}), seeds {args.seed}..{args.seed + args.episodes - 1}")
     rows = [(f"direction {d:+g}", r) for d, r in result.per_direction.items()] or [("", result)]
@@ -357,7 +372,7 @@ def _agents(args: argparse.Namespace) -> int:
     if args.action == "show":
         card = load_card(args.name)
         if args.json:
-            print(json.dumps(_card_record(card), indent=2))
+            print_json(_card_record(card))
             return 0
         print(f"{card.name}  ({card.class_path})")
         print(f"  {card.description}")
@@ -383,7 +398,7 @@ def _agents(args: argparse.Namespace) -> int:
         return 0
     cards = [load_card(n) for n in list_cards()]
     if args.json:
-        print(json.dumps([_card_record(c) for c in cards], indent=2))
+        print_json([_card_record(c) for c in cards])
         return 0
     rows = [[c.name, c.class_path, ", ".join(c.families), c.description] for c in cards]
     print(render_table(["agent", "class", "families", "description"], rows))

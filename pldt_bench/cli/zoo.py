@@ -17,6 +17,15 @@ from typing import Any
 
 import numpy as np
 
+from pldt_bench.cli.common import (
+    ANY_SEED,
+    TRAINING_SEED,
+    check_file_target,
+    count,
+    finite,
+    folder,
+    print_json,
+)
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError
 from pldt_bench.io import read_json_object
@@ -47,17 +56,17 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         choices=ALGORITHMS,
         help="default: TD3 for continuous control, DQN for Atari",
     )
-    p.add_argument("--steps", type=int, default=1_000_000, help="environment-step target")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--eval-every", type=int, default=10_000)
-    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--steps", type=count(1), default=1_000_000, help="environment-step target")
+    p.add_argument("--seed", type=TRAINING_SEED, default=0, help="training seed in [0, 1000)")
+    p.add_argument("--eval-every", type=count(1), default=10_000)
+    p.add_argument("--eval-episodes", type=count(1), default=10)
     p.add_argument(
-        "--eval-max-episode-steps", type=int, default=None, metavar="STEPS",
+        "--eval-max-episode-steps", type=count(1), default=None, metavar="STEPS",
         help="cap evaluation episodes at STEPS agent steps (default: the catalogue's limit; "
         "Mnih et al. 2015's 5 min of Atari play is 4500), for policies that stall without "
         "losing; may change on --resume",
     )  # fmt: skip
-    p.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds")
+    p.add_argument("--checkpoint-every", type=finite(0), default=300.0, help="seconds")
     p.add_argument("--no-replay", action="store_true", help="do not record transitions")
     p.add_argument(
         "--hp",
@@ -110,10 +119,12 @@ def _add_inspect_commands(sub: argparse._SubParsersAction) -> None:
 
     ev = sub.add_parser("evaluate", help="measure a policy's return over seeded episodes")
     ev.add_argument("name", help="shipped policy name, or path to a policy .json")
-    ev.add_argument("--episodes", type=int, default=10)
-    ev.add_argument("--seed", type=int, default=0, help="episode i uses reset(seed=SEED+i)")
+    ev.add_argument("--episodes", type=count(1), default=10)
+    ev.add_argument("--seed", type=ANY_SEED, default=0, help="episode i uses reset(seed=SEED+i)")
     ev.add_argument("--stochastic", action="store_true", help="sample actions (SAC) instead")
-    ev.add_argument("--epsilon", type=float, default=0.0, help="ε-greedy (discrete policies)")
+    ev.add_argument(
+        "--epsilon", type=finite(0, 1), default=0.0, help="ε-greedy (discrete policies)"
+    )
     ev.set_defaults(func=_evaluate)
 
 
@@ -125,9 +136,10 @@ def _add_ship_commands(sub: argparse._SubParsersAction) -> None:
     )
     sp.add_argument("snapshot", help="path to a snapshot .json under a zoo run's snapshots/")
     sp.add_argument("name", help="shipped name, e.g. hopper-medium or hopper-td3-300k")
-    sp.add_argument("--episodes", type=int, default=100)
+    sp.add_argument("--episodes", type=count(1), default=100)
     sp.add_argument("--float32", action="store_true", help="keep float32 weights")
-    sp.add_argument("--out", default=None, help="target folder (default: datasets/policies)")
+    sp.add_argument("--out", type=folder, default=None,
+                    help="target folder (default: datasets/policies)")  # fmt: skip
     sp.set_defaults(func=_ship)
 
     ss = sub.add_parser(
@@ -139,11 +151,12 @@ def _add_ship_commands(sub: argparse._SubParsersAction) -> None:
         "Example: pldt-bench policies ship-stages breakout-dqn-s0 --stages 5",
     )
     ss.add_argument("run", help="local zoo run name, e.g. breakout-dqn-s0")
-    ss.add_argument("--stages", type=int, default=5)
+    ss.add_argument("--stages", type=count(1), default=5)
     ss.add_argument("--prefix", default="", help="default <env>-<algo>, e.g. breakout-dqn")
-    ss.add_argument("--episodes", type=int, default=10, help="episodes per policy (>= 10)")
+    ss.add_argument("--episodes", type=count(10), default=10, help="episodes per policy (>= 10)")
     ss.add_argument("--float32", action="store_true", help="keep float32 weights")
-    ss.add_argument("--out", default=None, help="target folder (default: datasets/policies)")
+    ss.add_argument("--out", type=folder, default=None,
+                    help="target folder (default: datasets/policies)")  # fmt: skip
     ss.set_defaults(func=_ship_stages)
 
 
@@ -157,7 +170,8 @@ def _add_run_commands(sub: argparse._SubParsersAction) -> None:
         "JSON; the replay buffer is refilled by acting on resume. Commit the folder.",
     )
     pk.add_argument("run", help="zoo run name, e.g. walker2d-td3-s0")
-    pk.add_argument("--out", default=None, help="target folder (default datasets/zoo-runs/RUN)")
+    pk.add_argument("--out", type=folder, default=None,
+                    help="target folder (default datasets/zoo-runs/RUN)")  # fmt: skip
     pk.set_defaults(func=_park)
 
     rf = sub.add_parser(
@@ -176,7 +190,7 @@ def _add_run_commands(sub: argparse._SubParsersAction) -> None:
         help="a multi-direction env: the mean of these envs' measured references, e.g. "
         "cheetah_dir_forward cheetah_dir_backward",
     )  # fmt: skip
-    rf.add_argument("--episodes", type=int, default=100, help="episodes seeded 0..N-1 (100)")
+    rf.add_argument("--episodes", type=count(1), default=100, help="episodes seeded 0..N-1 (100)")
     rf.add_argument("--write", action="store_true", help="write the ref_* lines into envs/*.toml")
     rf.set_defaults(func=_reference)
 
@@ -228,7 +242,7 @@ def _list(args: argparse.Namespace) -> int:
 def _show(args: argparse.Namespace) -> int:
     from pldt_bench.data.policy import read_metadata
 
-    print(json.dumps(read_metadata(args.name), indent=2))
+    print_json(read_metadata(args.name))
     return 0
 
 
@@ -316,6 +330,8 @@ def _park(args: argparse.Namespace) -> int:
 def _replay(args: argparse.Namespace) -> int:
     from pldt_bench.zoo.replay import reexport_replay
 
+    if args.out is not None:  # before the chunks are read
+        check_file_target("--out", Path(args.out))
     path = reexport_replay(args.run, args.out)
     es = EpisodeSet.load_npz(path)
     print(
