@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pldt_bench.algos.base import Agent, Policy, Sampler, TaskInfo, seeded, to_tensor
+from pldt_bench.algos.limits import at_least, in_interval, positive
 from pldt_bench.algos.transformer import AtariEncoder, action_head
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.data.transforms import normalize
@@ -45,10 +46,10 @@ class BCConfig:
     """Train on this fraction of the highest-return trajectories (CORL frac; 1 = all)."""
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.top_fraction <= 1.0:
-            raise ValueError(f"top_fraction must be in (0, 1], got {self.top_fraction}")
-        if self.hidden_dim < 1 or self.n_hidden_layers < 0:
-            raise ValueError("hidden_dim must be >= 1 and n_hidden_layers >= 0")
+        at_least(self, 1, "hidden_dim", "batch_size")
+        at_least(self, 0, "n_hidden_layers")
+        positive(self, "lr")
+        in_interval(self, "top_fraction", 0.0, 1.0, closed="right")
 
 
 # ---------------------------------------------------------------------------- networks

@@ -44,6 +44,7 @@ from torch.autograd.function import once_differentiable
 
 from pldt_bench.algos.base import Agent, Policy, Sampler, TaskInfo, seeded
 from pldt_bench.algos.bc import FeedForwardPolicy, adam, mlp, state_features
+from pldt_bench.algos.limits import at_least, finite, in_interval, non_negative, positive
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError
 
@@ -101,13 +102,13 @@ class CQLConfig:
     """Clip rewards to [-1, 1] (DQN-style Atari training)."""
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        for name in ("target_update_period", "cql_n_actions", "hidden_dim", "batch_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.cql_temp <= 0:
-            raise ValueError(f"cql_temp must be positive, got {self.cql_temp}")
+        at_least(self, 1, "batch_size", "hidden_dim", "target_update_period", "cql_n_actions")
+        at_least(self, 0, "n_hidden_layers", "bc_steps")
+        positive(self, "q_lr", "policy_lr", "cql_temp")
+        non_negative(self, "cql_alpha", "alpha_multiplier")
+        finite(self, "cql_target_action_gap")
+        in_interval(self, "discount", 0.0, 1.0, closed="right")
+        in_interval(self, "tau", 0.0, 1.0, closed="right")
 
 
 # ---------------------------------------------------------------------------- networks
@@ -356,7 +357,8 @@ class CQL(Agent):
         self.reward_scale = 1.0  # set by make_sampler when normalize_reward
         # Every sampled action (policy noise, uniform actions) draws from this generator;
         # generators() hands it to the trainer, which checkpoints its state for resume.
-        self.gen = torch.Generator(device=d)
+        # (An agent built on the 'meta' device only to count its weights draws nothing.)
+        self.gen = torch.Generator(device=d if d.type != "meta" else "cpu")
         self.gen.manual_seed(seed)
         with seeded(seed):  # module init draws from torch's default generator
             if task.discrete:

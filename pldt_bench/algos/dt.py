@@ -17,8 +17,10 @@ import torch
 from torch import nn
 
 from pldt_bench.algos.base import Agent, Policy, TaskInfo, seeded
+from pldt_bench.algos.limits import at_least, divisible, in_interval, non_negative, one_of, positive
 from pldt_bench.algos.sequence import SequencePolicy, adamw, gradient_step
 from pldt_bench.algos.transformer import (
+    ACTIVATIONS,
     CausalTransformer,
     StepEmbedder,
     action_head,
@@ -54,7 +56,7 @@ class DTConfig:
     warmup_steps: int = 10_000
     """Linear learning-rate warm-up (DT: 10k steps)."""
     grad_clip: float = 0.25
-    """Gradient-norm clip (DT: 0.25)."""
+    """Gradient-norm clip (DT: 0.25); 0 turns clipping off."""
     batch_size: int = 64
     """Segments per update."""
     precision: str = "fp32"
@@ -62,7 +64,15 @@ class DTConfig:
     AVX-512 BF16; refused elsewhere, see pldt_bench/precision.py); never chosen automatically."""
 
     def __post_init__(self) -> None:
-        check_precision(self.precision)  # before any data is built or weights drawn
+        # Every field, before any data is built or weights drawn.
+        at_least(self, 1, "context", "n_layer", "n_head", "n_embd", "batch_size")
+        divisible(self, "n_embd", "n_head")
+        in_interval(self, "dropout", 0.0, 1.0, closed="left")
+        one_of(self, "activation", ACTIVATIONS)
+        positive(self, "lr")
+        non_negative(self, "weight_decay", "grad_clip")
+        at_least(self, 0, "warmup_steps")
+        check_precision(self.precision)
 
 
 class DTNet(nn.Module):

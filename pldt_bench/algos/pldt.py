@@ -47,6 +47,7 @@ from torch import nn
 from pldt_bench.algos import pldt_fast as fast
 from pldt_bench.algos.base import Agent, Policy, TaskInfo, seeded, to_tensor
 from pldt_bench.algos.dt import DTConfig
+from pldt_bench.algos.limits import at_least, one_of
 from pldt_bench.algos.sequence import SequencePolicy, adamw, gradient_step
 from pldt_bench.algos.transformer import (
     CausalTransformer,
@@ -121,10 +122,9 @@ class PLDTConfig(DTConfig):
             ("extractor_variant", ("paper", "reference")), ("prompt_selection", SELECTIONS),
             ("prompt_window", ("last", "first", "random")), ("prompt_return", ("rtg", "reward")),
         ):  # fmt: skip
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.context < 1 or self.prompt_length < 1:
-            raise ValueError("context (K) and prompt_length (K′) must be >= 1")
+            one_of(self, name, allowed)
+        at_least(self, 1, "prompt_length", "lstm_layers", "prompt_top_k")
+        at_least(self, 0, "patch_size")
 
 
 # ---------------------------------------------------------------------------- the extractor

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from pldt_bench.algos.base import Agent, TaskInfo, config_from_mapping
+from pldt_bench.algos.limits import allocation_failed, check_fits, meta_training_bytes, size_fix
 from pldt_bench.catalog.agents import AgentCard, load_card
 from pldt_bench.catalog.tasks import TaskSpec, get_task
 from pldt_bench.errors import BenchError, UnknownIdError
@@ -30,8 +31,14 @@ def agent_class(card: AgentCard) -> type[Agent]:
 
 
 def config_for(card: AgentCard, task: TaskSpec, overrides: Mapping[str, Any] | None = None) -> Any:
-    """The agent's frozen Config for ``task``: card tables merged, then ``overrides``."""
+    """The agent's frozen Config for ``task``: card tables merged, then ``overrides``; the
+    Config checks every field's range (``__post_init__``), and an agent whose batches no
+    sampler makes is refused here too (the checks a suite's ``--dry-run`` and ``train``'s
+    preflight run before any data)."""
     cls = agent_class(card)
+    problem = batch_kind_problem(cls)
+    if problem:
+        raise BenchError(f"{card.where}: {problem}")
     known = {f.name for f in dataclasses.fields(cls.Config)}
     typo = sorted(set(card.variant_fields) - known)
     if typo:
@@ -99,6 +106,17 @@ def resolve_class(
     return cls
 
 
+def batch_kind_problem(cls: type[Agent]) -> str | None:
+    """Why the trainer could not make the class's batches (a ``batch_kind`` the default
+    sampler does not know, and no ``make_sampler`` of its own), or None."""
+    if cls.batch_kind in ("segments", "transitions") or cls.make_sampler is not Agent.make_sampler:
+        return None
+    return (
+        f"{class_name(cls)} has batch_kind {cls.batch_kind!r}, which no sampler makes; set "
+        "batch_kind = 'segments' or 'transitions', or override make_sampler (docs/agents.md)"
+    )
+
+
 def make_agent(
     card: AgentCard | str | Path,
     task: TaskSpec | str,
@@ -108,12 +126,85 @@ def make_agent(
     device: str = "cpu",
 ) -> Any:
     """Build the card's agent for ``task`` from its training set (observation statistics come
-    from ``episodes``), with the card's hyperparameters merged and ``overrides`` on top."""
+    from ``episodes``), with the card's hyperparameters merged and ``overrides`` on top.
+
+    A model too large for the device is refused before its weights are allocated; an
+    exception from a plug-in's constructor becomes one line naming it (see
+    :func:`user_code_error`)."""
     card = card if isinstance(card, AgentCard) else load_card(card)
     spec = get_task(task) if isinstance(task, str) else task
     cls = agent_class(card)
     config = config_for(card, spec, overrides)
-    return cls(TaskInfo.from_task(spec, episodes), config, seed, device)
+    info = TaskInfo.from_task(spec, episodes)
+    check_model_fits(cls, info, config, seed, device)
+    return build_agent(cls, info, config, seed, device, card_ref(card))
+
+
+# ---------------------------------------------------------------------------- user code
+def card_ref(card: AgentCard) -> str:
+    """How `pldt-bench` commands name the card: its file, or a shipped card's name."""
+    return str(card.file) if card.file else card.name
+
+
+def class_name(cls: type) -> str:
+    return f"{cls.__module__}:{cls.__qualname__}"
+
+
+def is_plugin(cls: type) -> bool:
+    """True for an agent class defined outside the pldt_bench package (a user's plug-in)."""
+    return cls.__module__ != "pldt_bench" and not cls.__module__.startswith("pldt_bench.")
+
+
+def user_code_error(
+    cls: type, method: str, exc: BaseException, card: str, step: int | None = None
+) -> BenchError | None:
+    """The one line for an exception a plug-in agent's own code raised (``method`` names
+    what was called), or None when it is not one to convert: an error of a shipped agent
+    (a real bug keeps its traceback) or a BenchError (already one line). Raise the result
+    ``from exc`` so the original stays the ``__cause__``."""
+    if isinstance(exc, BenchError) or not is_plugin(cls):
+        return None
+    lines = str(exc).strip().splitlines()
+    at = f" at step {step}" if step is not None else ""
+    return BenchError(
+        f"agent {getattr(cls, 'name', cls.__name__)!r} ({class_name(cls)}) raised "
+        f"{type(exc).__name__} in {method}{at}: {lines[0] if lines else '(no message)'} — run "
+        f"`pldt-bench agents check {card}` to see where"
+    )
+
+
+def check_model_fits(
+    cls: type[Agent], info: TaskInfo, config: Any, seed: int, device: str = "cpu"
+) -> None:
+    """Refuse a model whose weights, gradients and optimiser state would not fit the device,
+    counted on an agent built on PyTorch's 'meta' device (shapes only, nothing allocated);
+    an agent that cannot be built there is left to :func:`build_agent`."""
+    need = meta_training_bytes(lambda: cls(info, config, seed, "meta"))
+    if need is not None:
+        check_fits(
+            need, device, f"agent {cls.name!r} (weights, gradients and optimiser state)",
+            size_fix(config),
+        )  # fmt: skip
+
+
+def build_agent(
+    cls: type[Agent], info: TaskInfo, config: Any, seed: int, device: str, card: str
+) -> Agent:
+    """``cls(info, config, seed, device)``; a failed allocation, or a plug-in's exception, is
+    one line naming the fix."""
+    try:
+        return cls(info, config, seed, device)
+    except Exception as exc:
+        if allocation_failed(exc):
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise BenchError(
+                f"agent {cls.name!r}: building its networks ran out of memory ({first}); "
+                f"{size_fix(config)}"
+            ) from exc
+        err = user_code_error(cls, "__init__", exc, card)
+        if err is None:
+            raise
+        raise err from exc
 
 
 # ---------------------------------------------------------------------------- --set

@@ -5,6 +5,7 @@ steps. Each agent module stays a flat read of its own tokens, network and loss.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -47,10 +48,13 @@ def adamw(
 def gradient_step(
     loss: torch.Tensor, module: nn.Module, opt: torch.optim.Optimizer, grad_clip: float
 ) -> dict[str, float]:
-    """zero_grad → backward → clip the gradient norm → step; the metrics every sequence agent logs."""
+    """zero_grad → backward → clip the gradient norm (``grad_clip`` 0: no clipping) → step; the
+    metrics every sequence agent logs."""
     opt.zero_grad(set_to_none=True)
     loss.backward()
-    grad_norm = torch.nn.utils.clip_grad_norm_(module.parameters(), grad_clip)
+    # An infinite bound scales every gradient by exactly 1 and still measures the norm.
+    max_norm = grad_clip if grad_clip > 0 else math.inf
+    grad_norm = torch.nn.utils.clip_grad_norm_(module.parameters(), max_norm)
     opt.step()
     return {"loss": loss.item(), "grad_norm": grad_norm.item()}
 

@@ -17,9 +17,11 @@ It lives with the trainer (not with the agents) because it trains with it.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 import tempfile
 import time
+import traceback
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +31,12 @@ import numpy as np
 import torch
 
 from pldt_bench.algos.base import Agent, TaskInfo
-from pldt_bench.algos.registry import agent_class, config_for
+from pldt_bench.algos.registry import (
+    agent_class,
+    batch_kind_problem,
+    check_model_fits,
+    config_for,
+)
 from pldt_bench.catalog import TaskSpec, get_task
 from pldt_bench.catalog.agents import load_card
 from pldt_bench.data.episodes import EpisodeSet
@@ -147,6 +154,10 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
     cls = agent_class(card)
     add("card", True, f"{card.name}: {card.class_path}, an Agent subclass, batch_kind "
         f"{cls.batch_kind!r}")  # fmt: skip
+    problem = batch_kind_problem(cls)
+    if problem:  # before config_for, which refuses it as a usage error
+        add("batch_kind", False, problem)
+        return report.checks
     config = config_for(card, task)
     if not _check_config(cls, config, add):
         return report.checks
@@ -157,10 +168,24 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
     add("data", True, f"{episodes.n_episodes} random-action episodes of {task.id} "
         f"({episodes.n_steps} steps; synthetic, for these checks only)")  # fmt: skip
 
-    agent = cls(info, config, 0, "cpu")
-    # The datasets the agent names beside the task's: the synthetic episodes stand in for them.
-    extra = {role: episodes for role in agent.datasets()}
-    _check_weights(agent, add)
+    def build(seed: int) -> Agent:
+        check_model_fits(cls, info, config, seed)
+        return cls(info, config, seed, "cpu")
+
+    try:
+        agent = build(0)
+    except Exception as exc:
+        add("construct", False, f"{cls.__name__}(task, config, seed=0, device='cpu') "
+            f"{raised(exc, cls)}")  # fmt: skip
+        return report.checks
+    try:
+        # The datasets the agent names beside the task's: the synthetic episodes stand in.
+        extra = {role: episodes for role in agent.datasets()}
+    except Exception as exc:
+        add("datasets", False, f"datasets() {raised(exc, cls)}")
+        return report.checks
+    if not _check_weights(agent, add):
+        return report.checks
     if not _check_update(agent, episodes, extra, add):
         return report.checks
     n_envs = 3
@@ -169,26 +194,57 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
         obs_rows = np.repeat(obs_rows[:, None], episodes.frame_stack, axis=1)
     target = float(task.rtg_targets[0])
     acts = _check_policy(agent, info, obs_rows, target, add)
-    if acts is None:
+    if acts is None:  # the trainer's evaluations would fail the same way
         return report.checks
     with tempfile.TemporaryDirectory(prefix="pldt-check-") as tmp:
-        agent.save(Path(tmp) / "agent")
-        other = cls(info, config, 0, "cpu")
-        other.load(Path(tmp) / "agent")
-        add("save / load", _same(_weights(agent), _weights(other))
-            and np.array_equal(_actions(other, obs_rows, target), acts),
-            "safetensors round trip: same weights, same actions")  # fmt: skip
-        updates = _check_seeds(
-            lambda seed: cls(info, config, seed, "cpu"), episodes, extra, task, steps, obs_rows,
-            target, Path(tmp), add,
-        )  # fmt: skip
+        step = "save()"
+        try:
+            agent.save(Path(tmp) / "agent")
+            step = "a second agent's construction"
+            other = build(0)
+            step = "load()"
+            other.load(Path(tmp) / "agent")
+            step = "the loaded agent's policy"
+            same = _same(_weights(agent), _weights(other)) and bool(
+                np.array_equal(_actions(other, obs_rows, target), acts)
+            )
+        except Exception as exc:
+            add("save / load", False, f"{step} {raised(exc, cls)}")
+            return report.checks  # every training run saves checkpoints
+        add("save / load", same, "safetensors round trip: same weights, same actions" if same
+            else "the loaded agent differs from the saved one: save every weight through "
+            "modules() (state_dict / load_state_dict)")  # fmt: skip
+        try:
+            updates = _check_seeds(
+                build, episodes, extra, task, steps, obs_rows, target, Path(tmp), add
+            )
+        except Exception as exc:
+            add("training", False, f"a short run with the trainer {raised(exc, cls)}")
+            return report.checks
     add("time", True, f"{time.perf_counter() - t0:.1f} s for data, checks and {updates} updates")
     return report.checks
 
 
+def raised(exc: BaseException, cls: type) -> str:
+    """'raised KeyError: 'boom' (at /path/agent.py:13)': the exception — the original one for
+    an error the trainer converted into one line — and the last place in the plug-in's own
+    folder where it passed (the deepest frame when none is there)."""
+    err = exc.__cause__ if isinstance(exc, BenchError) and exc.__cause__ is not None else exc
+    frames = traceback.extract_tb(err.__traceback__)
+    try:
+        folder = Path(inspect.getsourcefile(cls) or "").resolve().parent
+    except (OSError, TypeError):  # a class without a source file (built at run time)
+        folder = None
+    own = [f for f in frames if folder and Path(f.filename).resolve().is_relative_to(folder)]
+    frame = (own or frames)[-1] if own or frames else None
+    where = f" (at {frame.filename}:{frame.lineno})" if frame is not None else ""
+    lines = str(err).strip().splitlines()
+    return f"raised {type(err).__name__}: {lines[0] if lines else '(no message)'}{where}"
+
+
 def _check_config(cls: type[Agent], config: Any, add: Callable[[str, bool, str], bool]) -> bool:
-    """A frozen dataclass with a positive batch_size, and a batch_kind the default sampler
-    knows (or an own make_sampler)."""
+    """A frozen dataclass with a positive batch_size, and for 'segments' batches from the
+    default sampler an integer context (the batch_kind itself is checked before)."""
     cfg_cls = cls.Config
     frozen = dataclasses.is_dataclass(cfg_cls) and cfg_cls.__dataclass_params__.frozen  # type: ignore[attr-defined]
     names = (
@@ -201,10 +257,6 @@ def _check_config(cls: type[Agent], config: Any, add: Callable[[str, bool, str],
                f"with a positive integer batch_size field (frozen={bool(frozen)}, "
                f"batch_size={batch!r})"):  # fmt: skip
         return False
-    if cls.batch_kind not in ("segments", "transitions") and cls.make_sampler is Agent.make_sampler:
-        add("batch_kind", False, f"{cls.batch_kind!r} is neither 'segments' nor 'transitions' "
-            "and make_sampler is not overridden")  # fmt: skip
-        return False
     if cls.batch_kind == "segments" and cls.make_sampler is Agent.make_sampler:
         if not isinstance(getattr(config, "context", None), int):
             add("batch_kind", False, "batch_kind 'segments' needs an integer Config field "
@@ -213,37 +265,60 @@ def _check_config(cls: type[Agent], config: Any, add: Callable[[str, bool, str],
     return True
 
 
-def _check_weights(agent: Agent, add: Callable[[str, bool, str], bool]) -> None:
-    mods, opts = agent.modules(), agent.optimizers()
-    n_params = sum(p.numel() for m in mods.values() for p in m.parameters())
-    ok = bool(mods) and all(isinstance(m, torch.nn.Module) for m in mods.values()) and n_params > 0
+def _check_weights(agent: Agent, add: Callable[[str, bool, str], bool]) -> bool:
+    """modules() and optimizers(); False when one of them raised (nothing later can run)."""
+    cls = type(agent)
+    try:
+        mods = agent.modules()
+    except Exception as exc:
+        return add("modules", False, f"modules() {raised(exc, cls)}")
+    ok = isinstance(mods, Mapping) and all(isinstance(m, torch.nn.Module) for m in mods.values())
+    n_params = sum(p.numel() for m in mods.values() for p in m.parameters()) if ok else 0
+    ok = ok and bool(mods) and n_params > 0
     add("modules", ok, f"{len(mods)} module(s), {n_params:,} parameters" if ok else
         "modules() must return {name: nn.Module} holding every weight (got none)")  # fmt: skip
-    ok = all(isinstance(o, torch.optim.Optimizer) for o in opts.values())
+    try:
+        opts = agent.optimizers()
+    except Exception as exc:
+        return add("optimizers", False, f"optimizers() {raised(exc, cls)}")
+    ok = isinstance(opts, Mapping) and all(
+        isinstance(o, torch.optim.Optimizer) for o in opts.values()
+    )
     add("optimizers", ok, f"{len(opts)} optimiser(s)" if ok else
         "optimizers() must return {name: torch.optim.Optimizer}")  # fmt: skip
+    return True
 
 
 def _check_update(
     agent: Agent, episodes: EpisodeSet, extra: Mapping[str, EpisodeSet],
     add: Callable[[str, bool, str], bool],
 ) -> bool:  # fmt: skip
-    """One batch from the agent's sampler and one update with finite scalar metrics."""
-    batch = agent.batch_size
+    """One batch from the agent's sampler and one update with finite scalar metrics; False
+    when there is no point going on (the trainer would refuse the same)."""
+    cls, batch = type(agent), agent.batch_size
     try:
-        b = agent.make_sampler(episodes, np.random.default_rng(0), extra).sample(batch)
-        metrics = agent.update(b, 0)
+        sampler = agent.make_sampler(episodes, np.random.default_rng(0), extra)
     except Exception as exc:  # a plug-in's own bug: report it, do not hide it
-        add("update", False, f"sampling a batch of {batch} and one update raised "
-            f"{type(exc).__name__}: {exc}")  # fmt: skip
-        return False
+        return add("sampler", False, f"make_sampler() {raised(exc, cls)}")
+    try:
+        b = sampler.sample(batch)
+    except Exception as exc:
+        return add("sampler", False, f"sample({batch}) {raised(exc, cls)}")
+    try:
+        metrics = agent.update(b, 0)
+    except Exception as exc:
+        return add("update", False, f"update(<a {type(b).__name__} of {batch}>, 0) "
+                   f"{raised(exc, cls)}")  # fmt: skip
+    if not isinstance(metrics, Mapping):
+        return add("update", False, f"update must return a mapping of metric names to floats "
+                   f"(e.g. {{'loss': 0.25}}), got a {type(metrics).__name__}: {metrics!r}")  # fmt: skip
     bad = {
-        k: v for k, v in metrics.items() if not isinstance(v, float | int) or not math.isfinite(v)
-    }
-    add("update", not bad and bool(metrics), f"one step on a {type(b).__name__}: "
-        + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()) if not bad and metrics else
-        f"update must return finite scalar metrics, got {metrics!r}")  # fmt: skip
-    return True
+        k: v for k, v in metrics.items()
+        if isinstance(v, bool) or not isinstance(v, float | int) or not math.isfinite(v)
+    }  # fmt: skip
+    return add("update", not bad and bool(metrics), f"one step on a {type(b).__name__}: "
+               + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()) if not bad and metrics
+               else f"update must return finite scalar metrics, got {metrics!r}")  # fmt: skip
 
 
 def _check_policy(
@@ -256,21 +331,46 @@ def _check_policy(
     try:
         acts = _actions(agent, obs_rows, target)
     except Exception as exc:
-        add("policy", False, f"reset({n_envs}, {target:g}) / act(obs {obs_rows.shape}) raised "
-            f"{type(exc).__name__}: {exc}")  # fmt: skip
+        add("policy", False, f"policy() / reset({n_envs}, {target:g}) / act(obs "
+            f"{obs_rows.shape}) {raised(exc, type(agent))}")  # fmt: skip
         return None
-    want = (n_envs,) if info.discrete else (n_envs, info.action_dim)
-    shape_ok = acts.shape[1:] == want
-    if info.discrete:
-        range_ok = shape_ok and bool(np.all((acts >= 0) & (acts < info.action_dim)))
-    else:
-        range_ok = shape_ok and bool(np.all(np.isfinite(acts))) and bool(
-            np.all((acts >= info.action_low - 1e-6) & (acts <= info.action_high + 1e-6)))  # fmt: skip
-    add("policy", shape_ok and range_ok,
-        f"batched: obs {tuple(obs_rows.shape)} -> actions {tuple(acts.shape[1:])}, within the "
-        "action space" if shape_ok and range_ok else f"act(obs {tuple(obs_rows.shape)}) must "
-        f"return {want} actions inside the action space; got shape {tuple(acts.shape[1:])}")  # fmt: skip
+    problem = _action_problem(acts, info, n_envs)
+    if problem:
+        add("policy", False, f"act(obs {tuple(obs_rows.shape)}) must return {problem}")
+        return None
+    add("policy", True, f"batched: obs {tuple(obs_rows.shape)} -> actions "
+        f"{tuple(acts.shape[1:])}, within the action space")  # fmt: skip
     return acts
+
+
+def _action_problem(acts: np.ndarray, info: TaskInfo, n_envs: int) -> str | None:
+    """What is wrong with two steps of actions (2, n_envs, ...), or None."""
+    want = (n_envs,) if info.discrete else (n_envs, info.action_dim)
+    space = f"{want} actions inside the action space"
+    if acts.shape[1:] != want:
+        return f"{space}; got shape {tuple(acts.shape[1:])}"
+    if not np.issubdtype(acts.dtype, np.number) and acts.dtype != np.bool_:
+        return f"{space}; got dtype {acts.dtype}"
+    values = acts.astype(np.float64)
+    nan, inf = int(np.isnan(values).sum()), int(np.isinf(values).sum())
+    if nan or inf:
+        what = " and ".join(f"{n} {kind}" for n, kind in ((nan, "NaN"), (inf, "infinite")) if n)
+        return f"finite {space}; got {what} of {values.size} values"
+    if info.discrete:
+        ids = (values == np.round(values)) & (values >= 0) & (values < info.action_dim)
+        if not np.all(ids):
+            return (
+                f"{space}: integer ids in 0..{info.action_dim - 1}; got values from "
+                f"{values.min():g} to {values.max():g}"
+            )
+        return None
+    low, high = info.action_low - 1e-6, info.action_high + 1e-6
+    if np.any((values < low) | (values > high)):
+        return (
+            f"{space} [{info.action_low:g}, {info.action_high:g}]; got values from "
+            f"{values.min():g} to {values.max():g}"
+        )
+    return None
 
 
 def _check_seeds(

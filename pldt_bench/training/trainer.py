@@ -25,12 +25,15 @@ Warm-up: one ``LambdaLR`` per optimiser with DT's ``min((t + 1) / warmup_steps, 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
+import numbers
 import shutil
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -39,8 +42,23 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from pldt_bench.algos.base import Agent, Sampler
-from pldt_bench.algos.registry import agent_class, config_for
+from pldt_bench.algos.base import Agent, Sampler, TaskInfo
+from pldt_bench.algos.limits import (
+    batch_row_bytes,
+    check_fits,
+    nbytes,
+    refuse_batch,
+    size_fix,
+    training_bytes,
+)
+from pldt_bench.algos.registry import (
+    agent_class,
+    batch_kind_problem,
+    check_model_fits,
+    class_name,
+    config_for,
+    user_code_error,
+)
 from pldt_bench.catalog import TaskSpec
 from pldt_bench.data.cache import load_dataset
 from pldt_bench.data.episodes import EpisodeSet
@@ -79,10 +97,11 @@ def preflight(
 ) -> None:
     """The cheap checks of a training run, before any dataset is built or read (seconds, not
     the minutes a build takes): the budget and device, the card's hyperparameters for this
-    task, whether the agent handles the task's action space, the run dir's task and its write
+    task (names, types, ranges, batch_kind), whether the agent handles the task's action
+    space, whether its model and a batch fit in memory, the run dir's task and its write
     access. Each failure is one line naming the fix."""
     cfg.check()
-    config_for(card, task, overrides)  # unknown hyperparameters, wrong types, family
+    config = config_for(card, task, overrides)  # unknown names, wrong types, ranges, family
     cls = agent_class(card)
     discrete = task.discrete_actions  # no environment made: seconds matter here
     if discrete and not cls.supports_discrete:
@@ -94,6 +113,7 @@ def preflight(
         raise BenchError(
             f"agent {cls.name!r} only handles discrete actions ({task.id!r} is continuous)"
         )
+    check_memory_before_data(cls, task, config, cfg.seed, cfg.device)
     if run_dir is None:
         return
     run_dir = Path(run_dir)
@@ -105,6 +125,24 @@ def preflight(
                 "another --run-dir, or start over there with --no-resume"
             )
     check_writable(run_dir, "run")
+
+
+def check_memory_before_data(
+    cls: type[Agent], task: TaskSpec, config: Any, seed: int, device: str = "cpu"
+) -> None:
+    """The model (built on the 'meta' device: nothing allocated) and, for the default
+    samplers, one batch estimated from the task's spaces, against the device's memory; the
+    spaces come from the environment (a fraction of a second), statistics are not needed."""
+    info = TaskInfo.from_task(task, None)
+    check_model_fits(cls, info, config, seed, device)
+    batch_size = getattr(config, "batch_size", None)
+    row = batch_row_bytes(info, cls.batch_kind, getattr(config, "context", None))
+    if row and isinstance(batch_size, int):
+        refuse_batch(batch_size, row, 0, device)
+
+
+PROBE_ROWS = 8
+"""Rows of the batch sampled to measure a row's bytes before the first full batch is drawn."""
 
 
 @dataclass(frozen=True)
@@ -189,6 +227,9 @@ def train(
             "agent on the same device (make_agent(..., device=...))"
         )
     batch_size = agent.batch_size  # a Config without a positive batch_size fails here, up front
+    problem = batch_kind_problem(type(agent))
+    if problem:
+        raise BenchError(f"agent {agent.name!r}: {problem}")
     if extra is None:
         extra = load_datasets(agent, progress)
     missing = sorted(set(agent.datasets()) - set(extra))
@@ -198,15 +239,145 @@ def train(
             "(agent.datasets()); pass them in extra=, or leave extra=None to load them"
         )
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    # One trainer per run dir: a second one would prune the first's checkpoints.
-    with file_lock(run_dir / ".lock", f"run dir {run_dir}"):
-        resumed = _open_run_dir(agent, episodes, task, cfg, run_dir, resume, run_info)
-        with seeded_devices(cfg.seed, agent.device):
-            session = _Session.prepare(
-                agent, batch_size, episodes, extra, task, cfg, run_dir, resumed, on_progress
+    guard = _Guard(agent, str((run_info or {}).get("card") or agent.name))
+    with seeded_devices(cfg.seed, agent.device):
+        # The sampler and the memory check come before anything is written to the run dir.
+        sampler_rng = np.random.default_rng(cfg.seed)
+        with guard("make_sampler"):
+            sampler = agent.make_sampler(episodes, sampler_rng, extra)
+        if not isinstance(sampler, Sampler):
+            raise BenchError(
+                f"agent {agent.name!r}: make_sampler returned a {type(sampler).__name__}, not a "
+                "Sampler (sample(batch_size) and generators()); subclass "
+                "pldt_bench.data.samplers.Sampler"
             )
+        generators = run_generators(agent, sampler, sampler_rng)
+        _check_memory(agent, sampler, generators, batch_size, guard)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        # One trainer per run dir: a second one would prune the first's checkpoints.
+        with file_lock(run_dir / ".lock", f"run dir {run_dir}"):
+            resumed = _open_run_dir(agent, episodes, task, cfg, run_dir, resume, run_info)
+            session = _Session.prepare(
+                agent, batch_size, sampler, generators, task, cfg, run_dir, resumed,
+                on_progress, guard,
+            )  # fmt: skip
             return session.run(progress)
+
+
+# ---------------------------------------------------------------------------- the agent's code
+class _Guard:
+    """Turns an exception from a plug-in agent's own code into one line naming the agent, the
+    method and the step (``registry.user_code_error``; the original stays the ``__cause__``).
+    A shipped agent's exceptions and every BenchError pass through unchanged."""
+
+    def __init__(self, agent: Agent, card: str) -> None:
+        self.agent, self.card = agent, card
+
+    @contextmanager
+    def __call__(self, method: str, step: int | None = None) -> Iterator[None]:
+        try:
+            yield
+        except Exception as exc:
+            self.reraise(exc, method, step)
+            raise
+
+    def reraise(self, exc: Exception, method: str, step: int | None) -> None:
+        """Raise the converted error if ``exc`` is one to convert; else return (re-raise it)."""
+        err = user_code_error(type(self.agent), method, exc, self.card, step)
+        if err is not None:
+            raise err from exc
+
+    def refuse_metrics(self, metrics: Any, step: int) -> None:
+        """update() must return {name: number}; anything else is one line naming it."""
+        if isinstance(metrics, Mapping) and all(
+            isinstance(k, str) and _is_scalar(v) for k, v in metrics.items()
+        ):
+            return
+        if isinstance(metrics, Mapping):
+            k, v = next(
+                (k, v) for k, v in metrics.items() if not isinstance(k, str) or not _is_scalar(v)
+            )
+            got = f"{{{k!r}: {v!r}}} (a {type(v).__name__})"
+        else:
+            got = f"a {type(metrics).__name__}"
+        raise BenchError(
+            f"agent {self.agent.name!r} ({class_name(type(self.agent))}) returned {got} from "
+            f"update at step {step}, not a mapping of metric names to floats "
+            f"(e.g. {{'loss': 0.25}}) — run `pldt-bench agents check {self.card}` to see where"
+        )
+
+
+def _is_scalar(v: Any) -> bool:
+    """A number the metrics log can hold: an int or float (numpy's too), or a one-element
+    numeric array or tensor."""
+    if isinstance(v, numbers.Real):
+        return True
+    if isinstance(v, np.ndarray):
+        return v.size == 1 and bool(np.issubdtype(v.dtype, np.number))
+    return isinstance(v, torch.Tensor) and v.numel() == 1
+
+
+def _check_memory(
+    agent: Agent, sampler: Sampler, generators: Generators, batch_size: int, guard: _Guard
+) -> None:
+    """Weights, gradients and optimiser state plus one full batch against the device's
+    memory, before the first batch is drawn. The batch's size is measured on PROBE_ROWS rows,
+    drawn with every generator's state saved and restored, so the run's draws are unchanged."""
+    model = training_bytes(agent.modules().values())
+    check_fits(
+        model, agent.device, f"agent {agent.name!r} (weights, gradients and optimiser state)",
+        size_fix(agent.config),
+    )  # fmt: skip
+    if batch_size <= PROBE_ROWS:
+        return  # the first batch is no larger than the probe would be
+    saved = _generator_states(generators)
+    with torch.random.fork_rng(devices=[]), guard("sample"):
+        probe = sampler.sample(PROBE_ROWS)
+    _restore_generator_states(generators, saved)
+    row = (nbytes(probe) + _saved_for_backward(agent, probe)) / PROBE_ROWS
+    refuse_batch(batch_size, row, model, agent.device)
+
+
+def _saved_for_backward(agent: Agent, batch: Any) -> int:
+    """Bytes autograd keeps for the backward pass of one update on ``batch`` (activations:
+    at large batches they, not the batch, fill the memory), measured on a copy of the agent so
+    the agent, its optimisers and every generator stay untouched; weights are not counted
+    (they are already). 0 when the copy cannot be made or updated (the real update reports)."""
+    total = 0
+    weights: set[int] = set()
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        nonlocal total
+        if t.untyped_storage().data_ptr() not in weights:
+            total += t.numel() * t.element_size()
+        return t
+
+    try:
+        twin = copy.deepcopy(agent)
+        weights.update(
+            p.untyped_storage().data_ptr() for m in twin.modules().values() for p in m.parameters()
+        )
+        with torch.random.fork_rng(devices=[]):
+            with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+                twin.update(batch, 0)
+    except Exception:
+        return 0
+    return total
+
+
+def _generator_states(gens: Generators) -> dict[str, Any]:
+    return {
+        k: g.bit_generator.state if isinstance(g, np.random.Generator) else g.get_state()
+        for k, g in gens.items()
+    }
+
+
+def _restore_generator_states(gens: Generators, states: Mapping[str, Any]) -> None:
+    for k, g in gens.items():
+        if isinstance(g, np.random.Generator):
+            g.bit_generator.state = states[k]
+        else:
+            g.set_state(states[k])
 
 
 # ---------------------------------------------------------------------------- the run dir
@@ -314,6 +485,7 @@ class _Session:
     metrics_log: CsvLog
     evals_log: CsvLog
     on_progress: Callable[[TrainProgress], None] | None
+    guard: _Guard
     t0: float = dataclasses.field(default_factory=time.perf_counter)
     evals: list[tuple[int, EvalResult]] = dataclasses.field(default_factory=list)
     final_eval: EvalResult | None = None
@@ -321,27 +493,18 @@ class _Session:
 
     @classmethod
     def prepare(
-        cls, agent: Agent, batch_size: int, episodes: EpisodeSet,
-        extra: Mapping[str, EpisodeSet], task: TaskSpec, cfg: TrainConfig, run_dir: Path,
-        resume_from: tuple[int, Path] | None,
-        on_progress: Callable[[TrainProgress], None] | None,
+        cls, agent: Agent, batch_size: int, sampler: Sampler, generators: Generators,
+        task: TaskSpec, cfg: TrainConfig, run_dir: Path, resume_from: tuple[int, Path] | None,
+        on_progress: Callable[[TrainProgress], None] | None, guard: _Guard,
     ) -> _Session:  # fmt: skip
-        """Build the sampler, optimisers' schedules and logs; restore a checkpoint if given.
-        Runs inside ``seeded_devices(cfg.seed)``: building the sampler may draw from torch."""
+        """The optimisers' schedules and logs beside the sampler (built by :func:`train`);
+        restore a checkpoint if given. Runs inside ``seeded_devices(cfg.seed)``, as the
+        sampler's construction did."""
         warmup = agent.warmup_steps
 
         def lr_lambda(t: int) -> float:
             return min((t + 1) / warmup, 1.0) if warmup > 0 else 1.0
 
-        sampler_rng = np.random.default_rng(cfg.seed)
-        sampler = agent.make_sampler(episodes, sampler_rng, extra)
-        if not isinstance(sampler, Sampler):
-            raise BenchError(
-                f"agent {agent.name!r}: make_sampler returned a {type(sampler).__name__}, not a "
-                "Sampler (sample(batch_size) and generators()); subclass "
-                "pldt_bench.data.samplers.Sampler"
-            )
-        generators = run_generators(agent, sampler, sampler_rng)
         optimizers = agent.optimizers()
         schedulers = {
             k: torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda) for k, opt in optimizers.items()
@@ -359,7 +522,7 @@ class _Session:
         return cls(
             agent, batch_size, sampler, generators, optimizers, schedulers, task, cfg, run_dir,
             start, start if resume_from is not None else None, elapsed_before, metrics_log,
-            evals_log, on_progress,
+            evals_log, on_progress, guard,
         )  # fmt: skip
 
     def elapsed(self) -> float:
@@ -400,8 +563,20 @@ class _Session:
         count = 0
         last_good, last_ckpt_time = self.resumed_from, self.t0
         agent.train(True)
+        guard = self.guard
         for step in range(self.start, cfg.steps):
-            metrics = agent.update(self.sampler.sample(batch_size), step)
+            # (Plain try blocks, not the guard's context manager: no cost per update.)
+            try:
+                batch = self.sampler.sample(batch_size)
+            except Exception as exc:
+                guard.reraise(exc, "sample", step + 1)
+                raise
+            try:
+                metrics = agent.update(batch, step)
+            except Exception as exc:
+                guard.reraise(exc, "update", step + 1)
+                raise
+            guard.refuse_metrics(metrics, step + 1)
             self._stop_on_nan(metrics, step, last_good)
             for sch in self.schedulers.values():
                 sch.step()
@@ -420,10 +595,11 @@ class _Session:
                 cfg.checkpoint_every_s and now - last_ckpt_time >= cfg.checkpoint_every_s
             )
             if due or done == cfg.steps:
-                save_checkpoint(
-                    agent, self.optimizers, self.schedulers, self.generators, self.run_dir,
-                    done, self.elapsed(), cfg.keep_checkpoints,
-                )  # fmt: skip
+                with guard("save", done):
+                    save_checkpoint(
+                        agent, self.optimizers, self.schedulers, self.generators, self.run_dir,
+                        done, self.elapsed(), cfg.keep_checkpoints,
+                    )  # fmt: skip
                 last_good, last_ckpt_time = done, now
 
     def _stop_on_nan(self, metrics: Mapping[str, float], step: int, last_good: int | None) -> None:
@@ -459,7 +635,7 @@ class _Session:
         bar.set_postfix({k: f"{v:.4g}" for k, v in list(means.items())[:2]}, refresh=False)
 
     def _evaluate_at(self, done: int, bar: Any) -> None:
-        result = self._evaluate()
+        result = self._evaluate(done)
         wall = self.elapsed()
         log_eval(done, wall, result, self.evals_log, self.run_dir, self.tb)
         self.evals.append((done, result))
@@ -475,7 +651,7 @@ class _Session:
         start = self.start
         final = logged_eval(self.run_dir / "evals.jsonl", start)
         if final is None:
-            final = self._evaluate()
+            final = self._evaluate(start)
             log_eval(start, self.elapsed(), final, self.evals_log, self.run_dir, self.tb)
         self.final_eval = final
         self.evals.append((start, final))
@@ -483,12 +659,14 @@ class _Session:
             wall = round(self.elapsed(), 3)
             self.on_progress(TrainProgress(start, self.cfg.steps, wall, eval=final))
 
-    def _evaluate(self) -> EvalResult:
+    def _evaluate(self, step: int) -> EvalResult:
         cfg = self.cfg
         try:
-            return evaluate(
-                self.agent, self.task, cfg.eval_episodes, cfg.first_eval_seed, cfg.target_return,
-                cfg.eval_n_envs, max_episode_steps=cfg.eval_max_episode_steps,
-            )  # fmt: skip
+            with self.guard("policy / act (evaluation)", step):
+                return evaluate(
+                    self.agent, self.task, cfg.eval_episodes, cfg.first_eval_seed,
+                    cfg.target_return, cfg.eval_n_envs,
+                    max_episode_steps=cfg.eval_max_episode_steps,
+                )  # fmt: skip
         finally:
             self.agent.train(True)  # policy() switched the networks to eval mode
