@@ -1,7 +1,8 @@
 """Bad artefacts and full disks found by a QA pass (2026-12-22), each once a traceback, a silent
 acceptance or a file left behind: a full disk mid-checkpoint, the write probe on a full disk,
 data given by file whose actions leave the task's box, D4RL arrays of the wrong kind, results
-lines that are not the run's, a looping symlink in place of a results file."""
+lines that are not the run's, a looping symlink in place of a results file, an agent file with
+NaN statistics, weights in a step folder that differ from its manifest, a garbage agent file."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import dataclasses
 import errno
 import json
 import os
+import shutil
 from pathlib import Path
 
 import h5py
@@ -22,6 +24,7 @@ from test_trainer import TASK, TINY
 from pldt_bench import io as pio
 from pldt_bench.algos.registry import make_agent
 from pldt_bench.catalog import get_task
+from pldt_bench.cli import main
 from pldt_bench.data import cache
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.data.training_set import load_training_set
@@ -156,3 +159,62 @@ def test_a_looping_symlink_in_place_of_a_results_file_is_one_line(tmp_path: Path
     one_line(info.value)
     with pytest.raises(DataError, match="looping symlink"):
         ResultsStore(tmp_path).runs("s")
+
+
+# ---------------------------------------------------------------------------- agent files
+@pytest.fixture(scope="module")
+def trained_run(episodes: EpisodeSet, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = tmp_path_factory.mktemp("run") / "dt"
+    cfg = TrainConfig(steps=5, eval_every=0, eval_episodes=1, log_every=5, checkpoint_every=5,
+                      eval_max_episode_steps=5)  # fmt: skip
+    train(make_agent("dt", TASK, episodes, 0, TINY), episodes, TASK, cfg, run, progress=False)
+    return run
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        # Before: evaluated, printing "return nan ± nan", exit 0.
+        (lambda m: m["task"].update(obs_mean=[float("nan")] * 11), "obs_mean holds NaN"),
+        (lambda m: m["task"].update(obs_std=[0.0] * 11), "obs_std has values <= 0"),
+    ],
+)
+def test_an_agent_file_with_non_finite_statistics_is_refused(
+    trained_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], edit, match: str
+) -> None:
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    src = trained_run / "checkpoints" / "step_00000005"
+    for name in ("agent.json", "agent.safetensors"):
+        (folder / name).write_bytes((src / name).read_bytes())
+    meta = json.loads((folder / "agent.json").read_text())
+    edit(meta)
+    (folder / "agent.json").write_text(json.dumps(meta))
+    assert (
+        main(["evaluate", str(folder / "agent"), "--episodes", "1", "--eval-max-steps", "5"]) == 2
+    )
+    err = capsys.readouterr().err
+    assert match in err and err.count("\n") == 1, err
+
+
+def test_evaluating_a_step_folder_checks_its_manifest_and_a_garbage_file_says_so(
+    trained_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before: weights in a step folder were evaluated without their manifest's check, and a
+    garbage agent.json read as "does not record its task; pass --task"."""
+    step = shutil.copytree(trained_run / "checkpoints/step_00000005", tmp_path / "step_00000005")
+    args = ["--episodes", "1", "--eval-max-steps", "5", "--task", "hopper-medium"]
+    assert main(["evaluate", str(step), *args]) == 0
+    capsys.readouterr()
+    weights = step / "agent.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-1] ^= 0xFF
+    weights.write_bytes(bytes(data))
+    assert main(["evaluate", str(step / "agent"), *args]) == 2
+    err = capsys.readouterr().err
+    assert "agent.safetensors differs from its sha256 in the manifest" in err, err
+    (step / "manifest.json").unlink()
+    (step / "agent.json").write_bytes(b"\xef\xbb\xbf{garbage")
+    assert main(["evaluate", str(step / "agent"), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "agent.json is not valid JSON" in err and err.count("\n") == 1, err

@@ -177,6 +177,13 @@ def test_bad_inputs_are_one_line() -> None:
 
     with pytest.raises(BenchError, match=r"one action per environment \(2, ...\)"):
         evaluate(Wrong(3), HOPPER, 2, seed=0, max_episode_steps=5)
+
+    class NaNAt3(Scripted):  # before: played on, and the score was NaN
+        def action(self, env: int, t: int) -> np.ndarray:
+            return super().action(env, t) * (np.nan if t == 3 else 1.0)
+
+    with pytest.raises(BenchError, match="NaN or inf actions at step 3 of an evaluation"):
+        evaluate(NaNAt3(3), HOPPER, 2, seed=0, max_episode_steps=10)
     agent = make_agent("dt", HOPPER, None, 0, {"n_layer": 1, "n_embd": 32, "context": 5})
     with pytest.raises(BenchError, match=r"built for task 'hopper-medium' .* gives \(17,\)") as e:
         evaluate(agent, "halfcheetah-medium", 1, seed=0, max_episode_steps=5)

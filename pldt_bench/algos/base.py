@@ -126,10 +126,18 @@ class TaskInfo:
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> TaskInfo:
+        """The inverse of :meth:`to_json`. Statistics that are not finite (or a std that is
+        not positive) raise ValueError: a policy would act on NaN observations."""
         d = dict(data)
         for k in ("obs_mean", "obs_std"):
             d[k] = None if d.get(k) is None else np.asarray(d[k], dtype=np.float32)
+            if d[k] is not None and not np.all(np.isfinite(d[k])):
+                raise ValueError(f"its task's {k} holds NaN or inf")
+        if d["obs_std"] is not None and not np.all(d["obs_std"] > 0):
+            raise ValueError("its task's obs_std has values <= 0")
         d["obs_shape"], d["rtg_targets"] = tuple(d["obs_shape"]), tuple(d["rtg_targets"])
+        if not all(math.isfinite(float(x)) for x in (d["rtg_scale"], *d["rtg_targets"])):
+            raise ValueError("its task's rtg_scale or rtg_targets hold NaN or inf")
         return cls(**d)
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -30,6 +31,7 @@ from pldt_bench.cli.common import (
     render_table,
 )
 from pldt_bench.errors import BenchError
+from pldt_bench.io import read_json
 
 if TYPE_CHECKING:
     from pldt_bench.algos.base import Agent
@@ -244,6 +246,17 @@ def _checkpoint_stem(path: str) -> Path:
     return p
 
 
+def _check_step_folder(stem: Path) -> None:
+    """Weights inside a trainer's step_N/ folder are checked against its manifest, as resuming
+    from it would be (evaluating the run dir checks the same folder through latest.json)."""
+    from pldt_bench.training.checkpoints import MANIFEST_FILE, check_manifest
+
+    folder = stem.parent
+    m = re.fullmatch(r"step_(\d+)", folder.name)
+    if m and (folder / MANIFEST_FILE).exists():
+        check_manifest(folder, int(m.group(1)), None)
+
+
 def _recorded_task(stem: Path) -> str:
     """The task a checkpoint records (its agent.json, else the run's run.json)."""
     try:
@@ -305,15 +318,12 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     _set_threads(args.threads)
     stem = _checkpoint_stem(args.checkpoint)
-    task = get_task(args.task or _recorded_task(stem))
-    try:
-        meta = json.loads(stem.with_suffix(".json").read_text())
-    except ValueError as exc:
-        raise BenchError(
-            f"{stem.with_suffix('.json')} is not valid JSON ({exc}); retrain or restore it"
-        ) from None
+    _check_step_folder(stem)
+    # The file is read and checked before anything trusts it (its task included).
+    meta = read_json(stem.with_suffix(".json"), error=BenchError, fix="retrain or restore it")
     if not isinstance(meta, dict) or meta.get("format") != "pldt-bench-agent":
         raise BenchError(f"{stem.with_suffix('.json')} is not a pldt-bench agent checkpoint")
+    task = get_task(args.task or _recorded_task(stem))
     cls = _resolve_checkpoint_class(meta, stem, args.agent)
     try:
         check_checkpoint_identity(meta, cls.name, task.id)

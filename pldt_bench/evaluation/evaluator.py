@@ -216,6 +216,11 @@ def run_episodes(
                         f"policy.act returned actions of shape {actions.shape} for {m} "
                         f"environments; it must return one action per environment ({m}, ...)"
                     )
+                if actions.dtype.kind == "f" and not np.isfinite(actions).all():
+                    raise BenchError(
+                        f"policy.act returned NaN or inf actions at step {int(length.max())} of "
+                        "an evaluation episode; the agent's weights or its inputs hold NaN"
+                    )
                 rewards = np.zeros(m, dtype=np.float32)
                 for i in np.flatnonzero(~done):
                     o, r, terminated, truncated, info = envs[i].step(actions[i])

@@ -200,7 +200,7 @@ def latest(run_dir: Path) -> tuple[int, Path] | None:
         raise BenchError(f"{pointer} names {ckpt}, which does not exist; {fix}")
     manifest = data.get("manifest")
     if manifest is not None or (ckpt / MANIFEST_FILE).exists():
-        _check_manifest(ckpt, step, manifest if isinstance(manifest, str) else None)
+        check_manifest(ckpt, step, manifest if isinstance(manifest, str) else None)
     return step, ckpt
 
 
@@ -227,7 +227,7 @@ def corrupt_checkpoint(ckpt: Path, what: str) -> BenchError:
     return BenchError(f"checkpoint {ckpt} is corrupt ({what}); {back}start over with --no-resume")
 
 
-def _check_manifest(ckpt: Path, step: int, manifest_sha: str | None) -> None:
+def check_manifest(ckpt: Path, step: int, manifest_sha: str | None) -> None:
     """Every file of a checkpoint has the sha256 its manifest (written last) records."""
     path = ckpt / MANIFEST_FILE
     try:
