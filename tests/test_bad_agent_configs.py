@@ -416,6 +416,23 @@ def test_impossible_budgets_are_refused_before_the_dataset(
     assert not (tmp_path / "run").exists()
 
 
+def test_a_suite_run_with_an_impossible_batch_is_refused_before_any_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`pldt-bench run` checks every run's model and batch in its preflight, before a dataset
+    is built or a worker starts (it was a worker's failure, or an OOM kill, mid-queue)."""
+    from test_runner import tiny_suite
+
+    monkeypatch.setattr(limits, "device_memory", lambda device: (16 * 10**9, "this machine's"))
+    suite = tiny_suite(tmp_path / "s", bc_set="{ hidden_dim = 16, batch_size = 1000000000 }")
+    args = ["run", str(suite), "--results", str(tmp_path / "results"), "--runs-dir",
+            str(tmp_path / "runs"), "--no-progress"]  # fmt: skip
+    assert main(args) == 2
+    errors = [x for x in capsys.readouterr().err.splitlines() if "error" in x]
+    assert len(errors) == 1 and "run bc/hopper-medium/seed0: one batch of batch_size" in errors[0]
+    assert not list((tmp_path / "results").rglob("*.jsonl"))
+
+
 def never_whole(agent: Any, episodes: EpisodeSet, monkeypatch: pytest.MonkeyPatch) -> list[int]:
     """Record the agent's sampler's batch sizes, failing any over 64 rows (the huge batch is
     never allocated, with the fix or without it)."""

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pldt_bench.algos.registry import agent_class
+from pldt_bench.algos.registry import agent_class, config_for
 from pldt_bench.catalog.agents import load_card
 from pldt_bench.catalog.suites import Suite
 from pldt_bench.data.cache import cache_root, is_built, load_dataset, resolve
@@ -28,7 +28,7 @@ from pldt_bench.runner.currency import stale_data
 from pldt_bench.runner.execute import check_store, run_dir
 from pldt_bench.runner.progress import Board
 from pldt_bench.runner.runs import RunSpec, expand, stored_runs
-from pldt_bench.training.trainer import check_device
+from pldt_bench.training.trainer import check_device, check_memory_before_data
 
 
 def default_results_root() -> Path:
@@ -230,7 +230,8 @@ class SuiteOutcome:
 
 def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path) -> None:
     """The cheap checks of a suite session, before any dataset is built: every output folder
-    takes files, every run's device exists, and every agent handles its task's action space."""
+    takes files, every run's device exists, every agent handles its task's action space, and
+    its model and a batch fit in the machine's memory."""
 
     suites = {s.suite for s in todo}
     for name in sorted(suites):
@@ -245,13 +246,15 @@ def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path)
 
     if any(unbuilt(s) for s in todo):
         check_writable(cache_root(), "dataset cache")
-    seen: set[tuple[str, str, str]] = set()
+    seen: set[tuple[str, str, str, str]] = set()
     for s in todo:
-        if (s.card, s.task_id, s.train.device) in seen:
+        what = (s.card, s.task_id, s.train.device, repr(sorted(s.overrides.items())))
+        if what in seen:  # seeds differ in nothing these checks read
             continue
-        seen.add((s.card, s.task_id, s.train.device))
+        seen.add(what)
         check_device(s.train.device)
-        cls = agent_class(load_card(s.card))
+        card = load_card(s.card)
+        cls = agent_class(card)
         discrete = s.task().discrete_actions
         if discrete and not getattr(cls, "supports_discrete", False):
             raise BenchError(
@@ -263,6 +266,11 @@ def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path)
                 f"run {s.key}: agent {cls.name!r} only handles discrete actions and task "
                 f"{s.task_id!r} is continuous; drop the pair from the suite"
             )
+        try:  # the model and a batch against the machine's memory, nothing allocated
+            config = config_for(card, s.task(), s.overrides)
+            check_memory_before_data(cls, s.task(), config, s.seed, s.train.device)
+        except BenchError as exc:
+            raise BenchError(f"run {s.key}: {exc}") from None
 
 
 def run_order(grids: Mapping[str, Sequence[RunSpec]]) -> dict[tuple[str, str], tuple[int, ...]]:

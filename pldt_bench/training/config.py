@@ -9,6 +9,7 @@ budget, or every stored run reads as another configuration.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -152,6 +153,10 @@ class TrainConfig:
             whole("eval_max_episode_steps", 1)
         if self.eval_n_envs is not None:
             whole("eval_n_envs", 1)
+        if self.target_return is not None and not math.isfinite(self.target_return):
+            raise BenchError(
+                f"target_return must be a finite number, got {self.target_return} (--target-return)"
+            )
         if not self.checkpoint_every_s >= 0:
             raise BenchError(
                 f"checkpoint_every_s must be >= 0 seconds, got {self.checkpoint_every_s}"
