@@ -38,7 +38,7 @@ from pldt_bench.catalog.agents import load_card
 from pldt_bench.cli import main
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.errors import BenchError
-from pldt_bench.training import trainer
+from pldt_bench.training import guard
 from pldt_bench.training.config import TrainConfig
 from pldt_bench.training.trainer import train
 
@@ -461,7 +461,7 @@ def test_a_batch_too_large_is_measured_on_a_few_rows_and_refused_before_writing(
         BenchError, match=r"one batch of batch_size = 1,000,000,000 needs about [\d,.]+ GB"
     ):
         train(agent, episodes, TASK, tiny_cfg(), tmp_path / "run", progress=False)
-    assert sizes == [trainer.PROBE_ROWS]
+    assert sizes == [guard.PROBE_ROWS]
     assert not (tmp_path / "run").exists()
 
 
@@ -478,13 +478,13 @@ def test_measuring_the_batch_leaves_the_runs_numbers_unchanged(
     on a copy of the agent: the same weights as a run without it (a batch above PROBE_ROWS,
     so the probe runs)."""
     weights, measured = [], []
-    real = trainer._saved_for_backward
+    real = guard._saved_for_backward
     monkeypatch.setattr(
-        trainer, "_saved_for_backward", lambda a, b: measured.append(real(a, b)) or measured[-1]
+        guard, "_saved_for_backward", lambda a, b: measured.append(real(a, b)) or measured[-1]
     )
     for label, probe in (("with", True), ("without", False)):
         if not probe:
-            monkeypatch.setattr(trainer, "PROBE_ROWS", 10**9)
+            monkeypatch.setattr(guard, "PROBE_ROWS", 10**9)
         agent = make_agent(name, TASK, episodes, 0, {**overrides, "batch_size": 16})
         train(agent, episodes, TASK, tiny_cfg(), tmp_path / label, progress=False)
         weights.append(agent.state_dict())

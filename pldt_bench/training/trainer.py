@@ -25,15 +25,12 @@ Warm-up: one ``LambdaLR`` per optimiser with DT's ``min((t + 1) / warmup_steps, 
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import math
-import numbers
 import shutil
 import time
-from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -45,19 +42,13 @@ from tqdm.auto import tqdm
 from pldt_bench.algos.base import Agent, Sampler, TaskInfo
 from pldt_bench.algos.limits import (
     batch_row_bytes,
-    check_fits,
-    nbytes,
     refuse_batch,
-    size_fix,
-    training_bytes,
 )
 from pldt_bench.algos.registry import (
     agent_class,
     batch_kind_problem,
     check_model_fits,
-    class_name,
     config_for,
-    user_code_error,
 )
 from pldt_bench.catalog import TaskSpec
 from pldt_bench.data.cache import load_dataset
@@ -75,6 +66,7 @@ from pldt_bench.training.checkpoints import (
     save_checkpoint,
 )
 from pldt_bench.training.config import EVAL_SEED_OFFSET, TrainConfig, check_device
+from pldt_bench.training.guard import Guard, check_memory
 from pldt_bench.training.logs import CsvLog, log_eval, logged_eval, open_tensorboard, truncate_jsonl
 
 if TYPE_CHECKING:
@@ -139,10 +131,6 @@ def check_memory_before_data(
     row = batch_row_bytes(info, cls.batch_kind, getattr(config, "context", None))
     if row and isinstance(batch_size, int):
         refuse_batch(batch_size, row, 0, device)
-
-
-PROBE_ROWS = 8
-"""Rows of the batch sampled to measure a row's bytes before the first full batch is drawn."""
 
 
 @dataclass(frozen=True)
@@ -239,7 +227,7 @@ def train(
             "(agent.datasets()); pass them in extra=, or leave extra=None to load them"
         )
     run_dir = Path(run_dir)
-    guard = _Guard(agent, str((run_info or {}).get("card") or agent.name))
+    guard = Guard(agent, str((run_info or {}).get("card") or agent.name))
     with seeded_devices(cfg.seed, agent.device):
         # The sampler and the memory check come before anything is written to the run dir.
         sampler_rng = np.random.default_rng(cfg.seed)
@@ -252,7 +240,7 @@ def train(
                 "pldt_bench.data.samplers.Sampler"
             )
         generators = run_generators(agent, sampler, sampler_rng)
-        _check_memory(agent, sampler, generators, batch_size, guard)
+        check_memory(agent, sampler, generators, batch_size, guard)
         run_dir.mkdir(parents=True, exist_ok=True)
         # One trainer per run dir: a second one would prune the first's checkpoints.
         with file_lock(run_dir / ".lock", f"run dir {run_dir}"):
@@ -262,122 +250,6 @@ def train(
                 on_progress, guard,
             )  # fmt: skip
             return session.run(progress)
-
-
-# ---------------------------------------------------------------------------- the agent's code
-class _Guard:
-    """Turns an exception from a plug-in agent's own code into one line naming the agent, the
-    method and the step (``registry.user_code_error``; the original stays the ``__cause__``).
-    A shipped agent's exceptions and every BenchError pass through unchanged."""
-
-    def __init__(self, agent: Agent, card: str) -> None:
-        self.agent, self.card = agent, card
-
-    @contextmanager
-    def __call__(self, method: str, step: int | None = None) -> Iterator[None]:
-        try:
-            yield
-        except Exception as exc:
-            self.reraise(exc, method, step)
-            raise
-
-    def reraise(self, exc: Exception, method: str, step: int | None) -> None:
-        """Raise the converted error if ``exc`` is one to convert; else return (re-raise it)."""
-        err = user_code_error(type(self.agent), method, exc, self.card, step)
-        if err is not None:
-            raise err from exc
-
-    def refuse_metrics(self, metrics: Any, step: int) -> None:
-        """update() must return {name: number}; anything else is one line naming it."""
-        if isinstance(metrics, Mapping) and all(
-            isinstance(k, str) and _is_scalar(v) for k, v in metrics.items()
-        ):
-            return
-        if isinstance(metrics, Mapping):
-            k, v = next(
-                (k, v) for k, v in metrics.items() if not isinstance(k, str) or not _is_scalar(v)
-            )
-            got = f"{{{k!r}: {v!r}}} (a {type(v).__name__})"
-        else:
-            got = f"a {type(metrics).__name__}"
-        raise BenchError(
-            f"agent {self.agent.name!r} ({class_name(type(self.agent))}) returned {got} from "
-            f"update at step {step}, not a mapping of metric names to floats "
-            f"(e.g. {{'loss': 0.25}}) — run `pldt-bench agents check {self.card}` to see where"
-        )
-
-
-def _is_scalar(v: Any) -> bool:
-    """A number the metrics log can hold: an int or float (numpy's too), or a one-element
-    numeric array or tensor."""
-    if isinstance(v, numbers.Real):
-        return True
-    if isinstance(v, np.ndarray):
-        return v.size == 1 and bool(np.issubdtype(v.dtype, np.number))
-    return isinstance(v, torch.Tensor) and v.numel() == 1
-
-
-def _check_memory(
-    agent: Agent, sampler: Sampler, generators: Generators, batch_size: int, guard: _Guard
-) -> None:
-    """Weights, gradients and optimiser state plus one full batch against the device's
-    memory, before the first batch is drawn. The batch's size is measured on PROBE_ROWS rows,
-    drawn with every generator's state saved and restored, so the run's draws are unchanged."""
-    model = training_bytes(agent.modules().values())
-    check_fits(
-        model, agent.device, f"agent {agent.name!r} (weights, gradients and optimiser state)",
-        size_fix(agent.config),
-    )  # fmt: skip
-    if batch_size <= PROBE_ROWS:
-        return  # the first batch is no larger than the probe would be
-    saved = _generator_states(generators)
-    with torch.random.fork_rng(devices=[]), guard("sample"):
-        probe = sampler.sample(PROBE_ROWS)
-    _restore_generator_states(generators, saved)
-    row = (nbytes(probe) + _saved_for_backward(agent, probe)) / PROBE_ROWS
-    refuse_batch(batch_size, row, model, agent.device)
-
-
-def _saved_for_backward(agent: Agent, batch: Any) -> int:
-    """Bytes autograd keeps for the backward pass of one update on ``batch`` (activations:
-    at large batches they, not the batch, fill the memory), measured on a copy of the agent so
-    the agent, its optimisers and every generator stay untouched; weights are not counted
-    (they are already). 0 when the copy cannot be made or updated (the real update reports)."""
-    total = 0
-    weights: set[int] = set()
-
-    def pack(t: torch.Tensor) -> torch.Tensor:
-        nonlocal total
-        if t.untyped_storage().data_ptr() not in weights:
-            total += t.numel() * t.element_size()
-        return t
-
-    try:
-        twin = copy.deepcopy(agent)
-        weights.update(
-            p.untyped_storage().data_ptr() for m in twin.modules().values() for p in m.parameters()
-        )
-        with torch.random.fork_rng(devices=[]):
-            with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-                twin.update(batch, 0)
-    except Exception:
-        return 0
-    return total
-
-
-def _generator_states(gens: Generators) -> dict[str, Any]:
-    return {
-        k: g.bit_generator.state if isinstance(g, np.random.Generator) else g.get_state()
-        for k, g in gens.items()
-    }
-
-
-def _restore_generator_states(gens: Generators, states: Mapping[str, Any]) -> None:
-    for k, g in gens.items():
-        if isinstance(g, np.random.Generator):
-            g.bit_generator.state = states[k]
-        else:
-            g.set_state(states[k])
 
 
 # ---------------------------------------------------------------------------- the run dir
@@ -485,7 +357,7 @@ class _Session:
     metrics_log: CsvLog
     evals_log: CsvLog
     on_progress: Callable[[TrainProgress], None] | None
-    guard: _Guard
+    guard: Guard
     t0: float = dataclasses.field(default_factory=time.perf_counter)
     evals: list[tuple[int, EvalResult]] = dataclasses.field(default_factory=list)
     final_eval: EvalResult | None = None
@@ -495,7 +367,7 @@ class _Session:
     def prepare(
         cls, agent: Agent, batch_size: int, sampler: Sampler, generators: Generators,
         task: TaskSpec, cfg: TrainConfig, run_dir: Path, resume_from: tuple[int, Path] | None,
-        on_progress: Callable[[TrainProgress], None] | None, guard: _Guard,
+        on_progress: Callable[[TrainProgress], None] | None, guard: Guard,
     ) -> _Session:  # fmt: skip
         """The optimisers' schedules and logs beside the sampler (built by :func:`train`);
         restore a checkpoint if given. Runs inside ``seeded_devices(cfg.seed)``, as the
