@@ -13,6 +13,9 @@ from pldt_bench.catalog.tasks import MAX_COUNT, TaskRegistry, is_finite_number
 from pldt_bench.errors import CatalogError, UnknownIdError
 
 TASK_FIELDS = {"dataset_file", "target_return", "seeds"}
+TRAINING_SEEDS = 1000
+"""Training seeds are in [0, TRAINING_SEEDS) (a suite's ``seeds``, ``train --seed``): evaluation
+seeds start at 1 000 000 + 1000 × seed, so a larger one would reuse another seed's episodes."""
 BUDGET_INT_FIELDS = {
     # name: minimum
     "steps": 1, "eval_every": 0, "eval_episodes": 1, "eval_max_episode_steps": 1,
@@ -119,9 +122,11 @@ def read_seeds(doc: Mapping[str, Any], where: str) -> list[int]:
     seeds = doc.get("seeds", [0])
     if (
         not isinstance(seeds, list) or not seeds
-        or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 1000 for s in seeds)
+        or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < TRAINING_SEEDS for s in seeds)
     ):  # fmt: skip
-        raise bad_field(where, "seeds", "a non-empty list of integers in [0, 1000)", seeds)
+        raise bad_field(
+            where, "seeds", f"a non-empty list of integers in [0, {TRAINING_SEEDS})", seeds
+        )
     if len(set(seeds)) != len(seeds):
         raise CatalogError(f"{where}: field 'seeds' lists a seed twice")
     return seeds

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
+from pldt_bench.catalog.suite_fields import TRAINING_SEEDS
 from pldt_bench.catalog.tasks import MAX_COUNT
 from pldt_bench.errors import BenchError
 from pldt_bench.io import disk_error
@@ -26,9 +27,6 @@ __all__ = [
     "one_line", "print_json", "render_table", "seed_below",
 ]  # fmt: skip
 
-TRAINING_SEEDS = 1000
-"""Training seeds are in [0, 1000), the rule of a suite's ``seeds``
-(``catalog.suite_fields.read_seeds``): evaluation seeds start at 1 000 000 + 1000 × seed."""
 MAX_PARALLEL = 1024
 """Most ``--workers`` / ``--threads``: more is a typo, not a plan (torch.set_num_threads(2**31 -
 1) passes, then libgomp fails asking for 463 GB at the first matmul)."""
