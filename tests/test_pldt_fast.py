@@ -247,3 +247,36 @@ def test_window_features_recompute_when_the_window_does_not_slide() -> None:
     other = torch.randn(2, 4, 3)  # not a slide of the last window: extracted afresh
     calls.clear()
     assert torch.equal(cache(other), other.sum(-1, keepdim=True)) and calls == [4]
+
+
+@pytest.mark.parametrize("share_prefix", [False, True])
+def test_an_update_is_bitwise_repeatable_at_two_threads(share_prefix: bool) -> None:
+    """Same weights, batch and seed → the same gradients, at torch's multi-threaded setting
+    too. Training draws prompts from a few trajectories, so extraction gathers the features
+    of a few distinct prompt rows into many: ``feats[index]``'s backward (index_put_ with
+    accumulate) adds the duplicates in a thread-dependent order on a CPU and changed PLDT's
+    extractor gradients in about half of the repeats; index_select's backward does not."""
+    agent = make(PLDT, PLDTConfig, n_embd=128, context=20, batch_size=64, dropout=0.1,
+                 share_prompt_prefix=share_prefix)  # fmt: skip
+    batch = agent.make_sampler(toy_episodes(), np.random.default_rng(0)).sample(64).to_torch()
+    s = batch.segments
+    assert batch.prompts is not None
+    rows = torch.unique(batch.prompts.observations.reshape(64, -1), dim=0).shape[0]
+    assert rows < 64  # rows share prompts: the gather has duplicates to add
+
+    def grads() -> list[torch.Tensor]:
+        agent.net.zero_grad()
+        with seeded(0):
+            pred = agent.net(s.observations, s.actions, s.returns_to_go, s.timesteps, s.mask,
+                             batch.prompts)  # fmt: skip
+        pred.square().sum().backward()
+        return [p.grad.clone() for p in agent.net.parameters() if p.grad is not None]
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        first = grads()
+        for _ in range(12):
+            assert all(torch.equal(a, b) for a, b in zip(first, grads(), strict=True))
+    finally:
+        torch.set_num_threads(threads)

@@ -18,6 +18,12 @@ training):
   Exact without dropout, so evaluation always uses it; in training only when
   ``share_prompt_prefix`` asks (with dropout the rows that share a prompt share its masks);
 - :class:`WindowFeatures`: evaluation extracts only the state each sliding window adds.
+
+Rows are gathered with ``index_select``, never ``tensor[index]``: with repeated indices (a
+prompt shared by many rows) the latter's backward (index_put_ with accumulate) adds the copies
+in a thread-dependent order on a CPU, so the same seed gave different weights at 2 threads;
+index_select's backward (index_add_) adds them in a fixed order
+(tests/test_pldt_fast.py::test_an_update_is_bitwise_repeatable_at_two_threads).
 """
 
 from __future__ import annotations
@@ -55,7 +61,12 @@ def lstm_last_output(patch: nn.Linear, lstm: nn.LSTM, x: torch.Tensor) -> torch.
         if layer == 0:  # fold the sub-block embedding into the input projection
             bias = torch.addmv(bias, w_ih, patch.bias)
             w_ih = w_ih @ patch.weight
-        h = LSTMLayer.apply(h, w_ih[order].t(), bias[order], w_hh[order].t())  # (S, N, C)
+        h = LSTMLayer.apply(
+            h,
+            w_ih.index_select(0, order).t(),
+            bias.index_select(0, order),
+            w_hh.index_select(0, order).t(),
+        )  # (S, N, C)
     return h[-1]
 
 
@@ -169,7 +180,7 @@ def extract_once(
     main_feat = feats[:n_main].view(*states.shape[:2], -1) if n_main else None  # type: ignore[union-attr]
     p_feat = None
     if inverse is not None:
-        p_feat = feats[n_main:].view(-1, Kp, feats.shape[-1])[inverse]  # (B, K′, C)
+        p_feat = feats[n_main:].view(-1, Kp, feats.shape[-1]).index_select(0, inverse)  # (B, K′, C)
     return main_feat, p_feat
 
 
@@ -259,5 +270,6 @@ def prefix_forward(
         k, v = keys_values(block.attn, block.ln_1(p))
         if i < last:
             p = block(p, p_allowed, None)
-        x = block(x, allowed, None, out_rows if i == last else None, (k[index], v[index]))
+        kv = (k.index_select(0, index), v.index_select(0, index))
+        x = block(x, allowed, None, out_rows if i == last else None, kv)
     return transformer.ln_f(x)

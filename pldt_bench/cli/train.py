@@ -37,7 +37,10 @@ if TYPE_CHECKING:
     from pldt_bench.algos.base import Agent
 
 
-_THREADS_HELP = "torch CPU threads (default: torch's choice; 1 is often fastest for small models)"
+_THREADS_HELP = (
+    "torch CPU threads (default: torch's choice; 1 is often fastest for small models). The same "
+    "seed gives the same weights at the same thread count"
+)
 
 
 def _set_threads(n: int | None) -> None:
