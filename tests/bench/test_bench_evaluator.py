@@ -4,7 +4,8 @@
 Two policies:
 
 - a free policy (random actions, batched): measures what the evaluator itself costs. Target:
-  >= 0.5x the raw rate, best of 3 interleaved rounds each — always asserted.
+  >= 0.5x the raw rate, best of 3 interleaved rounds each — asserted with ``--benchmark-enable``,
+  a warning otherwise (tests/bench/speed.py).
 - DT at K 20, 128-d, 3 layers (the DT code's MuJoCo model): target >= 0.5x the raw rate. On a
   CPU the transformer's forward pass costs far more than 10 Hopper steps: 0.53 GFLOP of matmuls
   per batched step once the window is full (torch's FlopCounterMode), 8.5 ms of one core's time
@@ -23,6 +24,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from speed import check_target
 
 from pldt_bench.algos.registry import make_agent
 from pldt_bench.catalog import get_task
@@ -79,7 +81,7 @@ def test_evaluator_overhead(benchmark) -> None:  # type: ignore[no-untyped-def]
     ratio = rate / raw
     benchmark.extra_info.update(raw_steps_per_s=raw, eval_steps_per_s=rate, ratio=ratio)
     print(f"\nfree policy: raw {raw:.0f} steps/s, evaluator {rate:.0f} steps/s, ratio {ratio:.2f}")
-    assert ratio >= TARGET
+    check_target(benchmark, ratio >= TARGET, f"evaluator/raw step rate {ratio:.2f} < {TARGET}")
 
 
 @pytest.mark.slow
@@ -97,4 +99,6 @@ def test_evaluator_with_dt(benchmark) -> None:  # type: ignore[no-untyped-def]
         f"\nDT on {device}: raw {raw:.0f} steps/s, evaluator {result.steps_per_second:.0f} steps/s, ratio {ratio:.2f}"
     )
     if device == "cuda":
-        assert ratio >= TARGET
+        check_target(
+            benchmark, ratio >= TARGET, f"DT evaluator/raw step rate {ratio:.2f} < {TARGET}"
+        )
