@@ -26,17 +26,30 @@ from typing import Any
 
 from pldt_bench.errors import BenchError, DataError
 
-# errno → what to do about it (the folder is named in front).
+# errno → what to do about it (the folder is named in front; "{elsewhere}": see _elsewhere).
 _DISK_FIXES = {
-    errno.ENOSPC: "the disk is full: free space there or point PLDT_BENCH_HOME elsewhere",
-    errno.EDQUOT: "the disk quota is used up: free space there or point PLDT_BENCH_HOME elsewhere",
-    errno.EROFS: "the file system is read-only: point PLDT_BENCH_HOME (or the output option) "
-    "at a writable folder",
-    errno.EACCES: "permission denied: make it writable or point PLDT_BENCH_HOME (or the output "
-    "option) at a writable folder",
-    errno.EPERM: "operation not permitted: make it writable or choose another folder",
+    errno.ENOSPC: "the disk is full: free space there or {elsewhere}",
+    errno.EDQUOT: "the disk quota is used up: free space there or {elsewhere}",
+    errno.EROFS: "the file system is read-only: {elsewhere}",
+    errno.EACCES: "permission denied: make it writable or {elsewhere}",
+    errno.EPERM: "operation not permitted: make it writable or {elsewhere}",
     errno.ENAMETOOLONG: "a file name is too long: use shorter ids or a shorter path",
 }
+
+
+def _elsewhere(where: str | Path | None) -> str:
+    """How to write somewhere else: through PLDT_BENCH_HOME for a path under it (the caches,
+    the runs), through the command's own option for a path the user chose (--out, --results)."""
+    from pldt_bench.paths import home
+
+    if where is not None:
+        try:
+            inside = Path(where).resolve().is_relative_to(home().resolve())
+        except (OSError, RuntimeError, ValueError):
+            inside = False
+        if not inside:
+            return "choose a writable folder with the command's --out / --results / --run-dir"
+    return "point PLDT_BENCH_HOME at a writable folder"
 
 
 def disk_error(exc: OSError, folder: str | Path | None = None) -> BenchError | None:
@@ -44,11 +57,12 @@ def disk_error(exc: OSError, folder: str | Path | None = None) -> BenchError | N
     None when `exc` is another kind of OSError."""
     if exc.errno not in _DISK_FIXES:
         return None
-    where = folder if folder is not None else (exc.filename or "a folder")
-    where = str(where)
-    if len(where) > 160:  # ENAMETOOLONG: the name itself is the problem; do not print it all
-        where = where[:80] + "…" + where[-40:]
-    return BenchError(f"cannot write {where}: {_DISK_FIXES[exc.errno]}")
+    where = folder if folder is not None else (exc.filename or None)
+    fix = _DISK_FIXES[exc.errno].format(elsewhere=_elsewhere(where))
+    shown = str(where) if where is not None else "a folder"
+    if len(shown) > 160:  # ENAMETOOLONG: the name itself is the problem; do not print it all
+        shown = shown[:80] + "…" + shown[-40:]
+    return BenchError(f"cannot write {shown}: {fix}")
 
 
 def disk_error_any(exc: BaseException, folder: str | Path | None = None) -> BenchError | None:

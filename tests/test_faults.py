@@ -466,6 +466,21 @@ def test_atomic_write_cleanup_never_hides_the_real_error(
     assert err is not None and "the disk is full" in one_line(err) and str(tmp_path) in str(err)
 
 
+def test_a_disk_fault_names_the_way_out_for_its_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Under PLDT_BENCH_HOME the fix is another home; a folder the user chose (--out, --results)
+    is fixed by the option that chose it, which PLDT_BENCH_HOME does not move."""
+    monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path / "home"))
+    for code in (errno.ENOSPC, errno.EROFS, errno.EACCES):
+        inside = pio.disk_error(OSError(code, os.strerror(code)), tmp_path / "home" / "runs")
+        outside = pio.disk_error(OSError(code, os.strerror(code)), tmp_path / "report")
+        assert inside is not None and outside is not None
+        assert "PLDT_BENCH_HOME" in str(inside) and "--out" not in str(inside)
+        assert "--out / --results / --run-dir" in str(outside)
+        assert "PLDT_BENCH_HOME" not in str(outside)
+
+
 def _readonly(path: Path) -> None:
     path.mkdir(parents=True, exist_ok=True)
     path.chmod(0o555)
