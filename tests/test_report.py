@@ -450,6 +450,32 @@ def test_score_vs_interval_and_dense_vs_delayed(tmp_path: Path) -> None:
     assert "reward-release interval" not in text and "Dense vs delayed" not in text
 
 
+def test_the_variant_interval_uses_the_reports_resamples(tmp_path: Path) -> None:
+    """The dense-vs-delayed CI comes from as many bootstrap resamples as the report's others
+    (``leaderboard --reps``), not a fixed count."""
+    from pldt_bench.report.tables import variant_change
+    from pldt_bench.scoring import probability_of_improvement
+
+    delayed = tmp_path / "dl.toml"
+    delayed.write_text(SUITE.replace('name = "rep"', 'name = "dl"').replace(
+        'tasks = ["hopper-medium", "walker2d-medium"]',
+        'tasks = ["hopper-medium", "hopper-medium-delayed", "walker2d-medium"]'))  # fmt: skip
+    st = ResultsStore(tmp_path / "results")
+    dense, late = [60.0, 52.0, 57.0], [55.0, 61.0, 50.0]  # overlapping: a CI that resampling moves
+    fill(st, delayed, {("pldt", "hopper-medium"): dense, ("pldt", "hopper-medium-delayed"): late})
+    res = collect(load_suite(delayed), st)
+    cols = [("dense", "hopper-medium"), ("delayed", "hopper-medium-delayed")]
+    x, y = (np.array(sorted(v), dtype=np.float64)[:, None] for v in (late, dense))
+    texts = {}
+    for reps in (7, 2000):
+        p = probability_of_improvement(x, y, reps=reps, seed=0)
+        texts[reps] = variant_change(res, "pldt", cols, reps=reps)
+        assert texts[reps].startswith(f"{p.estimate:.2f} [{p.low:.2f}, {p.high:.2f}]; p ")
+    assert texts[7] != texts[2000]
+    md = render_markdown(res, aggregates(res, reps=7))
+    assert texts[7] in md and texts[2000] not in md
+
+
 def test_learning_curves_legend_names_every_agent(tmp_path: Path, monkeypatch) -> None:
     """An agent missing from the first panel still gets its legend entry."""
     from matplotlib.figure import Figure

@@ -222,7 +222,7 @@ def direction_section(res: SuiteResults, h: str = "#") -> list[str]:
     return lines
 
 
-def variant_section(res: SuiteResults, h: str = "#") -> list[str]:
+def variant_section(res: SuiteResults, h: str = "#", reps: int = 2000) -> list[str]:
     """Markdown lines of the reward-variant tables (one per task); none without variants."""
     kind, groups = variant_groups(res)
     if not groups:
@@ -230,7 +230,7 @@ def variant_section(res: SuiteResults, h: str = "#") -> list[str]:
     title, text = VARIANT_HEADINGS[kind]
     lines = [f"{h}# {title}", "", text, ""]
     for task, cols in groups:
-        lines += [f"**{task}**", "", variant_table(res, cols), ""]
+        lines += [f"**{task}**", "", variant_table(res, cols, reps=reps), ""]
         if control := reward_timing_controls(res, cols):
             lines += [control, ""]
     return lines
@@ -278,7 +278,7 @@ def render_markdown(
     ]  # fmt: skip
     for which in ("final", "best"):
         lines += [f"{h}# {WHICH[which]}", "", score_table(res, which), ""]
-    lines += variant_section(res, h)
+    lines += variant_section(res, h, reps=2000 if agg is None else agg.reps)
     lines += direction_section(res, h)
     if agg is not None and agg.intervals:
         lines += [
@@ -349,7 +349,7 @@ def write_report(
     if "latex" in formats:
         parts = [f"% {WHICH[w]}\n{score_table(res, w, 'latex')}" for w in ("final", "best")]
         kind, groups = variant_groups(res)
-        parts += [f"% {VARIANT_HEADINGS[kind][0]}: {task}\n{latex_from_md(variant_table(res, cols))}"
+        parts += [f"% {VARIANT_HEADINGS[kind][0]}: {task}\n{latex_from_md(variant_table(res, cols, reps=reps))}"
                   for task, cols in groups]  # fmt: skip
         parts += [f"% {DIRECTION_HEADING[0]}: {task}\n{latex_from_md(direction_table(res, task))}"
                   for task in direction_tasks(res)]  # fmt: skip

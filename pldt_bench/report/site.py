@@ -259,7 +259,7 @@ def render_page(
     if groups:
         title, text = VARIANT_HEADINGS[kind]
         parts.append(_section(title, "variants", f"<p>{_md_inline(text)}</p>" + "".join(
-            f"<p><b>{_e(t)}</b></p>" + md_table_html(variant_table(res, cols))
+            f"<p><b>{_e(t)}</b></p>" + md_table_html(variant_table(res, cols, reps=agg.reps))
             + (f"<p>{_e(c)}</p>" if (c := reward_timing_controls(res, cols)) else "")
             for t, cols in groups)))  # fmt: skip
     if directed := direction_tasks(res):

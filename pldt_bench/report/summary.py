@@ -370,6 +370,8 @@ class Aggregates:
     """agent → why it is not aggregated."""
     p_values: Mapping[str, float] = field(default_factory=dict)
     """other agent → the exact stratified rank test's p of P(reference > other)."""
+    reps: int = 2000
+    """Bootstrap resamples behind the intervals (the report's other intervals use as many)."""
 
     def verdict(self, other: str, names: tuple[str, str] | None = None) -> str:
         """:func:`verdict` of the reference against ``other`` (``names`` to print instead)."""
@@ -405,7 +407,7 @@ def aggregates(
                 improvement[a] = probability_of_improvement(mats[ref], m, reps=reps, seed=seed)
                 p_values[a] = rank_test_p_value(mats[ref], m, seed=seed)
     return Aggregates(tuple(tasks), intervals, {a: m.shape[0] for a, m in mats.items()}, ref,
-                      improvement, left, p_values)  # fmt: skip
+                      improvement, left, p_values, reps)  # fmt: skip
 
 
 MIN_RUNS_TO_COMPARE = 3

@@ -345,10 +345,11 @@ def reward_timing_controls(res: SuiteResults, columns: Sequence[tuple[str, str]]
 
 
 def variant_table(
-    res: SuiteResults, columns: Sequence[tuple[str, str]], which: str = "final"
+    res: SuiteResults, columns: Sequence[tuple[str, str]], which: str = "final", reps: int = 2000
 ) -> str:
     """Agent × variant table of one task: mean ± std over seeds, each variant's change from the
-    first column in brackets (normalised points), and the complete seeds per agent."""
+    first column in brackets (normalised points), and the complete seeds per agent; ``reps``
+    bootstrap resamples for the change's interval."""
     asks = [len(res.suite.seeds_for(lab)) for _, lab in columns]
     rows = []
     for a in res.agents:
@@ -374,14 +375,18 @@ def variant_table(
                 seeds = f"{per_column[0]} of {asks[0]}"
             else:  # each column's own count (an empty column is 0 of its seeds, not left out)
                 seeds = " / ".join(f"{n} of {k}" for n, k in zip(per_column, asks, strict=True))
-            rows.append([a, *cells, seeds, variant_change(res, a, columns, which)])
+            rows.append([a, *cells, seeds, variant_change(res, a, columns, which, reps)])
     first, last = columns[0][0], columns[-1][0]
     return md_table(["agent", *(col for col, _ in columns), "seeds",
                      f"P({last} > {first}) [95 % CI]; rank test p"], rows)  # fmt: skip
 
 
 def variant_change(
-    res: SuiteResults, agent: str, columns: Sequence[tuple[str, str]], which: str = "final"
+    res: SuiteResults,
+    agent: str,
+    columns: Sequence[tuple[str, str]],
+    which: str = "final",
+    reps: int = 2000,
 ) -> str:
     """Whether the last variant changes the agent's score from the first (delayed vs dense, the
     sparsest interval vs the densest): P(last > first) over its complete seeds with the 95 %
@@ -392,7 +397,7 @@ def variant_change(
     if len(vals) < 2 or min(len(v) for v in vals) < MIN_RUNS_TO_COMPARE:
         return "—"
     y, x = (np.array(sorted(v.values()), dtype=np.float64)[:, None] for v in vals)
-    p = probability_of_improvement(x, y, reps=2000, seed=0)
+    p = probability_of_improvement(x, y, reps=reps, seed=0)
     return f"{p.estimate:.2f} [{p.low:.2f}, {p.high:.2f}]; p {rank_test_p_value(x, y):.3g}"
 
 
