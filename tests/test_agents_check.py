@@ -17,7 +17,8 @@ EXAMPLE = ROOT / "examples" / "my_agent"
 def test_the_example_agent_passes(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["agents", "check", str(EXAMPLE / "my_agent.toml"), "--steps", "5"]) == 0
     out = capsys.readouterr().out
-    assert "13 checks, 0 failed" in out and "FAIL" not in out
+    assert "14 checks, 0 failed" in out and "FAIL" not in out
+    assert "same seed at 2 threads: 5 repeats of one update: identical" in out
     assert "same seed: weights and actions after 5 updates: identical" in out
     assert "resume: 2 + 3 updates give the 5-update run: identical" in out
 
@@ -74,3 +75,29 @@ def test_a_generator_missing_from_generators_is_caught(
     assert "same seed: weights and actions after 6 updates: identical" in out
     assert "FAIL  resume: 3 + 3 updates give the 6-update run: the resumed run differs" in out
     assert "generators()" in out
+
+
+def test_an_update_that_depends_on_thread_order_is_caught(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The example made to differ between repeats only at more than one thread, as a backward
+    # whose additions run in a thread-dependent order does (x[index] with repeated indices);
+    # a module-level counter stands in for the race, so the test fails or passes every time.
+    src = (EXAMPLE / "my_agent.py").read_text()
+    racy = src.replace(
+        "        loss = ((self.net(b.observations) - b.actions) ** 2).mean()\n",
+        "        loss = ((self.net(b.observations) - b.actions) ** 2).mean()\n"
+        "        if torch.get_num_threads() > 1:\n"
+        "            _RACE.append(1)\n"
+        "            loss = loss * (1.0 + 1e-3 * len(_RACE))\n",
+    )
+    racy = racy.replace("\n\n@dataclass", "\n_RACE: list[int] = []\n\n\n@dataclass", 1)
+    assert racy.count("_RACE") == 3
+    (tmp_path / "my_racy.py").write_text(racy)
+    card = (EXAMPLE / "my_agent.toml").read_text().replace("my_agent:MyAgent", "my_racy:MyAgent")
+    (tmp_path / "card.toml").write_text(card)
+    assert main(["agents", "check", str(tmp_path / "card.toml"), "--steps", "4"]) == 1
+    out = capsys.readouterr().out
+    assert "ok    same seed: weights and actions after 4 updates: identical" in out  # 1 thread
+    assert "FAIL  same seed at 2 threads: 5 repeats of one update: " in out
+    assert "thread-dependent order" in out and "index_select" in out

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pldt_bench.algos.base import Agent, TaskInfo
+from pldt_bench.algos.base import Agent, TaskInfo, seeded
 from pldt_bench.algos.registry import (
     agent_class,
     batch_kind_problem,
@@ -221,6 +221,11 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
         except Exception as exc:
             add("training", False, f"a short run with the trainer {raised(exc, cls)}")
             return report.checks
+    try:
+        updates += _check_threads(build, episodes, extra, add)
+    except Exception as exc:
+        add("threads", False, f"an update at {CHECK_THREADS} torch threads {raised(exc, cls)}")
+        return report.checks
     add("time", True, f"{time.perf_counter() - t0:.1f} s for data, checks and {updates} updates")
     return report.checks
 
@@ -427,6 +432,45 @@ def _check_seeds(
         "generators() (and the sampler's in the sampler's generators()), so the trainer "
         "checkpoints them")  # fmt: skip
     return 4 * steps
+
+
+CHECK_THREADS, THREAD_REPEATS = 2, 5
+"""The thread check: this many torch threads, this many repeats of one update."""
+
+
+def _check_threads(
+    build: Callable[[int], Agent], episodes: EpisodeSet, extra: Mapping[str, EpisodeSet],
+    add: Callable[[str, bool, str], bool], threads: int = CHECK_THREADS,
+    repeats: int = THREAD_REPEATS,
+) -> int:  # fmt: skip
+    """One update of seed 0's agent on its first batch, ``repeats`` times at ``threads`` torch
+    threads (``pldt-bench train``'s default is torch's count, often more than 1): the same seed
+    must give the same weights there too. A backward that adds in a thread-dependent order
+    does not — on a CPU, ``x[index]`` with repeated indices (index_put_ with accumulate), which
+    PLDT's prompt gather had. A check that passes has seen no difference in these repeats; it
+    proves nothing about sizes it did not try. Returns the updates done."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        weights = []
+        for _ in range(repeats):
+            agent = build(0)
+            batch = agent.make_sampler(episodes, np.random.default_rng(0), extra).sample(
+                agent.batch_size
+            )
+            agent.train(True)
+            with seeded(0):  # dropout draws from torch's generator, as the trainer seeds it
+                agent.update(batch, 0)
+            weights.append(_weights(agent))
+    finally:
+        torch.set_num_threads(before)
+    diff = sorted({k for w in weights[1:] for k in _differing(weights[0], w)})
+    add(f"same seed at {threads} threads: {repeats} repeats of one update", not diff,
+        "identical" if not diff else
+        f"{len(diff)} tensors differ between repeats (e.g. {diff[0]}): a backward that adds in a "
+        "thread-dependent order; on a CPU `x[index]` with repeated indices does (use "
+        "`x.index_select(0, index)`)")  # fmt: skip
+    return repeats
 
 
 def format_check(c: Check) -> str:
