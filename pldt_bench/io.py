@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from pldt_bench.errors import BenchError, DataError
+from pldt_bench.paths import home
 
 # errno → what to do about it (the folder is named in front; "{elsewhere}": see _elsewhere).
 _DISK_FIXES = {
@@ -40,8 +41,6 @@ _DISK_FIXES = {
 def _elsewhere(where: str | Path | None) -> str:
     """How to write somewhere else: through PLDT_BENCH_HOME for a path under it (the caches,
     the runs), through the command's own option for a path the user chose (--out, --results)."""
-    from pldt_bench.paths import home
-
     if where is not None:
         try:
             inside = Path(where).resolve().is_relative_to(home().resolve())
