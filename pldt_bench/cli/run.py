@@ -7,7 +7,7 @@ pldt-bench run paper-table2 --backend ray --address auto
 pldt-bench run delayed --only-agent dt --only-task hopper-medium --dry-run
 pldt-bench report cpu-leaderboard --format md,csv,latex --out reports/cpu
 pldt-bench leaderboard                                # rebuild leaderboard.md
-pldt-bench quickstart                                 # ≤ 5 minutes on 2 CPU cores
+pldt-bench quickstart                                 # ≤ 5 minutes on 2 idle CPU cores
 """
 
 from __future__ import annotations
@@ -145,7 +145,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     q = subparsers.add_parser(
         "quickstart",
-        help="build a dataset, train every agent briefly, print the comparison (≤ 5 min, 2 CPUs)",
+        help="build a dataset, train every agent briefly, print the comparison (≤ 5 min on 2 idle CPUs)",
         description="Runs the `quickstart` suite into $PLDT_BENCH_HOME/quickstart and prints "
         "its table and statistics. Tiny budget: it shows the pipeline, not which agent is best.",
     )

@@ -152,7 +152,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Import the card, check the Config, spaces, sampler, update and batched "
         "policy on small synthetic data of the task's environment, then train a few steps "
         "twice with seed 0 and once with seed 1 and say whether the same seed gives identical "
-        "weights and actions. Exit 0 when every check passes, 1 otherwise. Example: "
+        "weights and actions, whether a run stopped half-way and resumed gives the "
+        "uninterrupted one, and whether one update repeated at 2 torch threads gives the same "
+        "weights each time. Exit 0 when every check passes, 1 otherwise. Example: "
         "pldt-bench agents check examples/my_agent/my_agent.toml",
     )
     chk.add_argument("card", help="card name or path to a card .toml")

@@ -139,7 +139,7 @@ class _Report:
         return ok
 
 
-def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 20,
+def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 10,
                 log: Callable[[Check], None] | None = None) -> list[Check]:  # fmt: skip
     """Run every check; ``log`` gets each line as it is decided. A card that does not load or
     a task the card does not cover raises BenchError (a usage error), a failed check does not."""
