@@ -197,23 +197,8 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 10,
     if acts is None:  # the trainer's evaluations would fail the same way
         return report.checks
     with tempfile.TemporaryDirectory(prefix="pldt-check-") as tmp:
-        step = "save()"
-        try:
-            agent.save(Path(tmp) / "agent")
-            step = "a second agent's construction"
-            other = build(0)
-            step = "load()"
-            other.load(Path(tmp) / "agent")
-            step = "the loaded agent's policy"
-            same = _same(_weights(agent), _weights(other)) and bool(
-                np.array_equal(_actions(other, obs_rows, target), acts)
-            )
-        except Exception as exc:
-            add("save / load", False, f"{step} {raised(exc, cls)}")
+        if not _check_save_load(agent, build, Path(tmp), obs_rows, target, acts, add):
             return report.checks  # every training run saves checkpoints
-        add("save / load", same, "safetensors round trip: same weights, same actions" if same
-            else "the loaded agent differs from the saved one: save every weight through "
-            "modules() (state_dict / load_state_dict)")  # fmt: skip
         try:
             updates = _check_seeds(
                 build, episodes, extra, task, steps, obs_rows, target, Path(tmp), add
@@ -228,6 +213,31 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 10,
         return report.checks
     add("time", True, f"{time.perf_counter() - t0:.1f} s for data, checks and {updates} updates")
     return report.checks
+
+
+def _check_save_load(
+    agent: Agent, build: Callable[[int], Agent], tmp: Path, obs_rows: np.ndarray, target: float,
+    acts: np.ndarray, add: Callable[[str, bool, str], bool],
+) -> bool:  # fmt: skip
+    """Save, load into a second agent built with the same seed, and compare weights and
+    actions; False when saving or loading raised (nothing further can be checked)."""
+    cls, step = type(agent), "save()"
+    try:
+        agent.save(tmp / "agent")
+        step = "a second agent's construction"
+        other = build(0)
+        step = "load()"
+        other.load(tmp / "agent")
+        step = "the loaded agent's policy"
+        same = _same(_weights(agent), _weights(other)) and bool(
+            np.array_equal(_actions(other, obs_rows, target), acts)
+        )
+    except Exception as exc:
+        return add("save / load", False, f"{step} {raised(exc, cls)}")
+    add("save / load", same, "safetensors round trip: same weights, same actions" if same
+        else "the loaded agent differs from the saved one: save every weight through "
+        "modules() (state_dict / load_state_dict)")  # fmt: skip
+    return True
 
 
 def raised(exc: BaseException, cls: type) -> str:
