@@ -61,10 +61,20 @@ def test_bootstrap_intervals_contain_the_estimate_and_are_seeded() -> None:
     state = np.random.get_state()[1].copy()
     scoring.aggregate_intervals(scores, reps=10, seed=3)
     assert (np.random.get_state()[1] == state).all()  # global state left as it was
+    half = scoring.aggregate_intervals(scores, reps=300, seed=1, confidence=0.5)
     for agent in scores:
+        assert set(one[agent]) == {"mean", "median", "iqm"}
         for name, iv in one[agent].items():
-            assert iv.low <= iv.estimate <= iv.high, (agent, name)
-    assert one["a"]["iqm"].estimate == pytest.approx(scoring.iqm(scores["a"]))
+            # Normal scores: no interval is degenerate, and a 50 % one lies inside the 95 %.
+            assert iv.low < iv.estimate < iv.high, (agent, name)
+            inner = half[agent][name]
+            assert inner.estimate == iv.estimate, (agent, name)
+            assert iv.low < inner.low < inner.high < iv.high, (agent, name, inner, iv)
+        # Each statistic under its own name (rliable's median is that of the per-task means).
+        m = scores[agent]
+        assert one[agent]["mean"].estimate == pytest.approx(m.mean())
+        assert one[agent]["median"].estimate == pytest.approx(np.median(m.mean(axis=0)))
+        assert one[agent]["iqm"].estimate == pytest.approx(scoring.iqm(m))
 
 
 def test_probability_of_improvement_extremes() -> None:
@@ -73,6 +83,20 @@ def test_probability_of_improvement_extremes() -> None:
     assert scoring.probability_of_improvement(low, high, reps=100).estimate == 0.0
     with pytest.raises(BenchError, match="same tasks"):
         scoring.probability_of_improvement(np.zeros((3, 4)), np.zeros((3, 5)))
+
+
+def test_probability_of_improvement_interval_is_ordered_and_follows_the_confidence() -> None:
+    """Overlapping agents: the interval brackets the estimate, low below high, a 50 % interval
+    inside the 95 % one, and swapping the agents mirrors it about 1/2."""
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(1, 1, (4, 3)), rng.normal(0.5, 1, (4, 3))
+    p = scoring.probability_of_improvement(x, y, reps=300)
+    assert p.estimate == pytest.approx(_mean_p(x, y))
+    assert 0 < p.low < p.estimate < p.high < 1, p
+    inner = scoring.probability_of_improvement(x, y, reps=300, confidence=0.5)
+    assert p.low < inner.low < inner.high < p.high, (inner, p)
+    q = scoring.probability_of_improvement(y, x, reps=300)
+    assert q.estimate == pytest.approx(1 - p.estimate) and q.low < q.estimate < q.high, q
 
 
 def test_bad_score_arrays() -> None:
