@@ -184,6 +184,12 @@ def test_rank_test_draws_splits_beyond_its_enumeration_limit(monkeypatch) -> Non
     drawn = scoring.rank_test_p_value(x, y, seed=1)
     assert drawn == scoring.rank_test_p_value(x, y, seed=1)  # seeded
     assert abs(drawn - exact) < 0.03 and 0 < drawn <= 1, (drawn, exact)
+    # The estimate is (hits + 1) / (draws + 1), hits counting splits at least as far from 1/2:
+    # complete separation on two tasks (exact p 2 / 3432^2) is hit by no draw, so p is 1/3001,
+    # never 0; all runs tied puts every split exactly as far as observed, so p is 1.
+    x_sep = np.arange(14.0).reshape(7, 2) + 100
+    assert scoring.rank_test_p_value(x_sep, x_sep - 100) == 1 / 3001
+    assert scoring.rank_test_p_value(np.ones((7, 2)), np.ones((7, 2))) == 1.0
 
 
 def test_rank_test_refuses_bad_matrices() -> None:
