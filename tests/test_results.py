@@ -100,3 +100,45 @@ def test_content_ignores_wall_times_and_dates() -> None:
     b["eval_wall_time"], b["time"], b["git_revision"] = 99.0, "2030-01-01T00:00:00Z", "other"
     assert content([a]) == content([b])
     assert content([a]) != content([record(10, [1.0, 2.5])])
+
+
+@pytest.mark.parametrize(
+    ("field", "other"),
+    [
+        ("lengths", [100, 99]),
+        ("normalized", [10.0, 20.5]),
+        ("score", 15.5),
+        ("config_hash", "sha256:other"),
+        ("dataset_checksum", "sha256:other"),
+    ],
+)
+def test_a_second_line_of_a_step_that_differs_beyond_returns_is_an_error(
+    tmp_path: Path, field: str, other: object
+) -> None:
+    """The same (run, step) twice is one evaluation only if everything but wall times and dates
+    agrees: the same returns under another configuration or other data is not the same."""
+    from pldt_bench.errors import DataError
+
+    rf = RunFile(tmp_path / "r.jsonl")
+    rf.write_eval(record(10, [100.0, 200.0]))
+    first = json.loads(rf.path.read_text())
+    again = {**first, "eval_wall_time": 9.0, "time": "2030-01-01T00:00:00Z"}
+    with open(rf.path, "a") as f:
+        f.write(json.dumps(again) + "\n")  # a resume's identical copy: dropped
+    assert read_run(rf.path).steps_done == {10} and len(read_run(rf.path).evals) == 1
+    with open(rf.path, "a") as f:
+        f.write(json.dumps({**first, field: other}) + "\n")
+    with pytest.raises(DataError, match="lines 1 and 3 both hold step 10"):
+        read_run(rf.path)
+
+
+def test_a_boolean_step_is_reported_not_counted_as_step_1(tmp_path: Path) -> None:
+    rf = RunFile(tmp_path / "r.jsonl")
+    rf.write_eval(record(10, [1.0]))
+    line = json.loads(rf.path.read_text())
+    with open(rf.path, "a") as f:
+        f.write(json.dumps({**line, "step": True}) + "\n")
+    records = read_run(rf.path)
+    assert records.steps_done == {10}
+    assert records.problems == (f"{rf.path}:2: its 'step' is True, not an integer >= 0; fix or "
+                                "delete the line",)  # fmt: skip
