@@ -217,3 +217,16 @@ def test_fast_statistics_equal_rliables_to_the_last_bit() -> None:
     fast = scoring._bootstrap({"p": (x, y)}, scoring._improvement, 300, 0.95, 0)
     slow = scoring._bootstrap({"p": (x, y)}, metrics.probability_of_improvement, 300, 0.95, 0)
     np.testing.assert_array_equal(fast[1]["p"], slow[1]["p"])
+
+
+def test_a_drawn_rank_test_p_is_reported_as_estimated() -> None:
+    """Beyond the enumeration limit (11 vs 11 runs and up) the verdict says its p is estimated
+    from random splits; below it, that the p is exact."""
+    from pldt_bench.report.summary import rank_text, verdict
+
+    assert scoring.rank_test_is_exact(10, 10) and not scoring.rank_test_is_exact(11, 11)
+    assert rank_text(0.012, 10, 10) == "exact rank test p = 0.012"
+    assert rank_text(0.012, 11, 11) == "rank test p ≈ 0.012 (200,000 random splits per task)"
+    many = verdict("a", "b", scoring.Interval(0.8, 0.7, 0.9), (12, 11), 0.001)
+    assert many.startswith("a beats b") and "rank test p ≈ 0.001 (200,000 random" in many, many
+    assert "exact" not in many
