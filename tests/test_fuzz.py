@@ -97,6 +97,13 @@ def fuzz(kind: str, cases: int, seed_file: bytes, text: bool,
          check: Callable[[bytes, Path, int], None], tmp: Path) -> dict[str, int]:  # fmt: skip
     """Run `cases` mutations of `seed_file` through `check(data, folder, i)`; fail listing every
     case that broke the contract."""
+    # The unmutated file must pass: else every case is refused at the first check and the
+    # content checks behind it never run (a loader that refused everything would pass). An
+    # empty seed_file: the check mutates its own file (no unmutated case to run).
+    if seed_file:
+        (tmp / "unmutated").mkdir()
+        check(seed_file, tmp / "unmutated", cases)  # an index no mutated case uses
+        shutil.rmtree(tmp / "unmutated", ignore_errors=True)
     outcomes = {"accepted": 0, "refused": 0}
     broken: list[str] = []
     old = signal.signal(signal.SIGALRM, _alarm)
