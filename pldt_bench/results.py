@@ -152,8 +152,9 @@ def _read_lines(path: Path) -> tuple[list[tuple[int, dict[str, Any]]], list[str]
 
 def read_run(path: str | Path, key: str = "", suite: str = "") -> RunRecords:
     """One run file, tolerating a torn last line. Malformed lines, lines of another run or
-    suite (given ``key``, ``suite``) and a second header of another configuration are skipped
-    and listed in ``problems`` (file:line); an identical duplicate of a (run, step) is dropped;
+    suite (given ``key``, ``suite``), a second header and evaluations of another configuration
+    (config_hash: the header's, else the first evaluation's) are skipped and listed in
+    ``problems`` (file:line); an identical duplicate of a (run, step) is dropped;
     a second line for a stored step with *different* content is a DataError naming both lines;
     a broken or looping symlink is a DataError."""
     path = Path(path)
@@ -194,6 +195,16 @@ def read_run(path: str | Path, key: str = "", suite: str = "") -> RunRecords:
             bad = _eval_problem(obj)
             if bad is not None:
                 problems.append(f"{where}: {bad}; fix or delete the line")
+                continue
+            run_hash = header.get("config_hash") if header is not None else next(
+                (e.get("config_hash") for _, e in evals.values()), None
+            )  # fmt: skip
+            if run_hash and obj.get("config_hash") and obj["config_hash"] != run_hash:
+                problems.append(
+                    f"{where}: an evaluation of another configuration (config_hash "
+                    f"{obj['config_hash']!r}, the run's {run_hash!r}); not counted: delete the "
+                    "lines that are not this run's"
+                )
                 continue
             step = obj["step"]
             if step in evals:

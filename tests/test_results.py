@@ -108,9 +108,8 @@ def test_content_ignores_wall_times_and_dates() -> None:
         ("lengths", [100, 99]),
         ("normalized", [10.0, 20.5]),
         ("score", 15.5),
-        ("config_hash", "sha256:other"),
         ("dataset_checksum", "sha256:other"),
-    ],
+    ],  # another config_hash: a line of another run, reported (the test below)
 )
 def test_a_second_line_of_a_step_that_differs_beyond_returns_is_an_error(
     tmp_path: Path, field: str, other: object
@@ -142,3 +141,26 @@ def test_a_boolean_step_is_reported_not_counted_as_step_1(tmp_path: Path) -> Non
     assert records.steps_done == {10}
     assert records.problems == (f"{rf.path}:2: its 'step' is True, not an integer >= 0; fix or "
                                 "delete the line",)  # fmt: skip
+
+
+def test_an_evaluation_of_another_configuration_is_reported_not_counted(tmp_path: Path) -> None:
+    """An evaluation line whose config_hash is not the run's (its header's, or without one its
+    first evaluation's) belongs to another run — a file pasted into another, or a hand edit:
+    it is listed with its line and kept out of the scores, at a new step or a stored one."""
+    for header in (True, False):
+        rf = RunFile(tmp_path / f"r{header}.jsonl")
+        if header:
+            rf.write_header({"config_hash": "sha256:1234", "run": "dt/hopper-medium/seed0"})
+        rf.write_eval(record(10, [100.0, 200.0]))
+        line = json.loads(rf.path.read_text().splitlines()[-1])
+        with open(rf.path, "a") as f:
+            for step in (10, 20):
+                f.write(json.dumps({**line, "step": step, "config_hash": "sha256:other"}) + "\n")
+        records = read_run(rf.path)
+        assert records.steps_done == {10} and records.config_hash == "sha256:1234"
+        first = 3 if header else 2
+        assert [p.split(": ", 1)[0] for p in records.problems] == [
+            f"{rf.path}:{first}", f"{rf.path}:{first + 1}"
+        ]  # fmt: skip
+        assert all("an evaluation of another configuration (config_hash 'sha256:other', the "
+                   "run's 'sha256:1234'); not counted" in p for p in records.problems)  # fmt: skip
