@@ -521,8 +521,10 @@ def test_cli(calls: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str
     path = _d4rl_file(tmp_path / "w.hdf5", 100, 17, 6)
     assert _cli("import", "walker2d-medium", "--from-d4rl", str(path), "--quiet") == 0
     assert "walker2d-medium-v0: imported 100 steps" in capsys.readouterr().out
-    with pytest.raises(SystemExit):  # argparse: one source required
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as info:  # argparse: one source required
         _cli("import", "walker2d-medium")
+    assert info.value.code == 2 and "one of the arguments --from-" in capsys.readouterr().err
     assert _cli("build", "hopper-random", "--quiet", "--force") == 0
     assert re.match(r"hopper-random-v0: built in \d+ s: 600 steps", capsys.readouterr().out)
 
