@@ -9,9 +9,10 @@ import torch
 from gymnasium import spaces
 from gymnasium.wrappers import FrameStackObservation, TimeLimit
 
-from pldt_bench.data.collect import collect, random_policy
+from pldt_bench.data.collect import DEFAULT_N_ENVS, collect, random_policy
 from pldt_bench.data.episodes import EpisodeSet
 from pldt_bench.data.policy import BehaviourPolicy, PolicySpec
+from pldt_bench.environments import make_task_env
 from pldt_bench.errors import BenchError, DataError
 
 
@@ -242,8 +243,16 @@ def test_newest_frame_storage_rebuilds_the_envs_stacks() -> None:
 
 
 def test_collect_from_a_task_id() -> None:
+    """A task id gives n_envs copies of that task's evaluation env (DEFAULT_N_ENVS by default):
+    the same data as factories of make_task_env for it (before, only the step count was checked,
+    and a task id collected on another task's env passed)."""
     ds = collect("hopper-medium", None, 120, seed=0, n_envs=2)
     assert ds.n_steps == 120 and ds.metadata["n_envs"] == 2
+    assert ds.observations.shape == (120, 11) and ds.actions.shape == (120, 3)
+    by_hand = collect([lambda: make_task_env("hopper-medium")] * 2, None, 120, seed=0)
+    assert ds.checksum() == by_hand.checksum()
+    np.testing.assert_array_equal(ds.observations, by_hand.observations)
+    assert collect("hopper-medium", None, 16, seed=0).metadata["n_envs"] == DEFAULT_N_ENVS
 
 
 def test_bad_input_raises_with_the_fix() -> None:
