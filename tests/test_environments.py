@@ -410,7 +410,18 @@ def test_same_seed_same_observations(task: str):
 
 
 def test_package_import_registered_the_tasks():
-    # `import pldt_bench` (done at the top of this file) is what registers the ids.
+    # `import pldt_bench`, and nothing else, is what registers the ids. Checked in a fresh
+    # interpreter: in this one test_register_all_twice_is_silent has called register_all itself
+    # (before, this test passed with the import registering nothing).
+    code = (
+        "import gymnasium as gym, pldt_bench; "
+        "env = gym.make('pldt_bench/hopper-medium-delayed'); names = []\n"
+        "while isinstance(env, gym.Wrapper): names.append(type(env).__name__); env = env.env\n"
+        "print(' '.join(names))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    chain = out.stdout.split()
+    assert chain.index("DelayedReward") + 1 == chain.index("TimeLimit")  # the task's own env
     assert pldt_bench.environments.make_task_env is make_task_env
     env = make_task_env("hopper-medium-delayed")
     assert isinstance(env, DelayedReward) and isinstance(env.env, TimeLimit)
