@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -195,11 +197,35 @@ def test_frame_stacking_repeats_the_first_frame_at_an_episode_start() -> None:
 
 
 def test_to_torch_keeps_dtypes(three: EpisodeSet) -> None:
+    """Every field of every batch kind, vector and uint8 frames alike: same dtype, same values
+    (before, only three float/bool/int fields of a vector SegmentBatch were looked at, and frames
+    turned float32 passed)."""
     torch = pytest.importorskip("torch")
-    batch = SegmentSampler(three, 3, SCALE, np.random.default_rng(0)).sample(4).to_torch("cpu")
-    assert isinstance(batch, SegmentBatch)
-    assert batch.mask.dtype == torch.bool and batch.timesteps.dtype == torch.int64
-    assert batch.observations.dtype == torch.float32 and batch.observations.shape == (4, 3, 1)
+    frames = EpisodeSet(
+        observations=np.arange(1, 6, dtype=np.uint8).reshape(5, 1, 1),
+        actions=np.array([0, 1, 2, 3, 0]), rewards=np.arange(5, dtype=np.float32),
+        offsets=np.array([0, 2, 5]), terminated=np.array([True, False]),
+        truncated=np.array([False, True]),
+        final_observations=np.array([[[6]], [[7]]], np.uint8), frame_stack=2,
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    batches = [
+        SegmentSampler(three, 3, SCALE, rng).sample(4),
+        SegmentSampler(frames, 2, 1.0, rng).sample(4),
+        PromptSampler(three, SCALE, rng, K=2).sample(3),
+        TransitionSampler(three, rng).sample(4),
+        TransitionSampler(frames, rng).sample(4),
+    ]
+    for batch in batches:
+        moved = batch.to_torch("cpu")
+        assert type(moved) is type(batch)
+        for field in dataclasses.fields(batch):
+            a, t = getattr(batch, field.name), getattr(moved, field.name)
+            assert isinstance(t, torch.Tensor) and t.device.type == "cpu"
+            assert t.dtype == getattr(torch, a.dtype.name), (type(batch).__name__, field.name)
+            np.testing.assert_array_equal(t.numpy(), a)
+    assert batches[1].to_torch().observations.dtype == torch.uint8  # frames stay uint8
+    assert batches[4].to_torch().actions.dtype == torch.int64  # discrete actions stay int64
 
 
 def test_segment_sampler_errors(three: EpisodeSet) -> None:
