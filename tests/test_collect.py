@@ -219,6 +219,16 @@ def test_random_actions_from_the_generator() -> None:
     assert (a >= space.low).all() and (a <= space.high).all()
     np.testing.assert_array_equal(a, draw(np.zeros((1000, 1)), np.random.default_rng(0)))
     np.testing.assert_allclose(a.mean(axis=0), [0.0, 0.25], atol=0.05)
+    # Drawn from the generator passed in: another seed gives other actions, and the generator
+    # advances (before, a policy with a generator of its own passed).
+    assert not np.array_equal(a, draw(np.zeros((1000, 1)), np.random.default_rng(1)))
+    gen = np.random.default_rng(0)
+    assert not np.array_equal(draw(np.zeros((8, 1)), gen), draw(np.zeros((8, 1)), gen))
+    pick = random_policy(spaces.Discrete(3, start=1))
+    d = pick(np.zeros((300, 1)), np.random.default_rng(0))
+    assert d.dtype == np.int64 and set(np.unique(d)) == {1, 2, 3}
+    np.testing.assert_array_equal(d, pick(np.zeros((300, 1)), np.random.default_rng(0)))
+    assert not np.array_equal(d, pick(np.zeros((300, 1)), np.random.default_rng(1)))
     ds = collect([lambda: gym.make("CartPole-v1")] * 2, None, 200, seed=0)
     assert ds.actions.dtype == np.int64 and set(np.unique(ds.actions)) == {0, 1}
     with pytest.raises(BenchError, match="bounded"):
