@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from pldt_bench.algos.base import Agent, TaskInfo
 from pldt_bench.algos.registry import make_agent
@@ -216,7 +217,13 @@ def test_evaluate_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
         agent,
         episodes,
         HOPPER,
-        TrainConfig(steps=3, eval_episodes=1, eval_max_episode_steps=5),
+        TrainConfig(
+            steps=3,
+            eval_episodes=1,
+            eval_max_episode_steps=5,
+            checkpoint_every=1,
+            keep_checkpoints=3,
+        ),
         tmp_path,
         progress=False,
     )
@@ -240,21 +247,21 @@ def test_evaluate_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     out = json.loads(capsys.readouterr().out)
     direct = evaluate(agent, HOPPER, 2, seed=0, max_episode_steps=30)
     assert out["agent"] == "dt" and out["returns"] == [float(x) for x in direct.returns]
-    assert (
-        main(
-            [
-                "evaluate",
-                str(tmp_path / "checkpoints/step_00000003/agent.safetensors"),
-                "--task",
-                "hopper-medium",
-                "--episodes",
-                "1",
-                "--max-episode-steps",
-                "5",
-            ]
-        )
-        == 0
+    # A weights path evaluates those weights: step 1's, not the run's latest (step 3).
+    step1 = tmp_path / "checkpoints/step_00000001/agent"
+    early = make_agent(
+        "dt", HOPPER, episodes, 0, {"n_layer": 1, "n_embd": 32, "context": 5, "batch_size": 4}
     )
+    early.load(step1)
+    assert not all(torch.equal(early.state_dict()[k], v) for k, v in agent.state_dict().items())
+    argv = ["evaluate", f"{step1}.safetensors", "--task", "hopper-medium", "--episodes", "2",
+            "--max-episode-steps", "30"]  # fmt: skip
+    assert main([*argv, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["returns"] != [float(x) for x in direct.returns]  # the latest's would differ
+    assert out["returns"] == [float(x) for x in evaluate(early, HOPPER, 2, seed=0,
+                                                         max_episode_steps=30).returns]  # fmt: skip
+    assert main(argv) == 0
     assert "normalised score" in capsys.readouterr().out
 
     assert main(["evaluate", str(tmp_path), "--task", "walker2d-medium", "--episodes", "1"]) == 2
