@@ -70,11 +70,12 @@ def test_minari_by_id_keeps_terminal_and_timeout_apart(store: Path) -> None:
 def test_minari_read_where_it_lies(store: Path, tmp_path: Path) -> None:
     """A dataset downloaded elsewhere and copied anywhere: read by its folder or data folder."""
     _minari_box("test/box-v0")
+    by_id = sources.read_minari("test/box-v0")
     moved = tmp_path / "elsewhere"
     (store / "test" / "box-v0").rename(moved)
     a = sources.read_minari(moved)
     b = sources.read_minari(moved / "data")
-    assert a.checksum() == b.checksum() and a.n_steps == 9
+    assert a.checksum() == b.checksum() == by_id.checksum() and a.n_steps == 9
 
 
 def test_minari_dict_observations_flatten_like_the_task(store: Path) -> None:
