@@ -70,9 +70,11 @@ class RunRecords:
 
     @property
     def config_hash(self) -> str | None:
+        """The run's configuration: its header's, else its first evaluation's that names one
+        (read_run keeps no evaluation of another)."""
         if self.header is not None:
             return self.header.get("config_hash")
-        return self.evals[-1].get("config_hash") if self.evals else None
+        return next((h for e in self.evals if (h := e.get("config_hash"))), None)
 
     @property
     def dataset_checksums(self) -> set[str]:
@@ -150,6 +152,23 @@ def _read_lines(path: Path) -> tuple[list[tuple[int, dict[str, Any]]], list[str]
     return out, problems
 
 
+def _run_config_hash(lines: list[tuple[int, dict[str, Any]]], key: str, suite: str) -> str | None:
+    """The configuration a run file is of: its first header's config_hash wherever the header
+    sits (a failed remote run's evaluations may be written before it), else the first
+    evaluation's that names one; lines of another run or suite do not count."""
+    ours = [
+        obj for _, obj in lines
+        if obj.get("format") == "pldt-bench-result" and obj.get("config_hash")
+        and (not key or obj.get("run") in (None, key))
+        and (not suite or obj.get("suite") in (None, suite))
+    ]  # fmt: skip
+    for kind in ("run", "eval"):
+        found = next((str(o["config_hash"]) for o in ours if o.get("kind") == kind), None)
+        if found is not None:
+            return found
+    return None
+
+
 def read_run(path: str | Path, key: str = "", suite: str = "") -> RunRecords:
     """One run file, tolerating a torn last line. Malformed lines, lines of another run or
     suite (given ``key``, ``suite``), a second header and evaluations of another configuration
@@ -161,6 +180,7 @@ def read_run(path: str | Path, key: str = "", suite: str = "") -> RunRecords:
     if path.is_symlink() and not path.exists():
         raise DataError(f"{path} is a broken or looping symlink; delete it (or point it at a file)")
     lines, problems = _read_lines(path) if path.exists() else ([], [])
+    run_hash = _run_config_hash(lines, key, suite)
     header = None
     evals: dict[int, tuple[int, dict[str, Any]]] = {}
     for lineno, obj in lines:
@@ -196,9 +216,6 @@ def read_run(path: str | Path, key: str = "", suite: str = "") -> RunRecords:
             if bad is not None:
                 problems.append(f"{where}: {bad}; fix or delete the line")
                 continue
-            run_hash = header.get("config_hash") if header is not None else next(
-                (e.get("config_hash") for _, e in evals.values()), None
-            )  # fmt: skip
             if run_hash and obj.get("config_hash") and obj["config_hash"] != run_hash:
                 problems.append(
                     f"{where}: an evaluation of another configuration (config_hash "

@@ -164,3 +164,35 @@ def test_an_evaluation_of_another_configuration_is_reported_not_counted(tmp_path
         ]  # fmt: skip
         assert all("an evaluation of another configuration (config_hash 'sha256:other', the "
                    "run's 'sha256:1234'); not counted" in p for p in records.problems)  # fmt: skip
+
+
+def test_the_runs_configuration_is_its_header_wherever_the_header_sits(tmp_path: Path) -> None:
+    """A failed remote run's evaluations can be stored before its header: the header still
+    decides. An evaluation line without a config_hash (an older format) is kept and does not
+    switch the filter off for the lines after it."""
+    rf = RunFile(tmp_path / "late-header.jsonl")
+    rf.write_eval(record(10, [1.0]))
+    line = json.loads(rf.path.read_text())
+    with open(rf.path, "w") as f:
+        for obj in (
+            {**line, "config_hash": "sha256:other"},  # line 1: not this run's
+            {"format": "pldt-bench-result", "format_version": 1, "kind": "run",
+             "run": "dt/hopper-medium/seed0", "config_hash": "sha256:1234"},
+            {**line, "step": 20},  # the header's configuration: counted
+        ):  # fmt: skip
+            f.write(json.dumps(obj) + "\n")
+    records = read_run(rf.path)
+    assert records.steps_done == {20} and records.config_hash == "sha256:1234"
+    assert len(records.problems) == 1 and records.problems[0].startswith(f"{rf.path}:1: an eval")
+
+    rf = RunFile(tmp_path / "old-first.jsonl")
+    with open(rf.path, "w") as f:
+        for obj in (
+            {k: v for k, v in line.items() if k != "config_hash"},  # an older line: kept
+            {**line, "step": 20},
+            {**line, "step": 30, "config_hash": "sha256:other"},
+        ):
+            f.write(json.dumps(obj) + "\n")
+    records = read_run(rf.path)
+    assert records.steps_done == {10, 20} and records.config_hash == "sha256:1234"
+    assert [p.split(": ", 1)[0] for p in records.problems] == [f"{rf.path}:3"]

@@ -233,6 +233,7 @@ def _run_one(
         source = str((moved and episodes.metadata.get("source_checksum")) or checksum)
         dataset_id = Path(spec.dataset_file).name if spec.dataset_file else task.dataset_id
         head = header(spec, card.name, dataset_id, checksum, source)
+        have = check_store(run_file, spec)  # before the header: a file of another run is refused
         run_file.write_header(head)
         base: dict[str, Any] = dict(
             suite=spec.suite, key=key, agent=spec.agent_id, task=spec.task_id,
@@ -240,7 +241,6 @@ def _run_one(
             dataset_checksum=checksum, source_checksum=source, config_hash=spec.config_hash,
             versions=versions(), git_revision=git_revision(),
         )  # fmt: skip
-        have = check_store(run_file, spec)
         last_put = [0.0]
 
         def on_progress(p: TrainProgress) -> None:
