@@ -18,7 +18,7 @@ def test_the_example_agent_passes(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["agents", "check", str(EXAMPLE / "my_agent.toml"), "--steps", "5"]) == 0
     out = capsys.readouterr().out
     assert "14 checks, 0 failed" in out and "FAIL" not in out
-    assert "same seed at 2 threads: 5 repeats of one update: identical" in out
+    assert "same seed at 2 threads: 8 repeats of one update: identical" in out
     assert "same seed: weights and actions after 5 updates: identical" in out
     assert "resume: 2 + 3 updates give the 5-update run: identical" in out
 
@@ -41,6 +41,7 @@ def test_layers_built_outside_seeded_are_caught(
     assert "FAIL  same seed: initial weights: two agents built with seed 0 differ" in out
     assert "build every layer inside `with seeded(seed):`" in out
     assert "FAIL  same seed: weights and actions after 5 updates" in out
+    assert "threads" not in out  # not blamed on threads: the cause is named above
 
 
 def test_bad_card_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -99,5 +100,5 @@ def test_an_update_that_depends_on_thread_order_is_caught(
     assert main(["agents", "check", str(tmp_path / "card.toml"), "--steps", "4"]) == 1
     out = capsys.readouterr().out
     assert "ok    same seed: weights and actions after 4 updates: identical" in out  # 1 thread
-    assert "FAIL  same seed at 2 threads: 5 repeats of one update: " in out
+    assert "FAIL  same seed at 2 threads: 8 repeats of one update: " in out
     assert "thread-dependent order" in out and "index_select" in out

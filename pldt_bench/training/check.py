@@ -206,11 +206,13 @@ def check_agent(card_ref: str, task_id: str | None = None, *, steps: int = 10,
         except Exception as exc:
             add("training", False, f"a short run with the trainer {raised(exc, cls)}")
             return report.checks
-    try:
-        updates += _check_threads(build, episodes, extra, add)
-    except Exception as exc:
-        add("threads", False, f"an update at {CHECK_THREADS} torch threads {raised(exc, cls)}")
-        return report.checks
+    # Threads only where 1 thread reproduces (else the cause named above would be blamed on them)
+    if all(c.ok for c in report.checks if c.name.startswith("same seed")):
+        try:
+            updates += _check_threads(build, episodes, extra, add)
+        except Exception as exc:
+            add("threads", False, f"an update at {CHECK_THREADS} torch threads {raised(exc, cls)}")
+            return report.checks
     add("time", True, f"{time.perf_counter() - t0:.1f} s for data, checks and {updates} updates")
     return report.checks
 
@@ -444,7 +446,7 @@ def _check_seeds(
     return 4 * steps
 
 
-CHECK_THREADS, THREAD_REPEATS = 2, 5
+CHECK_THREADS, THREAD_REPEATS = 2, 8
 """The thread check: this many torch threads, this many repeats of one update."""
 
 
@@ -457,8 +459,10 @@ def _check_threads(
     threads (``pldt-bench train``'s default is torch's count, often more than 1): the same seed
     must give the same weights there too. A backward that adds in a thread-dependent order
     does not — on a CPU, ``x[index]`` with repeated indices (index_put_ with accumulate), which
-    PLDT's prompt gather had. A check that passes has seen no difference in these repeats; it
-    proves nothing about sizes it did not try. Returns the updates done."""
+    PLDT's prompt gather had (about half of its repeats differed: 8 repeats miss it about once
+    in 128). A check that passes has seen no difference in these repeats; it proves nothing
+    about sizes it did not try. Run only after the 1-thread same-seed checks pass. Returns the
+    updates done."""
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
