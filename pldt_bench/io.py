@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import socket
+import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -40,14 +41,21 @@ _DISK_FIXES = {
 
 def _elsewhere(where: str | Path | None) -> str:
     """How to write somewhere else: through PLDT_BENCH_HOME for a path under it (the caches,
-    the runs), through the command's own option for a path the user chose (--out, --results)."""
+    the runs), TMPDIR for a temporary folder, and the command's own output option for a path
+    the user chose (its --help names it: --out, --results, --run-dir, --runs-dir...)."""
     if where is not None:
         try:
-            inside = Path(where).resolve().is_relative_to(home().resolve())
+            path = Path(where).resolve()
+            if path.is_relative_to(home().resolve()):
+                return "point PLDT_BENCH_HOME at a writable folder"
+            temporary = path.is_relative_to(Path(tempfile.gettempdir()).resolve())
         except (OSError, RuntimeError, ValueError):
-            inside = False
-        if not inside:
-            return "choose a writable folder with the command's --out / --results / --run-dir"
+            temporary = False
+        return (
+            "give the command a writable folder with its output option (--out, --results, "
+            "--run-dir or --runs-dir: see its --help)"
+            + (", or point TMPDIR at one for its temporary files" if temporary else "")
+        )
     return "point PLDT_BENCH_HOME at a writable folder"
 
 

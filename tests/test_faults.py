@@ -472,13 +472,16 @@ def test_a_disk_fault_names_the_way_out_for_its_folder(
     """Under PLDT_BENCH_HOME the fix is another home; a folder the user chose (--out, --results)
     is fixed by the option that chose it, which PLDT_BENCH_HOME does not move."""
     monkeypatch.setenv("PLDT_BENCH_HOME", str(tmp_path / "home"))
+    option = "give the command a writable folder with its output option (--out, --results, "
     for code in (errno.ENOSPC, errno.EROFS, errno.EACCES):
-        inside = pio.disk_error(OSError(code, os.strerror(code)), tmp_path / "home" / "runs")
-        outside = pio.disk_error(OSError(code, os.strerror(code)), tmp_path / "report")
-        assert inside is not None and outside is not None
-        assert "PLDT_BENCH_HOME" in str(inside) and "--out" not in str(inside)
-        assert "--out / --results / --run-dir" in str(outside)
-        assert "PLDT_BENCH_HOME" not in str(outside)
+        err = OSError(code, os.strerror(code))
+        inside = str(pio.disk_error(err, tmp_path / "home" / "runs"))
+        chosen = str(pio.disk_error(err, Path("/srv/no-such-mount/report")))
+        temporary = str(pio.disk_error(err, tmp_path / "report"))  # under the temp folder
+        assert "PLDT_BENCH_HOME" in inside and "--out" not in inside
+        assert option in chosen and "PLDT_BENCH_HOME" not in chosen and "TMPDIR" not in chosen
+        assert option in temporary and temporary.endswith("or point TMPDIR at one for its "
+                                                          "temporary files")  # fmt: skip
 
 
 def _readonly(path: Path) -> None:

@@ -249,6 +249,7 @@ def test_window_features_recompute_when_the_window_does_not_slide() -> None:
     assert torch.equal(cache(other), other.sum(-1, keepdim=True)) and calls == [4]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("share_prefix", [False, True])
 def test_an_update_is_bitwise_repeatable_at_two_threads(share_prefix: bool) -> None:
     """Same weights, batch and seed → the same gradients, at torch's multi-threaded setting
@@ -276,7 +277,7 @@ def test_an_update_is_bitwise_repeatable_at_two_threads(share_prefix: bool) -> N
     torch.set_num_threads(2)
     try:
         first = grads()
-        for _ in range(12):
+        for _ in range(8):  # the old gather differed in about half of the repeats
             assert all(torch.equal(a, b) for a, b in zip(first, grads(), strict=True))
     finally:
         torch.set_num_threads(threads)

@@ -22,8 +22,9 @@ training):
 Rows are gathered with ``index_select``, never ``tensor[index]``: with repeated indices (a
 prompt shared by many rows) the latter's backward (index_put_ with accumulate) adds the copies
 in a thread-dependent order on a CPU, so the same seed gave different weights at 2 threads;
-index_select's backward (index_add_) adds them in a fixed order
-(tests/test_pldt_fast.py::test_an_update_is_bitwise_repeatable_at_two_threads).
+on a CPU index_select's backward (index_add_) adds them in a fixed order
+(tests/test_pldt_fast.py::test_an_update_is_bitwise_repeatable_at_two_threads). On CUDA,
+index_add_ uses atomic adds: bitwise repeatability is promised on a CPU only.
 """
 
 from __future__ import annotations

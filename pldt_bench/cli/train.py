@@ -39,7 +39,7 @@ if TYPE_CHECKING:
 
 _THREADS_HELP = (
     "torch CPU threads (default: torch's choice; 1 is often fastest for small models). The same "
-    "seed gives the same weights at the same thread count"
+    "seed gives the same weights at the same thread count (on a CPU)"
 )
 
 

@@ -406,8 +406,10 @@ def aggregates(
             if a != ref:
                 improvement[a] = probability_of_improvement(mats[ref], m, reps=reps, seed=seed)
                 p_values[a] = rank_test_p_value(mats[ref], m, seed=seed)
-    return Aggregates(tuple(tasks), intervals, {a: m.shape[0] for a, m in mats.items()}, ref,
-                      improvement, left, p_values, reps)  # fmt: skip
+    return Aggregates(
+        tasks=tuple(tasks), intervals=intervals, runs={a: m.shape[0] for a, m in mats.items()},
+        reference=ref, improvement=improvement, left_out=left, p_values=p_values, reps=reps,
+    )  # fmt: skip
 
 
 MIN_RUNS_TO_COMPARE = 3
