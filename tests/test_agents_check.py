@@ -14,6 +14,15 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "my_agent"
 
 
+def example_variant(tmp_path: Path, module: str, source: str) -> Path:
+    """A card for the example agent with its module replaced by ``source``, under its own
+    module name (the example's `my_agent` may already be imported by another test)."""
+    (tmp_path / f"{module}.py").write_text(source)
+    card = (EXAMPLE / "my_agent.toml").read_text().replace("my_agent:MyAgent", f"{module}:MyAgent")
+    (tmp_path / "card.toml").write_text(card)
+    return tmp_path / "card.toml"
+
+
 def test_the_example_agent_passes(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["agents", "check", str(EXAMPLE / "my_agent.toml"), "--steps", "5"]) == 0
     out = capsys.readouterr().out
@@ -30,13 +39,8 @@ def test_layers_built_outside_seeded_are_caught(
     src = (EXAMPLE / "my_agent.py").read_text()
     unseeded = src.replace("with seeded(seed):", "if True:")
     assert unseeded != src
-    # Its own module name: the example's `my_agent` may already be imported by another test.
-    (tmp_path / "my_unseeded.py").write_text(unseeded)
-    card = (
-        (EXAMPLE / "my_agent.toml").read_text().replace("my_agent:MyAgent", "my_unseeded:MyAgent")
-    )
-    (tmp_path / "card.toml").write_text(card)
-    assert main(["agents", "check", str(tmp_path / "card.toml"), "--steps", "5"]) == 1
+    card = example_variant(tmp_path, "my_unseeded", unseeded)
+    assert main(["agents", "check", str(card), "--steps", "5"]) == 1
     out = capsys.readouterr().out
     assert "FAIL  same seed: initial weights: two agents built with seed 0 differ" in out
     assert "build every layer inside `with seeded(seed):`" in out
@@ -68,10 +72,8 @@ def test_a_generator_missing_from_generators_is_caught(
         "        loss = ((self.net(x) - b.actions) ** 2).mean()",
     )
     assert noisy.count("self.noise") == 2
-    (tmp_path / "my_noisy.py").write_text(noisy)
-    card = (EXAMPLE / "my_agent.toml").read_text().replace("my_agent:MyAgent", "my_noisy:MyAgent")
-    (tmp_path / "card.toml").write_text(card)
-    assert main(["agents", "check", str(tmp_path / "card.toml"), "--steps", "6"]) == 1
+    card = example_variant(tmp_path, "my_noisy", noisy)
+    assert main(["agents", "check", str(card), "--steps", "6"]) == 1
     out = capsys.readouterr().out
     assert "same seed: weights and actions after 6 updates: identical" in out
     assert "FAIL  resume: 3 + 3 updates give the 6-update run: the resumed run differs" in out
@@ -94,10 +96,8 @@ def test_an_update_that_depends_on_thread_order_is_caught(
     )
     racy = racy.replace("\n\n@dataclass", "\n_RACE: list[int] = []\n\n\n@dataclass", 1)
     assert racy.count("_RACE") == 3
-    (tmp_path / "my_racy.py").write_text(racy)
-    card = (EXAMPLE / "my_agent.toml").read_text().replace("my_agent:MyAgent", "my_racy:MyAgent")
-    (tmp_path / "card.toml").write_text(card)
-    assert main(["agents", "check", str(tmp_path / "card.toml"), "--steps", "4"]) == 1
+    card = example_variant(tmp_path, "my_racy", racy)
+    assert main(["agents", "check", str(card), "--steps", "4"]) == 1
     out = capsys.readouterr().out
     assert "ok    same seed: weights and actions after 4 updates: identical" in out  # 1 thread
     assert "FAIL  same seed at 2 threads: 8 repeats of one update: " in out
