@@ -158,9 +158,17 @@ def test_interval_variant_trains_on_released_rewards_and_scores_the_true_return(
 
     env = make_task_env(spec.task(), max_episode_steps=30)  # it really emits sparse rewards
     env.reset(seed=0)
-    emitted = [env.step(np.full(3, 0.3, np.float32))[1] for _ in range(4)]
+    emitted, dense_rewards = [], []
+    for _ in range(10):
+        _, r, term, trunc, info = env.step(np.full(3, 0.3, np.float32))
+        emitted.append(float(r))
+        dense_rewards.append(float(info["dense_reward"]))
+        assert not (term or trunc)
     env.close()
-    assert emitted == [0.0, 0.0, 0.0, 0.0]
+    # Nothing for 4 steps, then at step 5 (and 10) the 5 steps' dense rewards at once.
+    assert emitted[:4] == emitted[5:9] == [0.0] * 4
+    assert emitted[4] == pytest.approx(sum(dense_rewards[:5]), rel=1e-6) and emitted[4] != 0
+    assert emitted[9] == pytest.approx(sum(dense_rewards[5:10]), rel=1e-6)
 
 
 def test_runs_go_seed_by_seed(tmp_path: Path) -> None:
