@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from pldt_bench.algos import cql
+from pldt_bench.algos import ensemble
 from pldt_bench.algos.base import TaskInfo
 from pldt_bench.algos.cql import CQL, CQLConfig, update_target
 from pldt_bench.data.samplers import TransitionBatch
@@ -166,12 +166,12 @@ VARIANTS = {
 }  # fmt: skip
 
 
-@pytest.mark.parametrize("rows_per_pass", [cql.ROWS_PER_PASS, 7])
+@pytest.mark.parametrize("rows_per_pass", [ensemble.ROWS_PER_PASS, 7])
 @pytest.mark.parametrize("variant", list(VARIANTS))
 def test_batched_update_equals_the_previous_computation(
     variant: str, rows_per_pass: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(cql, "ROWS_PER_PASS", rows_per_pass)  # 7: many passes, uneven last
+    monkeypatch.setattr(ensemble, "ROWS_PER_PASS", rows_per_pass)  # 7: many passes, uneven last
     cfg = dataclasses.replace(BASE, **VARIANTS[variant])
     new, ref = CQL(TASK, cfg, seed=3), CQL(TASK, cfg, seed=3)
     ref.opts = old_optimizers(ref)
@@ -202,12 +202,14 @@ def test_the_reference_is_sensitive() -> None:
             torch.testing.assert_close(a[k], r[k], rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("rows_per_pass", [cql.ROWS_PER_PASS, 5])
+@pytest.mark.parametrize("rows_per_pass", [ensemble.ROWS_PER_PASS, 5])
 def test_critic_ensemble_gradients_match_autograd(
     rows_per_pass: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The ensemble's hand-written backward against autograd through the two nn.Sequentials,
-    for weights and for the inputs (the actor's loss path, weights detached)."""
+    for weights and for the inputs (the actor's loss path, weights detached); 5 rows per
+    pass: 28 rows in six passes, the last one short."""
+    monkeypatch.setattr(ensemble, "ROWS_PER_PASS", rows_per_pass)
     agent = CQL(TASK, dataclasses.replace(BASE, n_hidden_layers=3), seed=0)
     g = torch.Generator().manual_seed(0)
     obs, act = torch.randn(7, 4, 5, generator=g), torch.randn(7, 4, 3, generator=g)
