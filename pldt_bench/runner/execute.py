@@ -276,9 +276,7 @@ def _run_one(
         put(("end", key, "done", seconds))
         return {"key": key, "status": "done", "seconds": seconds, "written": len(written),
                 "records": written, "header": head, "error": None}  # fmt: skip
-    except (Exception, KeyboardInterrupt) as exc:
-        if isinstance(exc, KeyboardInterrupt):
-            raise
+    except Exception as exc:  # a run's failure is its outcome; Ctrl-C still stops the pool
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         err = disk_error(exc) if isinstance(exc, OSError) else None
         if err is not None:
