@@ -23,7 +23,7 @@ Bootstrapping stops only at ``terminated``, never at truncation. ``update``'s ``
 Speed (issue 17), each change exact up to float rounding and drawing the same random numbers
 in the same order (tests/test_cql_equivalence.py keeps the previous computation to compare
 against): the twin critics run as one ensemble with a hand-written backward, in row passes
-that stay in cache; the actor network runs once at s and once at s′ and every sampled action
+that stay in cache (``algos/ensemble.py``); the actor network runs once at s and once at s′ and every sampled action
 reuses those outputs; the actor's loss reads the critics' weights detached (no critic weight
 gradients that the next zero_grad would discard); one backward for all losses; fused Adam.
 """
