@@ -230,6 +230,10 @@ def test_overrides_are_typed_by_the_config() -> None:
             "variant_fields names 'contxt', not a hyperparameter of DT; known: ",
         ),
         (BASE.replace("families", 'variant_fields = "context"\nfamilies'), "a list of strings"),
+        # The name names the run's folders (runs/<name>/...): it must not leave them.
+        (BASE.replace('"mine"', '"../evil"'), "name '../evil' cannot name a run folder"),
+        (BASE.replace('"mine"', '"a/b"'), "name 'a/b' cannot name a run folder"),
+        (BASE.replace('"mine"', '""'), "name '' cannot name a run folder"),
     ],
 )
 def test_card_mistakes_are_one_line(tmp_path: Path, text: str, match: str) -> None:

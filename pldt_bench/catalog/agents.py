@@ -42,6 +42,7 @@ budget; a suite entry that sets one of ``variant_fields`` to another value than 
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -179,6 +180,21 @@ class AgentCard:
 
 
 # ---------------------------------------------------------------------------- loading
+_LABEL_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,99}$")
+
+
+class _FolderLabel:
+    """Labels that name results and run folders (card names, suite and agent ids): letters,
+    digits, '_', '.', '+', '-' (at most 100, starting with a letter or digit), never '..' (it
+    would leave the folder)."""
+
+    def match(self, text: str) -> bool:
+        return bool(_LABEL_RE.match(text)) and ".." not in text
+
+
+FOLDER_LABEL = _FolderLabel()
+
+
 def _bad(where: str, name: str, want: str, got: Any) -> CatalogError:
     return CatalogError(f"{where}: field {name!r} must be {want}, got {got!r}")
 
@@ -225,6 +241,11 @@ def parse_card(doc: Mapping[str, Any], where: str, file: Path | None = None) -> 
             f"{where}: unknown field {unknown[0]!r}; allowed fields are {', '.join(sorted(_FIELDS))}"
         )
     name = _str(doc, "name", where)
+    if not FOLDER_LABEL.match(name):  # it names the run's folders
+        raise CatalogError(
+            f"{where}: name {name!r} cannot name a run folder; use letters, digits, '-', '_', "
+            "'.', '+' (at most 100, starting with a letter or digit)"
+        )
     class_path = _str(doc, "class", where)
     if class_path.count(":") != 1 or not all(class_path.split(":")):
         raise CatalogError(

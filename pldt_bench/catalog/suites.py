@@ -59,14 +59,13 @@ defining suite where the agent is a shared arm.
 from __future__ import annotations
 
 import dataclasses
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from pldt_bench.catalog.agents import load_card
+from pldt_bench.catalog.agents import FOLDER_LABEL, load_card
 from pldt_bench.catalog.suite_fields import (
     TaskEntry,
     check_budget,
@@ -94,18 +93,7 @@ AGENT_FIELDS = {
     "id", "card", "set", "budget", "ms_per_step", "eval_s", "note", "runs_from", "tasks",
 }  # fmt: skip
 SHARED_AGENT_FIELDS = {"id", "runs_from", "note", "tasks"}
-_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,99}$")
-
-
-class _IdPattern:
-    """Labels that name results folders: letters, digits, '_', '.', '+', '-' (at most 100,
-    starting with a letter or digit), never '..' (it would leave the folder)."""
-
-    def match(self, text: str) -> bool:
-        return bool(_ID_RE.match(text)) and ".." not in text
-
-
-_ID = _IdPattern()
+_ID = FOLDER_LABEL
 _READING: set[Path] = set()  # suite files being read (a runs_from circle is refused)
 _MAX_REF = 1024  # a card reference longer than this is a mistake (and beyond a file name's limit)
 
@@ -331,14 +319,10 @@ def _card_ref(ref: str, base: Path | None) -> str:
     return ref
 
 
-def agent_entry(card_ref: str, where: str = "--agent") -> AgentEntry:
+def agent_entry(card_ref: str) -> AgentEntry:
     """An agent entry for a card given on the command line (id = the card's name)."""
     ref = _card_ref(card_ref, Path.cwd())
-    card = load_card(ref)
-    if not _ID.match(card.name):
-        raise BenchError(
-            f"{where}: card name {card.name!r} cannot name a results folder; use letters, digits, '-', '_', '.'"
-        )
+    card = load_card(ref)  # its name names results folders: parse_card checked it
     return AgentEntry(
         id=card.name, card=ref, overrides=MappingProxyType({}), budget=MappingProxyType({})
     )
