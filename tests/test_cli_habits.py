@@ -73,3 +73,17 @@ def test_no_progress_silences_the_commands_that_draw_bars(monkeypatch: pytest.Mo
     assert seen == [False, False]
     imp = next(p for p in _leaves(build_parser()) if p.prog == "pldt-bench datasets import")
     assert imp._option_string_actions["--no-progress"].dest == "quiet"
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly() -> None:
+    """`pldt-bench tasks | head -1` printed a BrokenPipeError traceback: now exit status 141
+    (128 + SIGPIPE, as `yes | head` gives) and nothing on stderr."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "pldt_bench.cli", "tasks"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # the reader is gone before the first line is written
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141 and err == "", err

@@ -218,6 +218,18 @@ def print_json(
     print(json_text(obj, indent=indent, default=default))
 
 
+def _reader_gone() -> int:
+    """Exit status when stdout's reader closed the pipe: 141 (128 + SIGPIPE, what `yes | head`
+    gives), with stdout pointed at /dev/null so that the interpreter's last flush at exit does
+    not fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # no real stdout (a test's capture)
+        pass
+    return 141
+
+
 def dispatch(args: argparse.Namespace) -> int:
     """Run a parsed command: a user's mistake is one line on stderr and exit code 2."""
     try:
@@ -225,6 +237,8 @@ def dispatch(args: argparse.Namespace) -> int:
     except BenchError as exc:
         print(f"pldt-bench: error: {one_line(exc)}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (`pldt-bench tasks | head -1`): stop quietly
+        return _reader_gone()
     except OSError as exc:  # a full or read-only disk, no permission, a name too long
         err = disk_error(exc)
         if err is None:
