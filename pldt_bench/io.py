@@ -163,11 +163,14 @@ def sha256_bytes(data: bytes) -> str:
     return "sha256:" + hashlib.sha256(data).hexdigest()
 
 
-def check_writable(folder: str | Path, what: str = "output") -> Path:
+def check_writable(folder: str | Path, what: str = "output", *, keep: bool = True) -> Path:
     """Create `folder` if needed and prove it takes a file (cheap: one empty temp file), so a
-    read-only or full home is refused before any expensive work starts."""
+    read-only or full home is refused before any expensive work starts. ``keep=False``: remove
+    again the folders this made (a check that fails later leaves no empty folder behind; the
+    caller makes the folder when it writes)."""
     folder = Path(folder)
     probe = folder / f".write-test-{os.getpid()}"
+    made = [p for p in (folder, *folder.parents) if not p.exists()]  # deepest first
     try:
         folder.mkdir(parents=True, exist_ok=True)
         try:
@@ -177,6 +180,12 @@ def check_writable(folder: str | Path, what: str = "output") -> Path:
                 os.fsync(f.fileno())
         finally:
             probe.unlink(missing_ok=True)  # a full disk leaves it created but empty
+            if not keep:
+                for p in made:
+                    try:
+                        p.rmdir()  # only if still empty: another process may have used it
+                    except OSError:
+                        break
     except OSError as exc:
         err = disk_error(exc, folder)
         if err is None:

@@ -416,6 +416,58 @@ def test_impossible_budgets_are_refused_before_the_dataset(
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize(
+    ("agent", "setting", "expected"),
+    [("dt", "context=100000", "context = 100000 is longer than hopper-medium's episodes (at most "
+      "1000 steps): the rest of every window would be padding; set context to at most 1000, "
+      "e.g. the default 20"),
+     ("pldt", "prompt_length=5000", "prompt_length = 5000 is longer than hopper-medium's "
+      "episodes")],
+)  # fmt: skip
+def test_a_window_longer_than_the_tasks_episodes_is_refused_before_the_dataset(
+    agent: str, setting: str, expected: str, tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    """context = 100000 passed every check and ran out of memory in the first update (a
+    52-line traceback); a window beyond max_episode_steps is padding only."""
+    no_dataset(monkeypatch)
+    args = ["train", "--agent", agent, "--task", "hopper-medium", "--steps", "2",
+            "--run-dir", str(tmp_path / "runs" / "run"), "--set", setting]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert one_line(err) and expected in err, err
+    assert not (tmp_path / "runs").exists()  # the writability check leaves no folder behind
+    from pldt_bench.training.trainer import check_windows
+
+    field = setting.split("=")[0]
+    config = config_for(load_card(agent), TASK, {field: 1000})
+    check_windows(TASK, config)  # as long as an episode: allowed
+
+
+def test_running_out_of_memory_in_an_update_is_one_line(
+    episodes: EpisodeSet, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An allocation that fails mid-training (what the estimates missed) names the settings
+    to lower instead of torch's traceback, for a shipped agent too."""
+
+    def oom(self: DT, batch: object, step: int) -> dict[str, float]:
+        raise RuntimeError(
+            "DefaultCPUAllocator: can't allocate memory: you tried to allocate 3276800000 bytes."
+        )
+
+    monkeypatch.setattr(DT, "update", oom)
+    agent = make_agent("dt", TASK, episodes, 0, {**SMALL_SEQ, "context": 8})
+    with pytest.raises(BenchError) as info:
+        train(agent, episodes, TASK, tiny_cfg(), tmp_path / "run", progress=False)
+    msg = str(info.value)
+    assert (
+        "\n" not in msg
+        and msg.startswith("agent 'dt': update at step ")
+        and "ran out of memory" in msg
+    ), msg
+    assert "3276800000 bytes" in msg and "lower batch_size or lower the model size" in msg, msg
+
+
 def test_a_suite_run_with_an_impossible_batch_is_refused_before_any_run(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -79,6 +79,16 @@ def test_the_write_probe_on_a_full_disk_leaves_nothing(
     assert list((tmp_path / "results").iterdir()) == []
 
 
+def test_the_write_probe_can_leave_no_folder_it_made(tmp_path: Path) -> None:
+    """`train`'s preflight made the run dir; a check after it (the measured batch) failed and
+    left the empty folder. keep=False removes the folders the probe made, not older ones."""
+    (tmp_path / "old").mkdir()
+    assert pio.check_writable(tmp_path / "old" / "a" / "b", "run", keep=False)
+    assert list(tmp_path.iterdir()) == [tmp_path / "old"] and not any((tmp_path / "old").iterdir())
+    pio.check_writable(tmp_path / "old" / "a" / "b", "run")  # the default keeps them
+    assert (tmp_path / "old" / "a" / "b").is_dir()
+
+
 # ---------------------------------------------------------------------------- data files
 def test_a_dataset_file_is_held_to_the_action_box_as_an_import_is(
     episodes: EpisodeSet, tmp_path: Path

@@ -15,7 +15,14 @@ import numpy as np
 import torch
 
 from pldt_bench.algos.base import Agent, Sampler
-from pldt_bench.algos.limits import check_fits, nbytes, refuse_batch, size_fix, training_bytes
+from pldt_bench.algos.limits import (
+    allocation_failed,
+    check_fits,
+    nbytes,
+    refuse_batch,
+    size_fix,
+    training_bytes,
+)
 from pldt_bench.algos.registry import class_name, user_code_error
 from pldt_bench.errors import BenchError
 from pldt_bench.training.checkpoints import Generators
@@ -41,7 +48,15 @@ class Guard:
             raise
 
     def reraise(self, exc: Exception, method: str, step: int | None) -> None:
-        """Raise the converted error if ``exc`` is one to convert; else return (re-raise it)."""
+        """Raise the converted error if ``exc`` is one to convert (a failed allocation, from
+        any agent, or a plug-in's exception); else return (re-raise it)."""
+        if allocation_failed(exc):
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            at = f" at step {step}" if step is not None else ""
+            raise BenchError(
+                f"agent {self.agent.name!r}: {method}{at} ran out of memory ({first}); "
+                f"lower batch_size or {size_fix(self.agent.config)}"
+            ) from exc
         err = user_code_error(type(self.agent), method, exc, self.card, step)
         if err is not None:
             raise err from exc

@@ -116,7 +116,28 @@ def preflight(
                 f"{run_dir} holds a run of task {old.get('task_id')!r}, not {task.id!r}; pick "
                 "another --run-dir, or start over there with --no-resume"
             )
-    check_writable(run_dir, "run")
+    check_writable(run_dir, "run", keep=False)  # train() makes it, once the checks pass
+
+
+WINDOW_FIELDS = ("context", "prompt_length")
+"""Config fields that are a window of steps (K; PLDT's prompt K′)."""
+
+
+def check_windows(task: TaskSpec, config: Any) -> None:
+    """A window of steps no longer than the task's episodes: beyond ``max_episode_steps`` every
+    window is padding, and a sequence model's memory grows with it (``context = 100000`` ran
+    out of memory in its first update)."""
+    limit = task.max_episode_steps
+    for name in WINDOW_FIELDS:
+        value = getattr(config, name, None)
+        if isinstance(value, int) and not isinstance(value, bool) and value > limit:
+            fields = dataclasses.fields(config) if dataclasses.is_dataclass(config) else ()
+            default = next((f.default for f in fields if f.name == name), None)
+            raise BenchError(
+                f"{name} = {value} is longer than {task.id}'s episodes (at most {limit} steps): "
+                f"the rest of every window would be padding; set {name} to at most {limit}"
+                + (f", e.g. the default {default}" if isinstance(default, int) else "")
+            )
 
 
 def check_memory_before_data(
@@ -125,6 +146,7 @@ def check_memory_before_data(
     """The model (built on the 'meta' device: nothing allocated) and, for the default
     samplers, one batch estimated from the task's spaces, against the device's memory; the
     spaces come from the environment (a fraction of a second), statistics are not needed."""
+    check_windows(task, config)
     info = TaskInfo.from_task(task, None)
     check_model_fits(cls, info, config, seed, device)
     batch_size = getattr(config, "batch_size", None)
