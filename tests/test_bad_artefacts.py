@@ -90,6 +90,19 @@ def test_the_write_probe_can_leave_no_folder_it_made(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------- data files
+def test_a_users_damaged_dataset_file_is_not_theirs_to_delete(tmp_path: Path) -> None:
+    """`--dataset-file` named a folder: "truncated or corrupt …; delete it and rebuild" (the
+    user's folder); a missing one said "build it first". The cache's fix is not theirs."""
+    task = get_task("hopper-medium")
+    with pytest.raises(BenchError, match=f"^{tmp_path} is a folder, not an .npz episode file$"):
+        load_training_set(task, str(tmp_path))
+    with pytest.raises(BenchError, match=r"no dataset file at .*nope\.npz; check the path$"):
+        load_training_set(task, str(tmp_path / "nope.npz"))
+    (tmp_path / "cut.npz").write_bytes(b"PK\x03\x04 cut short")
+    with pytest.raises(BenchError, match=r"cut.npz is truncated or corrupt \(.*\); write it again"):
+        load_training_set(task, str(tmp_path / "cut.npz"))
+
+
 def test_a_dataset_file_is_held_to_the_action_box_as_an_import_is(
     episodes: EpisodeSet, tmp_path: Path
 ) -> None:

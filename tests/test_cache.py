@@ -244,7 +244,9 @@ def test_checksum_mismatches(calls: list[str], monkeypatch: pytest.MonkeyPatch) 
     raw = bytearray(npz.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     npz.write_bytes(bytes(raw))
-    with pytest.raises(DataError, match="delete it and rebuild"):
+    with pytest.raises(
+        DataError, match="`pldt-bench datasets build hopper-medium-v0 --force` rebuilds it"
+    ):
         cache.load_dataset("hopper-medium-v0")
 
 

@@ -241,6 +241,24 @@ def test_verify_and_show_keep_imported_data_apart_from_the_card(
     assert "(imported: import:d4rl)" in out and "(NOT the card's pin)" in out
 
 
+def test_one_damaged_cache_entry_does_not_hide_the_others_from_datasets_list(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`datasets list` stopped at the first damaged entry (rc 2, the other 40 unlisted): it is
+    now one row saying so, with the command that rebuilds it."""
+    entry = cache.dataset_dir("hopper-medium-v0")
+    entry.mkdir(parents=True)
+    (entry / "episodes.npz").write_bytes(b"PK\x03\x04 cut short")
+    assert main(["datasets", "list"]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    row = next(r for r in rows if r.startswith("hopper-medium-v0 "))
+    assert "unreadable (" in row and "datasets build hopper-medium-v0 --force" in row, row
+    assert any(r.startswith("walker2d-medium-v0 ") for r in rows)
+    assert main(["datasets", "list", "--json"]) == 0
+    listed = {r["id"]: r["status"] for r in json.loads(capsys.readouterr().out)}
+    assert listed["hopper-medium-v0"].startswith("unreadable") and len(listed) > 30
+
+
 def test_minari_metadata_not_utf8_is_one_line(tmp_path: Path) -> None:
     (tmp_path / "metadata.json").write_bytes(b'{"total_steps": 1, "x": "\xff"}')
     with pytest.raises(DataError, match="not UTF-8") as info:

@@ -12,7 +12,7 @@ import argparse
 from typing import Any
 
 from pldt_bench.catalog.datasets import DatasetSpec, dataset_registry
-from pldt_bench.cli.common import ANY_SEED, count, print_json
+from pldt_bench.cli.common import ANY_SEED, count, one_line, print_json
 from pldt_bench.data import cache, sources
 from pldt_bench.errors import BenchError
 
@@ -121,7 +121,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 # ---------------------------------------------------------------------------- commands
 def _status(spec: DatasetSpec) -> tuple[str, dict[str, Any] | None]:
-    info = cache.entry_info(spec.id)
+    try:
+        info = cache.entry_info(spec.id)
+    except BenchError as exc:  # one damaged entry must not hide the others from `list`
+        return f"unreadable ({one_line(exc)})", None
     if info is None:
         if spec.generated:
             return "not built", None

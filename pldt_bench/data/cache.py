@@ -255,7 +255,7 @@ def verify(task_or_dataset_id: str, *, progress: bool = False) -> VerifyReport:
             f"{spec.id}`"
         )
     npz, minari_data = d / store.EPISODES_FILE, d / store.MINARI_DIR
-    ep = EpisodeSet.load_npz(npz) if npz.is_file() else None  # checks the stored checksum
+    ep = EpisodeSet.load_npz(npz, fix=store.rebuild_fix(spec.id)) if npz.is_file() else None
     minari_ok = False
     if (minari_data / minari_io.METADATA_FILE).is_file():
         m = minari_io.read_minari_data(minari_data, progress=progress)

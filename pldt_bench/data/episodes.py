@@ -29,6 +29,8 @@ import numpy as np
 from pldt_bench.errors import DataError
 
 FORMAT_VERSION = 1
+REBUILD = "delete it and rebuild"
+"""What an error about a damaged episode file says to do, unless its reader names a fix."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -381,12 +383,14 @@ class EpisodeSet:
         return path
 
     @classmethod
-    def load_npz(cls, path: str | Path) -> EpisodeSet:
-        """Read a file written by :meth:`save_npz`; verifies the stored checksum."""
-        return cls.load_npz_verified(path)[0]
+    def load_npz(cls, path: str | Path, *, fix: str = REBUILD) -> EpisodeSet:
+        """Read a file written by :meth:`save_npz`; verifies the stored checksum. ``fix``: what
+        an error about a damaged file tells the user to do (a cache entry's rebuild command; a
+        user's own file is theirs to write again, not to delete)."""
+        return cls.load_npz_verified(path, fix=fix)[0]
 
     @classmethod
-    def load_npz_verified(cls, path: str | Path) -> tuple[EpisodeSet, str]:
+    def load_npz_verified(cls, path: str | Path, *, fix: str = REBUILD) -> tuple[EpisodeSet, str]:
         """:meth:`load_npz` and the checksum of the data actually read (which equals the one
         stored in the file's header, or this raises): what a cache compares with a card."""
         path = Path(path)
@@ -399,35 +403,35 @@ class EpisodeSet:
                 arrays = {name: z[name] for name in cls._ARRAYS}
                 extras = {k[6:]: z[k] for k in z.files if k.startswith("extra/")}
         except FileNotFoundError:
-            raise DataError(f"no dataset file at {path}; build it first") from None
+            raise DataError(f"no dataset file at {path}; check the path") from None
+        except IsADirectoryError:
+            raise DataError(f"{path} is a folder, not an .npz episode file") from None
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, UnicodeDecodeError,
                 RecursionError, TypeError, SyntaxError, tokenize.TokenError) as exc:  # fmt: skip
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
-            raise DataError(f"{bad} ({first}); delete it and rebuild") from None
+            raise DataError(f"{bad} ({first}); {fix}") from None
         if not isinstance(header, dict) or header.get("format") != "pldt-bench-episodeset":
-            raise DataError(f"{path} is not a pldt-bench episode file; delete it and rebuild")
+            raise DataError(f"{path} is not a pldt-bench episode file; {fix}")
         version, frame_stack = header.get("format_version", 0), header.get("frame_stack")
         if not isinstance(version, int) or isinstance(version, bool):
-            raise DataError(f"{bad} (format_version {version!r}); delete it and rebuild")
+            raise DataError(f"{bad} (format_version {version!r}); {fix}")
         if version > FORMAT_VERSION:
             raise DataError(f"{path} was written by a newer pldt-bench; upgrade the package")
         if isinstance(frame_stack, bool) or not isinstance(frame_stack, int):
-            raise DataError(f"{bad} (frame_stack {frame_stack!r}); delete it and rebuild")
+            raise DataError(f"{bad} (frame_stack {frame_stack!r}); {fix}")
         metadata = header.get("metadata", {})
         if not isinstance(metadata, dict):
-            raise DataError(f"{bad} (metadata is not an object); delete it and rebuild")
+            raise DataError(f"{bad} (metadata is not an object); {fix}")
         try:
             out = cls(**arrays, frame_stack=frame_stack, extras=MappingProxyType(extras),
                       metadata=MappingProxyType(metadata))  # fmt: skip
             checksum = out.checksum()
         except DataError as exc:
-            raise DataError(f"{path}: {exc}; delete it and rebuild") from None
+            raise DataError(f"{path}: {exc}; {fix}") from None
         except (TypeError, ValueError, IndexError, AttributeError) as exc:
-            raise DataError(f"{bad} ({type(exc).__name__}); delete it and rebuild") from None
+            raise DataError(f"{bad} ({type(exc).__name__}); {fix}") from None
         if checksum != header.get("checksum"):
-            raise DataError(
-                f"{path}: checksum mismatch (file corrupt or edited); delete it and rebuild"
-            )
+            raise DataError(f"{path}: checksum mismatch (file corrupt or edited); {fix}")
         return out, checksum
 
     def __repr__(self) -> str:

@@ -78,6 +78,14 @@ def is_built(dataset_id: str) -> bool:
 
 
 # ---------------------------------------------------------------------------- reading, checked
+def rebuild_fix(dataset_id: str) -> str:
+    """How a damaged cache entry is replaced (the end of its error's line)."""
+    return (
+        f"`pldt-bench datasets build {dataset_id} --force` rebuilds it (data you imported: "
+        "import it again with --force)"
+    )
+
+
 def open_cached(spec: DatasetSpec, *, progress: bool) -> EpisodeSet | None:
     """The cached dataset, or None when absent; re-derives episodes.npz from the Minari copy.
 
@@ -86,7 +94,7 @@ def open_cached(spec: DatasetSpec, *, progress: bool) -> EpisodeSet | None:
     d = dataset_dir(spec.id)
     npz = d / EPISODES_FILE
     if npz.is_file():
-        ep, checksum = EpisodeSet.load_npz_verified(npz)
+        ep, checksum = EpisodeSet.load_npz_verified(npz, fix=rebuild_fix(spec.id))
     elif (d / MINARI_DIR / minari_io.METADATA_FILE).is_file():
         ep = minari_io.read_minari_data(d / MINARI_DIR, progress=progress)
         checksum = ep.checksum()
@@ -140,7 +148,7 @@ def entry_info(dataset_id: str) -> dict[str, Any] | None:
     d = dataset_dir(dataset_id)
     npz = d / EPISODES_FILE
     info: dict[str, Any] | None = None
-    bad = f"is truncated or corrupt; `pldt-bench datasets verify {dataset_id}` checks it, delete it and rebuild"
+    bad = f"is truncated or corrupt; {rebuild_fix(dataset_id)}"
     if npz.is_file():
         try:
             with np.load(npz, allow_pickle=False) as z:

@@ -21,7 +21,7 @@ def load_training_set(
     as ``datasets import`` checks a file; its rewards delayed when the task is a delayed
     variant), or the dataset cache (built on first use)."""
     if dataset_file:
-        episodes = EpisodeSet.load_npz(dataset_file)
+        episodes = EpisodeSet.load_npz(dataset_file, fix="write it again (EpisodeSet.save_npz)")
         env = make_task_env(task)
         try:
             episodes.check_spaces(
