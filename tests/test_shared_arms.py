@@ -282,7 +282,7 @@ def test_a_queue_builds_only_its_first_suites_data_before_it_starts(
     built: list[list[str]] = []
     real = driver.prepare_datasets
 
-    def prepare(specs, progress=True, label=None, *, build=True):  # type: ignore[no-untyped-def]
+    def prepare(specs, progress=True, label=None, *, build=True, workers=1):  # type: ignore[no-untyped-def]
         if build:  # what is built before the queue starts
             built.append([s.suite for s in specs])
         return {}
@@ -298,3 +298,37 @@ def test_a_queue_builds_only_its_first_suites_data_before_it_starts(
     bad = dataclasses.replace(spec, config={**spec.config, "prompt_dataset": "no-such-data"})
     failed = real([bad], build=False)
     assert list(failed) == [spec.key] and "no-such-data" in failed[spec.key]
+
+
+def test_missing_datasets_are_built_in_up_to_workers_processes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A fresh machine built the board's six datasets one after the other (16 min, one core
+    # idle): with --workers 2 the missing ones are built two at a time, in their own processes.
+    from pldt_bench.runner import driver
+
+    spec = expand(load_suite(tiny_suite(tmp_path / "suites")))[0]
+    a, b = (
+        dataclasses.replace(spec, config={**spec.config, "prompt_dataset": d})
+        for d in ("pen-human-v0", "pen-cloned-v0")
+    )
+    calls: list[tuple[list[str], int]] = []
+    real = driver._build_in_processes
+
+    def pool(idents, workers):  # type: ignore[no-untyped-def]
+        calls.append((list(idents), workers))
+        return real(idents, workers)
+
+    monkeypatch.setattr(driver, "_build_in_processes", pool)
+
+    def label(r):  # type: ignore[no-untyped-def]
+        return r.config["prompt_dataset"]
+
+    failed = driver.prepare_datasets([a, b], progress=False, label=label, workers=2)
+    assert calls == [(["pen-human-v0", "pen-cloned-v0"], 2)]
+    # Neither can be had here (the user's Minari copy is not there): each run fails with its
+    # own data's error, found in the build process and not tried again here.
+    assert set(failed) == {"pen-human-v0", "pen-cloned-v0"}
+    assert all(f"dataset {d}:" in e and "minari" in e.lower() for d, e in failed.items())
+    driver.prepare_datasets([a, b], progress=False, label=label, workers=1)
+    assert len(calls) == 1  # one worker: built here, one at a time

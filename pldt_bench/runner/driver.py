@@ -161,42 +161,102 @@ def datasets_needed(specs: Sequence[RunSpec]) -> dict[str, list[RunSpec]]:
 
 def prepare_datasets(
     specs: Sequence[RunSpec], progress: bool = True, label: Callable[[RunSpec], str] | None = None,
-    *, build: bool = True,
+    *, build: bool = True, workers: int = 1,
 ) -> dict[str, str]:  # fmt: skip
-    """Build (or open) every dataset the runs need, here, one at a time — not in N workers at
-    once; with ``build=False`` only check that each id resolves (nothing is built). Returns
-    {run label (default its key): error} for runs whose data cannot be had (they are not
-    started)."""
+    """Build (or open) every dataset the runs need before they start: the missing ones in up
+    to ``workers`` processes at once (each build under the cache's lock; a dataset that needs
+    another waits for it there), then each opened here; with ``build=False`` only check that
+    each id resolves (nothing is built). Returns {run label (default its key): error} for runs
+    whose data cannot be had (they are not started)."""
 
     label = label or (lambda r: r.key)
     failed: dict[str, str] = {}
-    for ident, runs in datasets_needed(specs).items():
+    needed = datasets_needed(specs)
+    resolved: dict[str, str] = {}  # ident -> its dataset id
+    for ident, runs in needed.items():
         try:
-            spec, _ = resolve(ident)
-            if build:
-                if not is_built(spec.id):
-                    print(f"building dataset {spec.id} (once; cached under {home()})", flush=True)
-                load_dataset(ident, progress=progress)
+            resolved[ident] = resolve(ident)[0].id
         except BenchError as exc:
             for r in runs:
+                failed.setdefault(label(r), f"dataset {ident}: {exc}")
+    if not build:
+        return failed
+    missing = [i for i, d in resolved.items() if not is_built(d)]
+    errors = _build_in_processes(missing, workers) if workers > 1 and len(missing) > 1 else {}
+    for ident, dataset_id in resolved.items():
+        try:
+            if ident in errors:
+                raise BenchError(errors[ident])
+            if not is_built(dataset_id):
+                print(f"building dataset {dataset_id} (once; cached under {home()})", flush=True)
+            load_dataset(ident, progress=progress)
+        except BenchError as exc:
+            for r in needed[ident]:
                 failed.setdefault(label(r), f"dataset {ident}: {exc}")
     return failed
 
 
+def _build_one(ident: str) -> str | None:
+    """Build one dataset in a worker of :func:`_build_in_processes`: None, or its error."""
+    try:
+        load_dataset(ident, progress=False)
+    except BenchError as exc:
+        return str(exc)
+    return None
+
+
+def _build_in_processes(idents: Sequence[str], workers: int) -> dict[str, str]:
+    """Build datasets in a spawn pool of up to ``workers`` processes (one thread each, as the
+    training workers): {ident: error} of those that failed. Ctrl-C or SIGTERM stops the
+    builders at once; a build cut short leaves only its staging folder, which the next build
+    sweeps."""
+    import multiprocessing as mp
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    from pldt_bench.runner.backends import _init_worker
+
+    n = min(workers, len(idents))
+    print(f"building {len(idents)} datasets in {n} processes (once; cached under {home()}): "
+          + ", ".join(idents), flush=True)  # fmt: skip
+    errors: dict[str, str] = {}
+    pool = ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn"),
+                               initializer=_init_worker, initargs=(None, 1, os.getpid()))  # fmt: skip
+    try:
+        futures = {i: pool.submit(_build_one, i) for i in idents}
+        for ident, f in futures.items():
+            try:
+                err = f.result()
+            except BrokenProcessPool as exc:
+                err = f"its build process died ({exc}); run again to build it"
+            if err is not None:
+                errors[ident] = err
+    except BaseException:
+        for proc in (getattr(pool, "_processes", None) or {}).values():  # pid -> Process
+            proc.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+    return errors
+
+
 def _prepare_first_suite(
     todo: Sequence[RunSpec], order: Mapping[tuple[str, str], tuple[int, ...]],
-    label: Callable[[RunSpec], str], progress: bool,
+    label: Callable[[RunSpec], str], progress: bool, workers: int = 1,
 ) -> dict[str, str]:  # fmt: skip
-    """The first suite's data built here, before its runs; a later suite's by the worker that
-    first needs it (under the cache's build lock), so that in a queue the other worker keeps
-    training meanwhile. Every id is resolved now (an unknown one fails here). ``todo`` is in
-    queue order. The builders' progress bars only on a terminal (in a log they are thousands
-    of lines)."""
+    """The first suite's data built before its runs (up to ``workers`` builds at once); a later
+    suite's by the worker that first needs it (under the cache's build lock), so that in a
+    queue the other worker keeps training meanwhile. Every id is resolved now (an unknown one
+    fails here). ``todo`` is in queue order. The builders' progress bars only on a terminal (in
+    a log they are thousands of lines)."""
     if not todo:
         return {}
     lead = order[todo[0].suite, todo[0].key][0]
     first = [r for r in todo if order[r.suite, r.key][0] == lead]
-    failed = prepare_datasets(first, progress=progress and sys.stderr.isatty(), label=label)
+    failed = prepare_datasets(
+        first, progress=progress and sys.stderr.isatty(), label=label, workers=workers
+    )
     failed.update(prepare_datasets(todo[len(first) :], label=label, build=False))
     return failed
 
@@ -423,7 +483,7 @@ def _run_grids(
     if out.superseded:
         out.evals_before = out.evals_after = count()
     if backend == "local" or address is None:  # workers share this machine's cache
-        out.failed.update(_prepare_first_suite(todo, order, label, progress))
+        out.failed.update(_prepare_first_suite(todo, order, label, progress, workers))
     todo = [s for s in todo if label(s) not in out.failed]
 
     board = Board(len(grid), out.already_complete, enabled=progress)
