@@ -39,10 +39,13 @@ _DISK_FIXES = {
 }
 
 
-def _elsewhere(where: str | Path | None) -> str:
+def _elsewhere(where: str | Path | None, option: str | None = None) -> str:
     """How to write somewhere else: through PLDT_BENCH_HOME for a path under it (the caches,
     the runs), TMPDIR for a temporary folder, and the command's own output option for a path
-    the user chose (its --help names it: --out, --results, --run-dir, --runs-dir...)."""
+    the user chose (its --help names it: --out, --results, --run-dir, --runs-dir...), or the
+    ``option`` that named the path, where the caller knows it."""
+    if option is not None:
+        return f"give {option} a path on a writable disk"
     if where is not None:
         try:
             path = Path(where).resolve()
@@ -59,13 +62,16 @@ def _elsewhere(where: str | Path | None) -> str:
     return "point PLDT_BENCH_HOME at a writable folder"
 
 
-def disk_error(exc: OSError, folder: str | Path | None = None) -> BenchError | None:
+def disk_error(
+    exc: OSError, folder: str | Path | None = None, option: str | None = None
+) -> BenchError | None:
     """The one-line error for a disk fault (full, read-only, no permission, name too long), or
-    None when `exc` is another kind of OSError."""
+    None when `exc` is another kind of OSError; ``option``: the command-line option that named
+    the path (the fix names it)."""
     if exc.errno not in _DISK_FIXES:
         return None
     where = folder if folder is not None else (exc.filename or None)
-    fix = _DISK_FIXES[exc.errno].format(elsewhere=_elsewhere(where))
+    fix = _DISK_FIXES[exc.errno].format(elsewhere=_elsewhere(where, option))
     shown = str(where) if where is not None else "a folder"
     if len(shown) > 160:  # ENAMETOOLONG: the name itself is the problem; do not print it all
         shown = shown[:80] + "…" + shown[-40:]
@@ -98,6 +104,10 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        if exc.filename is None:  # a write or fsync on a full disk names no file: name the target
+            exc.filename = str(path)
+        raise
     finally:
         with contextlib.suppress(OSError):  # never hide the real error behind the clean-up's
             tmp.unlink(missing_ok=True)
@@ -163,11 +173,14 @@ def sha256_bytes(data: bytes) -> str:
     return "sha256:" + hashlib.sha256(data).hexdigest()
 
 
-def check_writable(folder: str | Path, what: str = "output", *, keep: bool = True) -> Path:
+def check_writable(
+    folder: str | Path, what: str = "output", *, keep: bool = True, option: str | None = None
+) -> Path:
     """Create `folder` if needed and prove it takes a file (cheap: one empty temp file), so a
     read-only or full home is refused before any expensive work starts. ``keep=False``: remove
     again the folders this made (a check that fails later leaves no empty folder behind; the
-    caller makes the folder when it writes)."""
+    caller makes the folder when it writes). ``option``: the command-line option that named
+    it, for the error's fix."""
     folder = Path(folder)
     probe = folder / f".write-test-{os.getpid()}"
     made = [p for p in (folder, *folder.parents) if not p.exists()]  # deepest first
@@ -187,7 +200,7 @@ def check_writable(folder: str | Path, what: str = "output", *, keep: bool = Tru
                     except OSError:
                         break
     except OSError as exc:
-        err = disk_error(exc, folder)
+        err = disk_error(exc, folder, option)
         if err is None:
             raise BenchError(
                 f"cannot write the {what} folder {folder} ({exc}); choose another"

@@ -79,6 +79,40 @@ def test_the_write_probe_on_a_full_disk_leaves_nothing(
     assert list((tmp_path / "results").iterdir()) == []
 
 
+def test_an_output_file_on_a_full_disk_is_refused_before_the_work_naming_its_option(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`bench --json` on a full or read-only disk: refused after the timing (seconds with
+    --quick, minutes without), and the fix named --out, --results, --run-dir or --runs-dir."""
+    import pldt_bench.bench as bench
+    from pldt_bench.cli import main
+
+    def never(*_: object, **__: object) -> None:
+        raise AssertionError("timed before the output was checked")
+
+    monkeypatch.setattr(bench, "run_bench", never)
+    monkeypatch.setattr(os, "fsync", _enospc)
+    assert main(["bench", "--quick", "--agent", "bc", "--json", str(tmp_path / "b.json")]) == 2
+    err = capsys.readouterr().err
+    assert (
+        f"cannot write {tmp_path}: the disk is full: free space there or give --json a path" in err
+    )
+    assert err.count("\n") == 1 and not list(tmp_path.iterdir())
+
+
+def test_a_full_disk_under_an_atomic_write_names_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A write or fsync that fails names no file: the error said "cannot write a folder" and
+    pointed at PLDT_BENCH_HOME for a report's --out."""
+    monkeypatch.setattr(os, "fsync", _enospc)
+    with pytest.raises(OSError) as info:
+        pio.atomic_write_text(tmp_path / "out" / "report.md", "x")
+    err = pio.disk_error(info.value)
+    assert err is not None and str(err).startswith(f"cannot write {tmp_path}/out/report.md: ")
+    assert not list((tmp_path / "out").iterdir())
+
+
 def test_the_write_probe_can_leave_no_folder_it_made(tmp_path: Path) -> None:
     """`train`'s preflight made the run dir; a check after it (the measured batch) failed and
     left the empty folder. keep=False removes the folders the probe made, not older ones."""

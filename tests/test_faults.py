@@ -335,7 +335,11 @@ def test_bit_flipped_checkpoint_is_refused_on_resume(
     with pytest.raises(BenchError, match="differs from its sha256") as info:
         _resume(episodes, run)
     msg = one_line(info.value)
-    assert "step_00000005" in msg and "--no-resume" in msg  # the fix: the previous checkpoint
+    assert "step_00000005" in msg  # the fix: the previous checkpoint, or start over (`run` and
+    # `evaluate` have no --no-resume: the fix that works for them all is deleting the run dir)
+    assert msg.endswith(
+        f"start the run over: delete {run} (`pldt-bench train` also takes --no-resume)"
+    )
 
 
 def test_latest_json_naming_the_wrong_step_is_refused(episodes: EpisodeSet, tmp_path: Path) -> None:

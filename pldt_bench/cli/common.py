@@ -18,7 +18,7 @@ from typing import Any, NoReturn
 from pldt_bench.catalog.suite_fields import TRAINING_SEEDS
 from pldt_bench.catalog.tasks import MAX_COUNT
 from pldt_bench.errors import BenchError
-from pldt_bench.io import disk_error
+from pldt_bench.io import check_writable, disk_error
 from pldt_bench.text import render_table
 
 __all__ = [
@@ -174,8 +174,9 @@ def check_file_target(option: str, path: Path, devices: bool = False) -> None:
     try:
         mode = path.stat().st_mode
     except OSError:
-        return  # not there yet
-    if stat.S_ISREG(mode):
+        mode = None  # not there yet
+    if mode is None or stat.S_ISREG(mode):  # a file there or to come: its folder must take it
+        check_writable(path.parent, option, keep=False, option=option)
         return
     try:  # a zero-byte write: /dev/full refuses it, nothing is written anywhere
         fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_NONBLOCK)
@@ -184,7 +185,7 @@ def check_file_target(option: str, path: Path, devices: bool = False) -> None:
         finally:
             os.close(fd)
     except OSError as exc:  # a pipe nobody reads (ENXIO), a device with no driver
-        err = disk_error(exc, where)
+        err = disk_error(exc, path, option)
         if err is not None:
             raise err from None
         raise BenchError(f"cannot write {where} ({exc.strerror}); give a file path") from None

@@ -84,7 +84,7 @@ def _restore_generators(
     if set(numpy_states) != want or set(torch_states) != set(gens) - want:
         raise BenchError(
             f"{where}: the sampler's random generators differ from the checkpoint's "
-            "(agent code changed?); resume with the same code or start over with --no-resume"
+            f"(agent code changed?); resume with the same code or {start_over(where.parent.parent)}"
         )
     for k, state in numpy_states.items():
         gen = gens[k]
@@ -184,7 +184,7 @@ def latest(run_dir: Path) -> tuple[int, Path] | None:
     pointer = run_dir / "checkpoints" / "latest.json"
     if not pointer.exists():
         return None
-    fix = "delete it to start over, or use --no-resume"
+    fix = start_over(run_dir)
     data = read_json(pointer, error=BenchError, fix=fix)
     step = data.get("step") if isinstance(data, dict) else None
     folder = data.get("dir") if isinstance(data, dict) else None
@@ -214,6 +214,12 @@ def _previous_checkpoints(ckpt: Path) -> list[str]:
     return sorted(p.name for p in ckpt.parent.glob("step_*") if p.is_dir() and p.name < ckpt.name)
 
 
+def start_over(run_dir: Path) -> str:
+    """The fix that always works for a run whose checkpoint cannot be used: train it again.
+    (`run` and `evaluate` have no --no-resume; `train` has.)"""
+    return f"start the run over: delete {run_dir} (`pldt-bench train` also takes --no-resume)"
+
+
 def corrupt_checkpoint(ckpt: Path, what: str) -> BenchError:
     """The error for a checkpoint that does not load, naming the previous one to fall back on."""
     prev = _previous_checkpoints(ckpt)
@@ -224,7 +230,9 @@ def corrupt_checkpoint(ckpt: Path, what: str) -> BenchError:
         if prev
         else ""
     )
-    return BenchError(f"checkpoint {ckpt} is corrupt ({what}); {back}start over with --no-resume")
+    return BenchError(
+        f"checkpoint {ckpt} is corrupt ({what}); {back}{start_over(ckpt.parent.parent)}"
+    )
 
 
 def check_manifest(ckpt: Path, step: int, manifest_sha: str | None) -> None:
@@ -262,25 +270,26 @@ _STATE_KEYS = {"step": int, "elapsed": float, "optimizers": dict, "schedulers": 
 def load_trainer_state(path: Path, step: int | None = None) -> dict[str, Any]:
     """A checkpoint's trainer.pt, checked: ours, not newer than this code, complete, and of
     ``step`` (the one latest.json names) when given."""
+    again = start_over(path.parent.parent.parent)  # <run>/checkpoints/step_N/trainer.pt
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
         raise BenchError(
-            f"{path} is unreadable ({first}); resume from an earlier checkpoint or use --no-resume"
+            f"{path} is unreadable ({first}); resume from an earlier checkpoint or {again}"
         ) from None
     if not isinstance(state, dict) or state.get("format") != "pldt-bench-trainer":
-        raise BenchError(f"{path} is not a pldt-bench trainer state; use --no-resume")
+        raise BenchError(f"{path} is not a pldt-bench trainer state; {again}")
     if state.get("format_version", 0) > TRAINER_FORMAT:
         raise BenchError(f"{path} was written by a newer pldt-bench; upgrade the package")
     for key, kind in _STATE_KEYS.items():
         value = state.get(key)
         if not isinstance(value, kind) and not (kind is float and isinstance(value, int)):
-            raise BenchError(f"{path} is incomplete (no valid {key!r}); use --no-resume")
+            raise BenchError(f"{path} is incomplete (no valid {key!r}); {again}")
     if step is not None and state["step"] != step:
         raise BenchError(
             f"{path} is of step {state['step']}, but latest.json names step {step}; the "
-            "checkpoint was mixed up: use --no-resume"
+            f"checkpoint was mixed up: {again}"
         )
     return state
 
