@@ -173,6 +173,14 @@ def sha256_bytes(data: bytes) -> str:
     return "sha256:" + hashlib.sha256(data).hexdigest()
 
 
+def file_in_the_way(path: Path) -> Path | None:
+    """The path itself or the nearest existing folder above it, when that is not a folder."""
+    for p in (path, *path.parents):
+        if p.exists():
+            return None if p.is_dir() else p
+    return None
+
+
 def check_writable(
     folder: str | Path, what: str = "output", *, keep: bool = True, option: str | None = None
 ) -> Path:

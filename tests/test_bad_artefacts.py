@@ -275,3 +275,28 @@ def test_evaluating_a_step_folder_checks_its_manifest_and_a_garbage_file_says_so
     assert main(["evaluate", str(step / "agent"), "--episodes", "1"]) == 2
     err = capsys.readouterr().err
     assert "agent.json is not valid JSON" in err and err.count("\n") == 1, err
+
+
+def test_a_file_where_a_runs_folder_goes_is_refused_before_any_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Each run under it failed with NotADirectoryError (a traceback in its error.txt, rc 1),
+    after the others had trained."""
+    from test_runner import tiny_suite
+
+    from pldt_bench.cli import main
+
+    suite = tiny_suite(tmp_path / "s")
+    (tmp_path / "results" / "tiny").mkdir(parents=True)
+    (tmp_path / "results" / "tiny" / "bc").write_text("not a folder")
+    args = ["run", str(suite), "--results", str(tmp_path / "results"), "--runs-dir",
+            str(tmp_path / "runs"), "--no-progress"]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if line.startswith("pldt-bench: error: ")]
+    assert len(errors) == 1 and "Traceback" not in err, err
+    assert (
+        f"{tmp_path}/results/tiny/bc is a file where run bc/hopper-medium/seed0's results " in err
+    )
+    assert not list((tmp_path / "results").rglob("*.jsonl"))
+    assert not list((tmp_path / "runs").rglob("run.json"))

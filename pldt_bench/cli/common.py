@@ -18,7 +18,7 @@ from typing import Any, NoReturn
 from pldt_bench.catalog.suite_fields import TRAINING_SEEDS
 from pldt_bench.catalog.tasks import MAX_COUNT
 from pldt_bench.errors import BenchError
-from pldt_bench.io import check_writable, disk_error
+from pldt_bench.io import check_writable, disk_error, file_in_the_way
 from pldt_bench.text import render_table
 
 __all__ = [
@@ -116,14 +116,6 @@ def finite(low: float = -math.inf, high: float = math.inf) -> Callable[[str], fl
     return parse
 
 
-def _file_in_the_way(path: Path) -> Path | None:
-    """The path itself or the nearest existing folder above it, when that is not a folder."""
-    for p in (path, *path.parents):
-        if p.exists():
-            return None if p.is_dir() else p
-    return None
-
-
 def _kind(path: Path) -> str:
     return "a file" if path.is_file() else "a device or pipe"
 
@@ -133,7 +125,7 @@ def _not_a_folder(text: str) -> str | None:
     if not text:
         return "is empty; give a folder"
     path = Path(text)
-    blocker = _file_in_the_way(path)
+    blocker = file_in_the_way(path)
     if blocker is None:
         return None
     kind = _kind(blocker)
@@ -166,7 +158,7 @@ def check_file_target(option: str, path: Path, devices: bool = False) -> None:
     where = f"{option} {path}"
     if path.is_dir():
         raise BenchError(f"{where} is a folder; give a file path")
-    blocker = _file_in_the_way(path.parent)
+    blocker = file_in_the_way(path.parent)
     if blocker is not None:
         raise BenchError(
             f"{where}: {blocker} is {_kind(blocker)}, not a folder; give a path in a folder"

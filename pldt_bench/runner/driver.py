@@ -20,7 +20,7 @@ from pldt_bench.catalog.agents import load_card
 from pldt_bench.catalog.suites import Suite
 from pldt_bench.data.cache import cache_root, is_built, load_dataset, resolve
 from pldt_bench.errors import BenchError
-from pldt_bench.io import check_writable
+from pldt_bench.io import check_writable, file_in_the_way
 from pldt_bench.paths import home
 from pldt_bench.results import ResultsStore, RunRecords
 from pldt_bench.runner.backends import BACKENDS, import_ray, run_local, run_ray
@@ -297,6 +297,16 @@ def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path)
     for name in sorted(suites):
         check_writable(results_root / name, "results")
         check_writable(runs_root / name, "runs")
+    store = ResultsStore(results_root)
+    for s in todo:  # a file where a run's folder goes failed each such run (NotADirectoryError)
+        for path, what in ((store.run_path(s.suite, s.key).parent, "results"),
+                           (run_dir(runs_root, s), "trainer")):  # fmt: skip
+            blocker = file_in_the_way(path)
+            if blocker is not None:
+                raise BenchError(
+                    f"{blocker} is a file where run {s.key}'s {what} folder {path} goes; move "
+                    "it away"
+                )
 
     def unbuilt(s: RunSpec) -> bool:
         try:
