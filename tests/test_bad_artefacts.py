@@ -300,3 +300,22 @@ def test_a_file_where_a_runs_folder_goes_is_refused_before_any_run(
     )
     assert not list((tmp_path / "results").rglob("*.jsonl"))
     assert not list((tmp_path / "runs").rglob("run.json"))
+
+
+def test_a_suites_damaged_dataset_file_is_refused_before_any_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """It passed `--dry-run` and the preflight; each run then failed (rc 1) with numpy's text."""
+    from test_runner import tiny_suite
+
+    from pldt_bench.cli import main
+
+    suite = tiny_suite(tmp_path / "s")
+    (tmp_path / "s" / "tiny.npz").write_bytes(b"garbage, not an npz")
+    args = ["run", str(suite), "--results", str(tmp_path / "results"), "--runs-dir",
+            str(tmp_path / "runs"), "--no-progress"]  # fmt: skip
+    assert main(args) == 2
+    errors = [x for x in capsys.readouterr().err.splitlines() if x.startswith("pldt-bench: error")]
+    assert len(errors) == 1 and "its dataset_file: " in errors[0], errors
+    assert "tiny.npz is truncated or corrupt" in errors[0], errors
+    assert not list((tmp_path / "runs").rglob("run.json"))

@@ -259,6 +259,23 @@ def test_one_damaged_cache_entry_does_not_hide_the_others_from_datasets_list(
     assert listed["hopper-medium-v0"].startswith("unreadable") and len(listed) > 30
 
 
+def test_a_dry_run_names_a_damaged_dataset_instead_of_calling_it_built(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from test_runner import tiny_suite
+
+    path = tiny_suite(tmp_path / "s")
+    path.write_text(path.read_text().replace('dataset_file = "tiny.npz"', ""))  # the cache's data
+    entry = cache.dataset_dir("hopper-medium-v0")
+    entry.mkdir(parents=True)
+    (entry / "episodes.npz").write_bytes(b"PK\x03\x04 cut short")
+    args = ["run", str(path), "--dry-run", "--results", str(tmp_path / "r")]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "datasets: hopper-medium-v0 (unreadable: " in out, out
+    assert "`pldt-bench datasets build hopper-medium-v0 --force` rebuilds it" in out
+
+
 def test_minari_metadata_not_utf8_is_one_line(tmp_path: Path) -> None:
     (tmp_path / "metadata.json").write_bytes(b'{"total_steps": 1, "x": "\xff"}')
     with pytest.raises(DataError, match="not UTF-8") as info:

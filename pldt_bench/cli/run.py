@@ -313,8 +313,8 @@ def _dry_run(
 ) -> dict[tuple[str, str], float | None]:
     """Print the suite's runs, their state, the datasets and the estimated cost; returns each
     run still to do, as (home suite, key), with its estimated seconds (None: not stated)."""
-    from pldt_bench.cli.common import render_table
-    from pldt_bench.data.cache import is_built, resolve
+    from pldt_bench.cli.common import one_line, render_table
+    from pldt_bench.data.cache import entry_info, is_built, resolve
     from pldt_bench.results import ResultsStore
     from pldt_bench.runner.driver import datasets_needed, plan
     from pldt_bench.runner.progress import fmt_seconds
@@ -336,9 +336,17 @@ def _dry_run(
         for ident in need:
             try:
                 spec, _ = resolve(ident)
-                parts.append(f"{spec.id} ({'built' if is_built(spec.id) else 'to build'})")
             except BenchError:
                 parts.append(f"{ident} (unknown)")
+                continue
+            if not is_built(spec.id):
+                parts.append(f"{spec.id} (to build)")
+                continue
+            try:  # its header only: a damaged entry is named now, not by each run
+                entry_info(spec.id)
+                parts.append(f"{spec.id} (built)")
+            except BenchError as exc:
+                parts.append(f"{spec.id} (unreadable: {one_line(exc)})")
         print("datasets: " + ", ".join(parts))
     # Per-agent costs: this machine's stored `pldt-bench bench` of this suite where there is
     # one, else what the suite states (measured wherever its author measured them).

@@ -16,9 +16,11 @@ from pathlib import Path
 from typing import Any
 
 from pldt_bench.algos.registry import agent_class, config_for
+from pldt_bench.catalog import get_task
 from pldt_bench.catalog.agents import load_card
 from pldt_bench.catalog.suites import Suite
 from pldt_bench.data.cache import cache_root, is_built, load_dataset, resolve
+from pldt_bench.data.training_set import load_training_set
 from pldt_bench.errors import BenchError
 from pldt_bench.io import check_writable, file_in_the_way
 from pldt_bench.paths import home
@@ -290,8 +292,9 @@ class SuiteOutcome:
 
 def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path) -> None:
     """The cheap checks of a suite session, before any dataset is built: every output folder
-    takes files, every run's device exists, every agent handles its task's action space, and
-    its model and a batch fit in the machine's memory."""
+    takes files (no file where a run's folder goes), every run's device exists, every agent
+    handles its task's action space, its model and a batch fit in the machine's memory, and a
+    suite's own ``dataset_file`` reads and fits its task (as `train --dataset-file` checks it)."""
 
     suites = {s.suite for s in todo}
     for name in sorted(suites):
@@ -341,6 +344,12 @@ def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path)
             check_memory_before_data(cls, s.task(), config, s.seed, s.train.device)
         except BenchError as exc:
             raise BenchError(f"run {s.key}: {exc}") from None
+    files = {(s.dataset_file, s.task_id): s for s in todo if s.dataset_file is not None}
+    for (file, task_id), s in files.items():  # a suite's own data: read and checked once, here
+        try:
+            load_training_set(get_task(task_id), file, progress=False)
+        except BenchError as exc:
+            raise BenchError(f"run {s.key}: its dataset_file: {exc}") from None
 
 
 def run_order(grids: Mapping[str, Sequence[RunSpec]]) -> dict[tuple[str, str], tuple[int, ...]]:
