@@ -116,6 +116,14 @@ def test_invalid_utf8_toml_is_one_line(tmp_path: Path) -> None:
     one_line(info.value)
 
 
+def test_a_utf8_byte_order_mark_is_read_past(tmp_path: Path) -> None:
+    """It was "malformed TOML (Invalid statement at line 1, column 1)", a line that looks
+    fine in every editor."""
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b'\xef\xbb\xbfname = "x"\n')
+    assert read_toml(path) == {"name": "x"}
+
+
 def test_invalid_utf8_in_envs_at_import_and_cli(tmp_path: Path) -> None:
     """Traceback before: a non-UTF-8 envs/*.toml crashed `import pldt_bench` itself."""
     for name in ("envs", "datasets", "agents", "suites"):
@@ -668,3 +676,13 @@ def test_a_non_finite_or_absurd_hyperparameter_is_refused(tmp_path: Path, value:
     )
     with pytest.raises(BenchError, match=f"hyperparameter '{field}'"):
         load_suite(tmp_path / "s.toml")
+
+
+def test_agents_with_a_catalogue_that_holds_none_says_where_it_looked(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`PLDT_BENCH_CATALOG=/nonexistent pldt-bench agents` printed "0 agents", rc 0."""
+    monkeypatch.setenv("PLDT_BENCH_CATALOG", str(tmp_path / "nowhere"))
+    assert main(["agents"]) == 2
+    err = capsys.readouterr().err
+    assert f"no agent cards (*.toml) found in {tmp_path}/nowhere/agents" in err, err

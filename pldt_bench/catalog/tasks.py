@@ -296,8 +296,8 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise CatalogError(
             f"{where}: line {line} is not valid UTF-8 text; save the file as UTF-8"
         ) from None
-    try:
-        return tomllib.loads(text)
+    try:  # a byte-order mark (some Windows editors write one) is not TOML: it is dropped
+        return tomllib.loads(text.removeprefix("\ufeff"))
     except tomllib.TOMLDecodeError as exc:
         msg = str(exc).splitlines()[0] if str(exc) else "syntax error"
         raise CatalogError(

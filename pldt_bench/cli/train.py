@@ -383,6 +383,7 @@ def _card_record(card: Any) -> dict[str, Any]:
 
 def _agents(args: argparse.Namespace) -> int:
     from pldt_bench.catalog.agents import list_cards, load_card
+    from pldt_bench.paths import catalog_dir
 
     if args.action == "show":
         card = load_card(args.name)
@@ -412,6 +413,11 @@ def _agents(args: argparse.Namespace) -> int:
             print(f"  note: {note}")
         return 0
     cards = [load_card(n) for n in list_cards()]
+    if not cards:  # as `tasks` does for a catalogue with no tasks: say where it looked
+        raise BenchError(
+            f"no agent cards (*.toml) found in {catalog_dir('agents')}; put cards there or "
+            "unset PLDT_BENCH_CATALOG"
+        )
     if args.json:
         print_json([_card_record(c) for c in cards])
         return 0
