@@ -166,6 +166,16 @@ def test_edge_values_that_make_sense_still_parse(argv: list[str]) -> None:
     assert callable(args.func)
 
 
+def test_a_ray_address_without_the_ray_backend_is_refused(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """It was silently ignored: the suite ran locally while its user thought it ran on Ray."""
+    rc, err = cli([*RUN, "--address", "foo:1"], capsys)
+    assert rc == 2 and err == [
+        "pldt-bench: error: --address foo:1 is a Ray cluster's: add --backend ray"
+    ]
+
+
 # ---------------------------------------------------------------------------- output paths
 @pytest.fixture
 def a_file(tmp_path: Path) -> Path:

@@ -243,6 +243,8 @@ def _run(args: argparse.Namespace) -> int:
             print("\ngive a suite: pldt-bench run SUITE", file=sys.stderr)
             return 2
         return 0
+    if args.address is not None and args.backend != "ray":
+        raise BenchError(f"--address {args.address} is a Ray cluster's: add --backend ray")
     suites = [_suite(args, name) for name in args.suite]  # every suite checked before any run
     check_queue(suites)
     # Checked (a folder, or not there yet) for the defaults too: --results / --runs-dir fix it.
