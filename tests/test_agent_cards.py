@@ -225,6 +225,9 @@ def test_overrides_are_typed_by_the_config() -> None:
             r"unknown table \[hyperparameters.robots\]",
         ),
         (BASE + "[training.default]\nepochs = 3\n", "field 'epochs' unknown; allowed: steps"),
+        # `agents show` took steps = 0; `train` then blamed --steps, which was not given.
+        (BASE + "[training.default]\nsteps = 0\n", "'training.default.steps' must be a positive"),
+        (BASE + "[training.mujoco]\neval_episodes = 0\n", "eval_episodes' must be a positive"),
         (
             BASE.replace("families", 'variant_fields = ["contxt"]\nfamilies'),
             "variant_fields names 'contxt', not a hyperparameter of DT; known: ",

@@ -59,6 +59,8 @@ _FIELDS = {
 }  # fmt: skip
 TRAINING_FIELDS = ("steps", "eval_every", "eval_episodes")
 """Keys a card's ``[training.*]`` tables may set (defaults of ``pldt-bench train``)."""
+TRAINING_MINIMUM = {"steps": 1, "eval_every": 0, "eval_episodes": 1}
+"""Their smallest values (``eval_every = 0``: evaluate once, at the end)."""
 
 
 @dataclass(frozen=True)
@@ -293,8 +295,10 @@ def parse_card(doc: Mapping[str, Any], where: str, file: Path | None = None) -> 
                 raise CatalogError(
                     f"{where}: [training.{key}] field {k!r} unknown; allowed: {', '.join(TRAINING_FIELDS)}"
                 )
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise _bad(where, f"training.{key}.{k}", "a non-negative integer", v)
+            least = TRAINING_MINIMUM[k]
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                want = "a positive integer" if least else "a non-negative integer"
+                raise _bad(where, f"training.{key}.{k}", want, v)
         training[key] = t
 
     reported = []
