@@ -191,9 +191,14 @@ def check_writable(
     it, for the error's fix."""
     folder = Path(folder)
     probe = folder / f".write-test-{os.getpid()}"
-    made = [p for p in (folder, *folder.parents) if not p.exists()]  # deepest first
+    made: list[Path] = []  # the folders this call created, deepest first
     try:
-        folder.mkdir(parents=True, exist_ok=True)
+        for p in reversed([p for p in (folder, *folder.parents) if not p.exists()]):
+            try:
+                p.mkdir()
+                made.insert(0, p)
+            except FileExistsError:  # another process made it meanwhile: not ours to remove
+                pass
         try:
             with open(probe, "wb") as f:
                 f.write(b"x")
@@ -203,10 +208,8 @@ def check_writable(
             probe.unlink(missing_ok=True)  # a full disk leaves it created but empty
             if not keep:
                 for p in made:
-                    try:
-                        p.rmdir()  # only if still empty: another process may have used it
-                    except OSError:
-                        break
+                    with contextlib.suppress(OSError):  # only if empty: another process may
+                        p.rmdir()  # have written into it meanwhile
     except OSError as exc:
         err = disk_error(exc, folder, option)
         if err is None:

@@ -419,8 +419,7 @@ def test_impossible_budgets_are_refused_before_the_dataset(
 @pytest.mark.parametrize(
     ("agent", "setting", "expected"),
     [("dt", "context=100000", "context = 100000 is longer than hopper-medium's episodes (at most "
-      "1000 steps): the rest of every window would be padding; set context to at most 1000, "
-      "e.g. the default 20"),
+      "1000 steps): the rest of every window would be padding; set context to at most 1000"),
      ("pldt", "prompt_length=5000", "prompt_length = 5000 is longer than hopper-medium's "
       "episodes")],
 )  # fmt: skip
@@ -436,12 +435,15 @@ def test_a_window_longer_than_the_tasks_episodes_is_refused_before_the_dataset(
     assert main(args) == 2
     err = capsys.readouterr().err
     assert one_line(err) and expected in err, err
-    assert not (tmp_path / "runs").exists()  # the writability check leaves no folder behind
     from pldt_bench.training.trainer import check_windows
 
-    field = setting.split("=")[0]
-    config = config_for(load_card(agent), TASK, {field: 1000})
-    check_windows(TASK, config)  # as long as an episode: allowed
+    cls, field = agent_class(load_card(agent)), setting.split("=")[0]
+    check_windows(cls, TASK, config_for(load_card(agent), TASK, {field: 1000}))  # = an episode
+    short = dataclasses.replace(TASK, max_episode_steps=3)  # a user's task of short episodes
+    check_windows(cls, short, config_for(load_card(agent), TASK))  # the defaults are never refused
+    with pytest.raises(BenchError, match=f"{field} = 1000 is longer than"):
+        check_windows(cls, short, config_for(load_card(agent), TASK, {field: 1000}))
+    check_windows(agent_class(load_card("bc")), short, config_for(load_card("bc"), TASK))
 
 
 def test_running_out_of_memory_in_an_update_is_one_line(

@@ -277,8 +277,11 @@ def test_evaluating_a_step_folder_checks_its_manifest_and_a_garbage_file_says_so
     assert "agent.json is not valid JSON" in err and err.count("\n") == 1, err
 
 
+@pytest.mark.parametrize(
+    ("blocked", "what"), [("results/tiny/bc", "results"), ("runs/tiny/dt", "trainer")]
+)
 def test_a_file_where_a_runs_folder_goes_is_refused_before_any_run(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    blocked: str, what: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """Each run under it failed with NotADirectoryError (a traceback in its error.txt, rc 1),
     after the others had trained."""
@@ -287,17 +290,16 @@ def test_a_file_where_a_runs_folder_goes_is_refused_before_any_run(
     from pldt_bench.cli import main
 
     suite = tiny_suite(tmp_path / "s")
-    (tmp_path / "results" / "tiny").mkdir(parents=True)
-    (tmp_path / "results" / "tiny" / "bc").write_text("not a folder")
+    (tmp_path / blocked).parent.mkdir(parents=True)
+    (tmp_path / blocked).write_text("not a folder")
     args = ["run", str(suite), "--results", str(tmp_path / "results"), "--runs-dir",
             str(tmp_path / "runs"), "--no-progress"]  # fmt: skip
     assert main(args) == 2
     err = capsys.readouterr().err
     errors = [line for line in err.splitlines() if line.startswith("pldt-bench: error: ")]
     assert len(errors) == 1 and "Traceback" not in err, err
-    assert (
-        f"{tmp_path}/results/tiny/bc is a file where run bc/hopper-medium/seed0's results " in err
-    )
+    agent = blocked.split("/")[-1]
+    assert f"{tmp_path}/{blocked} is a file where run {agent}/hopper-medium/seed0's {what} " in err
     assert not list((tmp_path / "results").rglob("*.jsonl"))
     assert not list((tmp_path / "runs").rglob("run.json"))
 

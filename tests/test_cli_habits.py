@@ -87,3 +87,21 @@ def test_a_reader_that_goes_away_ends_the_command_quietly() -> None:
     proc.stdout.close()  # the reader is gone before the first line is written
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=120) == 141 and err == "", err
+
+
+def test_a_broken_pipe_that_is_not_stdouts_is_not_taken_for_a_reader_gone(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Exit 141 with nothing said is only for stdout's reader closing it; any other pipe's
+    BrokenPipeError (a FIFO given as an output file) still surfaces."""
+    from pldt_bench.cli import common
+
+    def other_pipe(args: object) -> int:
+        raise BrokenPipeError(32, "Broken pipe")
+
+    args = argparse.Namespace(func=other_pipe)
+    with pytest.raises(BrokenPipeError):
+        common.dispatch(args)
+    monkeypatch.setattr(common, "_stdout_reader_gone", lambda: True)
+    monkeypatch.setattr(common.os, "dup2", lambda fd, fd2: None)  # keep pytest's capture of fd 1
+    assert common.dispatch(args) == 141

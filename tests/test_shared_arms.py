@@ -320,6 +320,18 @@ def test_missing_datasets_are_built_in_up_to_workers_processes(
         return real(idents, workers)
 
     monkeypatch.setattr(driver, "_build_in_processes", pool)
+    # Nothing of the pen data here, whatever this machine's own stores hold (the workers
+    # inherit the environment).
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "d4rl"))
+    opened: list[str] = []
+    real_load = driver.load_dataset
+
+    def load(ident, progress=True):  # type: ignore[no-untyped-def]
+        opened.append(ident)
+        return real_load(ident, progress=progress)
+
+    monkeypatch.setattr(driver, "load_dataset", load)
 
     def label(r):  # type: ignore[no-untyped-def]
         return r.config["prompt_dataset"]
@@ -330,5 +342,6 @@ def test_missing_datasets_are_built_in_up_to_workers_processes(
     # own data's error, found in the build process and not tried again here.
     assert set(failed) == {"pen-human-v0", "pen-cloned-v0"}
     assert all(f"dataset {d}:" in e and "minari" in e.lower() for d, e in failed.items())
+    assert opened == []  # what failed in the pool is not tried again here
     driver.prepare_datasets([a, b], progress=False, label=label, workers=1)
     assert len(calls) == 1  # one worker: built here, one at a time

@@ -212,6 +212,9 @@ class Agent(ABC):
     reward_timing_blind: ClassVar[bool] = False
     """True when training reads no per-step reward, at most each trajectory's total return
     (which delayed and interval rewards keep): in a reward-variant table the agent is a control."""
+    window_fields: ClassVar[tuple[str, ...]] = ()
+    """Config fields that are windows of steps of an episode (DT's context K, PLDT's prompt K′):
+    the trainer refuses one longer than the task's episodes before loading any data."""
 
     def __init__(self, task: TaskInfo, config: Any, seed: int, device: str = "cpu") -> None:
         if task.discrete and not self.supports_discrete:

@@ -112,6 +112,7 @@ class DT(Agent):
     name = "dt"
     Config = DTConfig
     batch_kind = "segments"
+    window_fields = ("context",)
     supports_discrete = True
     Net: type[nn.Module] = DTNet
     """The network; GDT (gdt.py) differs from DT only here."""

@@ -415,6 +415,7 @@ class PLDT(Agent):
     name = "pldt"
     Config = PLDTConfig
     batch_kind = "segments"
+    window_fields = ("context", "prompt_length")
     supports_discrete = True
 
     def __init__(

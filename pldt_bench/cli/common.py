@@ -211,6 +211,19 @@ def print_json(
     print(json_text(obj, indent=indent, default=default))
 
 
+def _stdout_reader_gone() -> bool:
+    """Whether stdout is a pipe whose reader has closed it (poll reports POLLERR on its write
+    end): a BrokenPipeError is stdout's, and not another pipe's, only then."""
+    import select
+
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & select.POLLERR for _, ev in poller.poll(0))
+    except (OSError, ValueError, AttributeError):  # no real stdout (a test's capture)
+        return False
+
+
 def _reader_gone() -> int:
     """Exit status when stdout's reader closed the pipe: 141 (128 + SIGPIPE, what `yes | head`
     gives), with stdout pointed at /dev/null so that the interpreter's last flush at exit does
@@ -231,6 +244,8 @@ def dispatch(args: argparse.Namespace) -> int:
         print(f"pldt-bench: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # the reader went away (`pldt-bench tasks | head -1`): stop quietly
+        if not _stdout_reader_gone():
+            raise  # another pipe's (a FIFO given as an output file, a worker's)
         return _reader_gone()
     except OSError as exc:  # a full or read-only disk, no permission, a name too long
         err = disk_error(exc)

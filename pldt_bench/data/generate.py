@@ -182,7 +182,9 @@ def _replay(spec: Any, task: Any, params: dict[str, Any], progress: bool) -> Any
             f"dataset {spec.id!r}: replay buffer {path} is missing; export the zoo run's buffer "
             "there (`pldt-bench policies replay RUN --out PATH`) or point params.file at the file"
         )
-    ds = EpisodeSet.load_npz(path)
+    ds = EpisodeSet.load_npz(
+        path, fix="restore it (`git checkout -- FILE` for the committed one) or export it again"
+    )
     n = spec.n_steps  # an upper bound: the run stopped when it reached medium return
     if isinstance(n, int) and not isinstance(n, bool) and 0 < n < ds.n_steps:
         raise DataError(

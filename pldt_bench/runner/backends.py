@@ -89,6 +89,23 @@ def run_inline(
         on_outcome({**outcome, "suite": spec.suite})
 
 
+def stop_workers(pool: Any) -> None:
+    """Terminate a process pool's workers now (Ctrl-C or SIGTERM reached the driver), with
+    those signals blocked so that a second Ctrl-C cannot cut the clean-up short. Futures are
+    not cancelled: the pool marks the unstarted ones broken once its workers are gone, and
+    CPython 3.11's pool thread raised InvalidStateError (a traceback on stderr) setting that on
+    a future already cancelled."""
+    import signal
+
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        workers_now = getattr(pool, "_processes", None) or {}  # pid -> Process (CPython)
+        for proc in list(workers_now.values()):
+            proc.terminate()
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
 def run_local(
     specs: Sequence[RunSpec], workers: int, results_root: str, runs_root: str,
     on_event: OnEvent, on_outcome: OnOutcome, threads: int | None = 1,
@@ -125,18 +142,7 @@ def run_local(
                                    "error": f"worker process died ({exc}); run the suite again to resume"}  # fmt: skip
                     on_outcome({**outcome, "suite": spec.suite})
         except BaseException:  # Ctrl-C or SIGTERM: stop the workers too, do not wait for runs
-            import signal
-
-            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-            try:  # a second Ctrl-C must not cut the clean-up short
-                # Futures are not cancelled: the pool marks the unstarted ones broken once its
-                # workers are gone, and CPython 3.11's pool thread raised InvalidStateError
-                # (a traceback on stderr) setting that on a future already cancelled.
-                workers_now = getattr(pool, "_processes", None) or {}  # pid -> Process (CPython)
-                for proc in list(workers_now.values()):
-                    proc.terminate()
-            finally:
-                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+            stop_workers(pool)
             raise
         finally:
             _drain(queue, on_event)

@@ -165,11 +165,12 @@ def prepare_datasets(
     specs: Sequence[RunSpec], progress: bool = True, label: Callable[[RunSpec], str] | None = None,
     *, build: bool = True, workers: int = 1,
 ) -> dict[str, str]:  # fmt: skip
-    """Build (or open) every dataset the runs need before they start: the missing ones in up
-    to ``workers`` processes at once (each build under the cache's lock; a dataset that needs
-    another waits for it there), then each opened here; with ``build=False`` only check that
-    each id resolves (nothing is built). Returns {run label (default its key): error} for runs
-    whose data cannot be had (they are not started)."""
+    """Build (or open) every dataset the runs need before they start: with ``workers`` > 1 and
+    more than one missing, up to ``workers`` of them at once, each in its own process (under
+    the cache's lock; a dataset that needs another waits for it there); then each is opened
+    here, and what the pool left unbuilt is built here, one at a time. With ``build=False``
+    only check that each id resolves (nothing is built). Returns {run label (default its
+    key): error} for runs whose data cannot be had (they are not started)."""
 
     label = label or (lambda r: r.key)
     failed: dict[str, str] = {}
@@ -199,25 +200,36 @@ def prepare_datasets(
 
 
 def _build_one(ident: str) -> str | None:
-    """Build one dataset in a worker of :func:`_build_in_processes`: None, or its error."""
+    """Build one dataset in a worker of :func:`_build_in_processes`: None when built, else
+    the one-line error of a user-facing failure (a BenchError), or RETRY_HERE for any other
+    exception (the driver builds it again in its own process, where it surfaces as it would
+    have without the pool)."""
     try:
         load_dataset(ident, progress=False)
     except BenchError as exc:
         return str(exc)
+    except Exception:
+        return RETRY_HERE
     return None
+
+
+RETRY_HERE = "\x00retry here"
+"""What a build worker returns for a failure that is not the user's to fix."""
 
 
 def _build_in_processes(idents: Sequence[str], workers: int) -> dict[str, str]:
     """Build datasets in a spawn pool of up to ``workers`` processes (one thread each, as the
-    training workers): {ident: error} of those that failed. Ctrl-C or SIGTERM stops the
-    builders at once; a build cut short leaves only its staging folder, which the next build
-    sweeps."""
+    training workers, and no progress bars: two would garble each other): {ident: error} of
+    those that failed with a one-line error. A build whose process died (the memory killer), or
+    that raised anything else, is left unbuilt for the caller to build in its own process.
+    Ctrl-C or SIGTERM stops the builders at once; a build cut short leaves only its staging
+    folder, which the next build sweeps."""
     import multiprocessing as mp
     import os
-    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
-    from pldt_bench.runner.backends import _init_worker
+    from pldt_bench.runner.backends import _init_worker, stop_workers
 
     n = min(workers, len(idents))
     print(f"building {len(idents)} datasets in {n} processes (once; cached under {home()}): "
@@ -226,17 +238,16 @@ def _build_in_processes(idents: Sequence[str], workers: int) -> dict[str, str]:
     pool = ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn"),
                                initializer=_init_worker, initargs=(None, 1, os.getpid()))  # fmt: skip
     try:
-        futures = {i: pool.submit(_build_one, i) for i in idents}
-        for ident, f in futures.items():
+        futures = {pool.submit(_build_one, i): i for i in idents}
+        for f in as_completed(futures):
             try:
                 err = f.result()
-            except BrokenProcessPool as exc:
-                err = f"its build process died ({exc}); run again to build it"
-            if err is not None:
-                errors[ident] = err
+            except BrokenProcessPool:  # a worker died: every build in flight is lost with it
+                continue
+            if err is not None and err != RETRY_HERE:
+                errors[futures[f]] = err
     except BaseException:
-        for proc in (getattr(pool, "_processes", None) or {}).values():  # pid -> Process
-            proc.terminate()
+        stop_workers(pool)
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown()
@@ -250,8 +261,8 @@ def _prepare_first_suite(
     """The first suite's data built before its runs (up to ``workers`` builds at once); a later
     suite's by the worker that first needs it (under the cache's build lock), so that in a
     queue the other worker keeps training meanwhile. Every id is resolved now (an unknown one
-    fails here). ``todo`` is in queue order. The builders' progress bars only on a terminal (in
-    a log they are thousands of lines)."""
+    fails here). ``todo`` is in queue order. Builds done here show progress bars only on a
+    terminal (in a log they are thousands of lines); builds in the pool show none."""
     if not todo:
         return {}
     lead = order[todo[0].suite, todo[0].key][0]
@@ -293,8 +304,7 @@ class SuiteOutcome:
 def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path) -> None:
     """The cheap checks of a suite session, before any dataset is built: every output folder
     takes files (no file where a run's folder goes), every run's device exists, every agent
-    handles its task's action space, its model and a batch fit in the machine's memory, and a
-    suite's own ``dataset_file`` reads and fits its task (as `train --dataset-file` checks it)."""
+    handles its task's action space, and its model and a batch fit in the machine's memory."""
 
     suites = {s.suite for s in todo}
     for name in sorted(suites):
@@ -302,12 +312,12 @@ def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path)
         check_writable(runs_root / name, "runs")
     store = ResultsStore(results_root)
     for s in todo:  # a file where a run's folder goes failed each such run (NotADirectoryError)
-        for path, what in ((store.run_path(s.suite, s.key).parent, "results"),
+        for path, kind in ((store.run_path(s.suite, s.key).parent, "results"),
                            (run_dir(runs_root, s), "trainer")):  # fmt: skip
             blocker = file_in_the_way(path)
             if blocker is not None:
                 raise BenchError(
-                    f"{blocker} is a file where run {s.key}'s {what} folder {path} goes; move "
+                    f"{blocker} is a file where run {s.key}'s {kind} folder {path} goes; move "
                     "it away"
                 )
 
@@ -344,8 +354,14 @@ def preflight_runs(todo: Sequence[RunSpec], results_root: Path, runs_root: Path)
             check_memory_before_data(cls, s.task(), config, s.seed, s.train.device)
         except BenchError as exc:
             raise BenchError(f"run {s.key}: {exc}") from None
+
+
+def check_dataset_files(todo: Sequence[RunSpec]) -> None:
+    """Each suite ``dataset_file`` the runs train on, read in full and checked against its task
+    as `train --dataset-file` checks it, once, before any run starts (a damaged one failed each
+    run with numpy's text). Only where the workers read this machine's files."""
     files = {(s.dataset_file, s.task_id): s for s in todo if s.dataset_file is not None}
-    for (file, task_id), s in files.items():  # a suite's own data: read and checked once, here
+    for (file, task_id), s in files.items():
         try:
             load_training_set(get_task(task_id), file, progress=False)
         except BenchError as exc:
@@ -501,7 +517,8 @@ def _run_grids(
             out.superseded.append(f"{label(state.spec)}: trained on {state.stale}; kept as {dest}")
     if out.superseded:
         out.evals_before = out.evals_after = count()
-    if backend == "local" or address is None:  # workers share this machine's cache
+    if backend == "local" or address is None:  # workers share this machine's files and cache
+        check_dataset_files(todo)
         out.failed.update(_prepare_first_suite(todo, order, label, progress, workers))
     todo = [s for s in todo if label(s) not in out.failed]
 

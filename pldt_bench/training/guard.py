@@ -33,8 +33,9 @@ PROBE_ROWS = 8
 
 class Guard:
     """Turns an exception from a plug-in agent's own code into one line naming the agent, the
-    method and the step (``registry.user_code_error``; the original stays the ``__cause__``).
-    A shipped agent's exceptions and every BenchError pass through unchanged."""
+    method and the step (``registry.user_code_error``; the original stays the ``__cause__``),
+    and a failed allocation in any agent into one line naming what to lower. A shipped agent's
+    other exceptions and every BenchError pass through unchanged."""
 
     def __init__(self, agent: Agent, card: str) -> None:
         self.agent, self.card = agent, card

@@ -119,25 +119,24 @@ def preflight(
     check_writable(run_dir, "run", keep=False)  # train() makes it, once the checks pass
 
 
-WINDOW_FIELDS = ("context", "prompt_length")
-"""Config fields that are a window of steps (K; PLDT's prompt K′)."""
-
-
-def check_windows(task: TaskSpec, config: Any) -> None:
-    """A window of steps no longer than the task's episodes: beyond ``max_episode_steps`` every
-    window is padding, and a sequence model's memory grows with it (``context = 100000`` ran
-    out of memory in its first update)."""
+def check_windows(cls: type[Agent], task: TaskSpec, config: Any) -> None:
+    """The agent's windows of steps (``cls.window_fields``) no longer than the task's episodes:
+    beyond ``max_episode_steps`` every window is padding, and a sequence model's memory grows
+    with it (``context = 100000`` ran out of memory in its first update). A value no larger
+    than the Config's default is never refused (a user task of short episodes keeps DT's K)."""
     limit = task.max_episode_steps
-    for name in WINDOW_FIELDS:
-        value = getattr(config, name, None)
-        if isinstance(value, int) and not isinstance(value, bool) and value > limit:
-            fields = dataclasses.fields(config) if dataclasses.is_dataclass(config) else ()
-            default = next((f.default for f in fields if f.name == name), None)
-            raise BenchError(
-                f"{name} = {value} is longer than {task.id}'s episodes (at most {limit} steps): "
-                f"the rest of every window would be padding; set {name} to at most {limit}"
-                + (f", e.g. the default {default}" if isinstance(default, int) else "")
-            )
+    fields = {f.name: f.default for f in dataclasses.fields(config)} if (
+        dataclasses.is_dataclass(config)) else {}  # fmt: skip
+    for name in cls.window_fields:
+        value, default = getattr(config, name, None), fields.get(name)
+        if not isinstance(value, int) or isinstance(value, bool) or value <= limit:
+            continue
+        if isinstance(default, int) and value <= default:
+            continue
+        raise BenchError(
+            f"{name} = {value} is longer than {task.id}'s episodes (at most {limit} steps): the "
+            f"rest of every window would be padding; set {name} to at most {limit}"
+        )
 
 
 def check_memory_before_data(
@@ -146,7 +145,7 @@ def check_memory_before_data(
     """The model (built on the 'meta' device: nothing allocated) and, for the default
     samplers, one batch estimated from the task's spaces, against the device's memory; the
     spaces come from the environment (a fraction of a second), statistics are not needed."""
-    check_windows(task, config)
+    check_windows(cls, task, config)
     info = TaskInfo.from_task(task, None)
     check_model_fits(cls, info, config, seed, device)
     batch_size = getattr(config, "batch_size", None)

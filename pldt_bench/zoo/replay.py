@@ -103,7 +103,8 @@ def export_replay(
 ) -> Path:
     """Concatenate the run's replay chunks into ``medium-replay.npz`` (or `out`), an EpisodeSet
     with float32 observations (chunks of early runs hold float64)."""
-    chunks = [EpisodeSet.load_npz(run / c) for c in state.get("replay_chunks", [])]
+    fix = "restore the chunk from a copy of the zoo run, or train the run again"
+    chunks = [EpisodeSet.load_npz(run / c, fix=fix) for c in state.get("replay_chunks", [])]
     if not chunks:
         raise DataError(f"{run} recorded no transitions; was record_replay off?")
     medium = state.get("medium") or {}
