@@ -227,7 +227,11 @@ def test_a_suite_board_refuses_a_file_for_its_folder(
 @pytest.mark.parametrize(
     ("out", "message"),
     [
-        ("/dev/full", "cannot write --out /dev/full: the disk is full"),
+        (
+            "/dev/full",
+            "cannot write /dev/full: the disk is full: free space there or give --out "
+            "a path on a writable disk",
+        ),
         ("/dev/null", "--out /dev/null is not a regular file (a device or pipe); give a file"),
         ("{file}/board.md", "--out {file}/board.md: {file} is a file, not a folder"),
         ("{dir}", "--out {dir}/leaderboard.md is a folder; give a file path"),

@@ -25,7 +25,14 @@ from pldt_bench.errors import BenchError
 from pldt_bench.io import check_writable, file_in_the_way
 from pldt_bench.paths import home
 from pldt_bench.results import ResultsStore, RunRecords
-from pldt_bench.runner.backends import BACKENDS, import_ray, run_local, run_ray
+from pldt_bench.runner.backends import (
+    BACKENDS,
+    _init_worker,
+    import_ray,
+    run_local,
+    run_ray,
+    stop_workers,
+)
 from pldt_bench.runner.currency import stale_data
 from pldt_bench.runner.execute import check_store, run_dir
 from pldt_bench.runner.progress import Board
@@ -228,8 +235,6 @@ def _build_in_processes(idents: Sequence[str], workers: int) -> dict[str, str]:
     import os
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
-
-    from pldt_bench.runner.backends import _init_worker, stop_workers
 
     n = min(workers, len(idents))
     print(f"building {len(idents)} datasets in {n} processes (once; cached under {home()}): "
