@@ -33,7 +33,8 @@ class HyperparameterError(BenchError, ValueError):
 
 
 # ---------------------------------------------------------------------------- field ranges
-def _default(config: Any, name: str) -> Any:
+def field_default(config: Any, name: str) -> Any:
+    """A Config field's declared default (``dataclasses.MISSING`` when it has none)."""
     for f in dataclasses.fields(config):
         if f.name == name:
             return f.default
@@ -43,7 +44,7 @@ def _default(config: Any, name: str) -> Any:
 def refuse(config: Any, name: str, allowed: str, noun: str | None = None) -> None:
     """Raise the one-line error for ``config.<name>``: its value, the range (``allowed``, after
     "must be"; ``noun`` after "set it to", default "a value <allowed>"), the default."""
-    value, default = getattr(config, name), _default(config, name)
+    value, default = getattr(config, name), field_default(config, name)
     fix = f"set {name} to {noun or f'a value {allowed}'}"
     if default is not dataclasses.MISSING:
         fix += f", e.g. the default {default!r}"

@@ -93,7 +93,6 @@ AGENT_FIELDS = {
     "id", "card", "set", "budget", "ms_per_step", "eval_s", "note", "runs_from", "tasks",
 }  # fmt: skip
 SHARED_AGENT_FIELDS = {"id", "runs_from", "note", "tasks"}
-_ID = FOLDER_LABEL
 _READING: set[Path] = set()  # suite files being read (a runs_from circle is refused)
 _MAX_REF = 1024  # a card reference longer than this is a mistake (and beyond a file name's limit)
 
@@ -338,7 +337,7 @@ def suite_from_doc(doc: Mapping[str, Any], where: str, file: Path | None = None)
             f"{where}: unknown field {unknown[0]!r}; allowed fields are {', '.join(sorted(SUITE_FIELDS))}"
         )
     name = doc.get("name")
-    if not isinstance(name, str) or not _ID.match(name):
+    if not isinstance(name, str) or not FOLDER_LABEL.match(name):
         raise _bad(where, "name", "a name of letters, digits, '-', '_'", name)
     if file is not None and file.stem != name:
         raise CatalogError(f"{where}: name = {name!r} must match the file name {file.stem!r}")
@@ -402,7 +401,7 @@ def _shared_entry(
     if not isinstance(ref, str) or not ref or len(ref) > _MAX_REF:
         raise _bad(aw, "runs_from", "a suite name or .toml path", ref)
     aid = a.get("id")
-    if not isinstance(aid, str) or not _ID.match(aid):
+    if not isinstance(aid, str) or not FOLDER_LABEL.match(aid):
         raise _bad(aw, "id", "the agent id it has in the runs_from suite", aid)
     path = _suite_path(_card_ref(ref, base)).resolve()  # a name stays a shipped suite's
     if path in _READING:
@@ -521,7 +520,7 @@ def _agent_entry(
     ref = _card_ref(card_ref, base)
     card = load_card(ref)
     aid = a.get("id", card.name)
-    if not isinstance(aid, str) or not _ID.match(aid):
+    if not isinstance(aid, str) or not FOLDER_LABEL.match(aid):
         raise _bad(aw, "id", "a label of letters, digits, '-', '_', '.', '+'", aid)
     overrides = a.get("set", {})
     if not isinstance(overrides, dict):

@@ -30,10 +30,10 @@ OnEvent = Callable[[tuple[Any, ...]], None]
 OnOutcome = Callable[[dict[str, Any]], None]
 BACKENDS = ("local", "ray")
 
-_EVENTS: Any = None  # the worker process's event queue (set by _init_worker)
+_EVENTS: Any = None  # the worker process's event queue (set by init_worker)
 
 
-def _init_worker(queue: Any, threads: int | None, driver: int) -> None:
+def init_worker(queue: Any, threads: int | None, driver: int) -> None:
     global _EVENTS
     _EVENTS = queue
     _exit_with_parent(driver)
@@ -123,7 +123,7 @@ def run_local(
     with ProcessPoolExecutor(
         max_workers=workers,
         mp_context=ctx,
-        initializer=_init_worker,
+        initializer=init_worker,
         initargs=(queue, threads, os.getpid()),
     ) as pool:
         futures = {pool.submit(_pool_run, s, results_root, runs_root): s for s in specs}

@@ -27,8 +27,8 @@ from pldt_bench.paths import home
 from pldt_bench.results import ResultsStore, RunRecords
 from pldt_bench.runner.backends import (
     BACKENDS,
-    _init_worker,
     import_ray,
+    init_worker,
     run_local,
     run_ray,
     stop_workers,
@@ -241,7 +241,7 @@ def _build_in_processes(idents: Sequence[str], workers: int) -> dict[str, str]:
           + ", ".join(idents), flush=True)  # fmt: skip
     errors: dict[str, str] = {}
     pool = ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn"),
-                               initializer=_init_worker, initargs=(None, 1, os.getpid()))  # fmt: skip
+                               initializer=init_worker, initargs=(None, 1, os.getpid()))  # fmt: skip
     try:
         futures = {pool.submit(_build_one, i): i for i in idents}
         for f in as_completed(futures):
@@ -516,14 +516,16 @@ def _run_grids(
         out.seconds = time.perf_counter() - t0
         return out
     preflight_runs(todo, results_root, runs_root)  # seconds; before any dataset build
+    local = backend == "local" or address is None  # workers share this machine's files and cache
+    if local:
+        check_dataset_files(todo)
     for state in states:
         if state.stale:
             dest = supersede(store, state, runs_root)
             out.superseded.append(f"{label(state.spec)}: trained on {state.stale}; kept as {dest}")
     if out.superseded:
         out.evals_before = out.evals_after = count()
-    if backend == "local" or address is None:  # workers share this machine's files and cache
-        check_dataset_files(todo)
+    if local:
         out.failed.update(_prepare_first_suite(todo, order, label, progress, workers))
     todo = [s for s in todo if label(s) not in out.failed]
 

@@ -42,6 +42,7 @@ from tqdm.auto import tqdm
 from pldt_bench.algos.base import Agent, Sampler, TaskInfo
 from pldt_bench.algos.limits import (
     batch_row_bytes,
+    field_default,
     refuse_batch,
 )
 from pldt_bench.algos.registry import (
@@ -125,10 +126,9 @@ def check_windows(cls: type[Agent], task: TaskSpec, config: Any) -> None:
     with it (``context = 100000`` ran out of memory in its first update). A value no larger
     than the Config's default is never refused (a user task of short episodes keeps DT's K)."""
     limit = task.max_episode_steps
-    fields = {f.name: f.default for f in dataclasses.fields(config)} if (
-        dataclasses.is_dataclass(config)) else {}  # fmt: skip
     for name in cls.window_fields:
-        value, default = getattr(config, name, None), fields.get(name)
+        value = getattr(config, name, None)
+        default = field_default(config, name) if dataclasses.is_dataclass(config) else None
         if not isinstance(value, int) or isinstance(value, bool) or value <= limit:
             continue
         if isinstance(default, int) and value <= default:
